@@ -1,0 +1,32 @@
+# All targets create the locked environment in .venv/ first (see requirements.lock).
+PYTHON ?= python3.11
+VENV   := .venv
+PY     := $(VENV)/bin/python
+CORES  ?= all
+FLIGHT ?= config/demo.yaml
+
+.PHONY: venv test demo run paper bench fuzz clean
+
+$(VENV)/.installed: requirements.lock pyproject.toml
+	@command -v $(PYTHON) >/dev/null || { echo "error: $(PYTHON) not found; install Python 3.11 or run make PYTHON=/path/to/python3.11"; exit 1; }
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --disable-pip-version-check -r requirements.lock
+	$(PY) -m pip install --quiet --disable-pip-version-check --no-deps --no-build-isolation -e .
+	touch $@
+
+venv: $(VENV)/.installed
+
+test: venv
+	$(PY) -m pytest -q
+
+paper: venv
+	$(PY) -m pipeline.studies.paper --out outputs/paper
+
+demo: venv
+	$(PY) -m pipeline.cli demo
+
+run: venv
+	$(PY) -m pipeline.cli run $(FLIGHT) --cores $(CORES)
+
+clean:
+	rm -rf outputs/*/ .snakemake
