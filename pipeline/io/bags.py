@@ -1,0 +1,499 @@
+"""Camera images and laser ranges from ROS bags (ICD sections 3 and 4).
+
+Reading goes through `rosbags.highlevel.AnyReader`: ROS 1 ``.bag`` files (one or several
+split parts) or ROS 2 bag folders (sqlite3 or mcap storage; several folders are read as
+parts of one recording). The message types are taken from the definitions stored in the
+bag, with the ROS 2 Humble / ROS 1 Noetic type stores as fallback.
+
+Time: the measurement time is always ``header.stamp`` (UTC, Unix epoch), as exact
+integer nanoseconds ``sec * 10**9 + nanosec``. The bag receive time is never used as a
+measurement time; it is used only to narrow the read with rosbags' own start/stop
+filter, widened by `RECEIVE_MARGIN_NS` on both sides (so a message is found as long as
+its receive time is within 2 s of its stamp).
+
+Ordering: messages may be stored out of stamp order and may repeat. `iter_images`
+streams in two passes: pass 1 reads only the stamps (parsed from the first bytes of the
+serialized message, no image decoding) and builds the index of messages to yield; pass 2
+reads the messages again in storage order, decodes the selected ones and yields them in
+stamp order, holding back only images that arrived before their turn (memory bounded by
+the out-of-orderness of the recording). Of several messages with the same stamp only the
+first in storage order is kept. Counts go into the optional ``stats`` dict.
+
+Writing (`BagWriter`, for the simulator and tests): ``kind`` is ``"ros1"``,
+``"ros2-sqlite3"`` or ``"ros2-mcap"``; `BagWriter.new_part` starts a new split part.
+"""
+
+from __future__ import annotations
+
+import struct
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterator, Sequence
+
+import cv2
+import numpy as np
+
+from rosbags.highlevel import AnyReader
+from rosbags.rosbag1 import Writer as Writer1
+from rosbags.rosbag2 import StoragePlugin, Writer as Writer2
+from rosbags.typesys import Stores, get_typestore
+
+from pipeline.errors import InputError
+
+__all__ = [
+    "RECEIVE_MARGIN_NS", "IMAGE_TYPE", "COMPRESSED_IMAGE_TYPE", "RANGE_TYPE", "BAG_KINDS",
+    "RangeSeries", "list_topics", "iter_images", "read_ranges", "BagWriter",
+    "decode_image",
+]
+
+#: Margin by which the receive-time prefilter is widened around [start_ns, stop_ns), ns.
+RECEIVE_MARGIN_NS = 2_000_000_000
+IMAGE_TYPE = "sensor_msgs/msg/Image"
+COMPRESSED_IMAGE_TYPE = "sensor_msgs/msg/CompressedImage"
+RANGE_TYPE = "sensor_msgs/msg/Range"
+BAG_KINDS = ("ros1", "ros2-sqlite3", "ros2-mcap")
+_NS = 1_000_000_000
+
+
+def _as_paths(paths) -> list[Path]:
+    if isinstance(paths, (str, Path)):
+        paths = [paths]
+    out = [Path(p) for p in paths]
+    if not out:
+        raise ValueError("paths: expected at least one bag path")
+    return out
+
+
+def _label(paths: list[Path]) -> str:
+    return ", ".join(str(p) for p in paths)
+
+
+@contextmanager
+def _open(paths: list[Path]) -> Iterator[AnyReader]:
+    is2 = any(p.suffix != ".bag" for p in paths)
+    if is2 and any(p.suffix == ".bag" for p in paths):
+        raise InputError(_label(paths), "bags", [str(p) for p in paths],
+                         "mixes ROS 1 .bag files and ROS 2 bag folders")
+    missing = [str(p) for p in paths if not p.exists()]
+    if missing:
+        raise InputError(_label(paths), "bags", missing, "bag does not exist")
+    store = get_typestore(Stores.ROS2_HUMBLE if is2 else Stores.ROS1_NOETIC)
+    reader = AnyReader(paths, default_typestore=store)
+    try:
+        reader.open()
+    except Exception as err:  # rosbags raises several types for unreadable bags
+        raise InputError(_label(paths), "bags", [str(p) for p in paths],
+                         f"cannot open bag: {type(err).__name__}: {err}") from None
+    try:
+        yield reader
+    finally:
+        reader.close()
+
+
+def list_topics(paths) -> dict[str, tuple[str | None, int]]:
+    """Topics of a recording.
+
+    Parameters
+    ----------
+    paths : path-like or sequence of path-like
+        ROS 1 .bag files or ROS 2 bag folders (split parts of one recording).
+
+    Returns
+    -------
+    dict
+        ``topic -> (msgtype, message count)``; msgtype is None if it differs between parts.
+    """
+    paths = _as_paths(paths)
+    with _open(paths) as reader:
+        return {name: (info.msgtype, int(info.msgcount)) for name, info in reader.topics.items()}
+
+
+def _connections(reader: AnyReader, paths, topic: str, allowed: tuple[str, ...]):
+    conns = [c for c in reader.connections if c.topic == topic]
+    topics = {name: (info.msgtype, int(info.msgcount)) for name, info in reader.topics.items()}
+    if not conns or topics.get(topic, (None, 0))[1] == 0:
+        avail = ", ".join(f"{t} [{m}, {n}]" for t, (m, n) in sorted(topics.items())) or "none"
+        raise InputError(_label(paths), f"topic {topic}", topic,
+                         f"topic missing or without messages; available: {avail}",
+                         fix="check the topics in the flight config")
+    for c in conns:
+        if c.msgtype not in allowed:
+            raise InputError(_label(paths), f"topic {topic}", c.msgtype,
+                             f"wrong message type, expected {' or '.join(allowed)}")
+    return conns
+
+
+def _raw_stamp_ns(raw, is2: bool) -> int:
+    """``header.stamp`` in ns from the first bytes of a serialized message.
+
+    Every message read here starts with std_msgs/Header. CDR: 4-byte encapsulation
+    header (byte 1 = 1: little endian), then int32 sec, uint32 nanosec. ROS 1: uint32
+    seq, uint32 sec, uint32 nsec, little endian.
+    """
+    if is2:
+        fmt = "<iI" if raw[1] == 1 else ">iI"
+    else:
+        fmt = "<II"
+    sec, nsec = struct.unpack_from(fmt, raw, 4)
+    return sec * _NS + nsec
+
+
+def _stamp_ns(msg) -> int:
+    return int(msg.header.stamp.sec) * _NS + int(msg.header.stamp.nanosec)
+
+
+def decode_image(msg, msgtype: str, *, bag="<bag>", topic="<topic>") -> np.ndarray:
+    """Decode a mono image message into a 2-D array.
+
+    Parameters
+    ----------
+    msg : deserialized ``sensor_msgs/msg/Image`` or ``CompressedImage``
+    msgtype : str
+        Its type name.
+    bag, topic : str, optional
+        Named in errors.
+
+    Returns
+    -------
+    numpy.ndarray, (height, width) uint8 or uint16, native byte order
+        Row padding (``step``) removed, ``is_bigendian`` honoured.
+
+    Raises
+    ------
+    InputError
+        For encodings other than mono8/mono16, formats other than png, and sizes
+        inconsistent with ``step``/``height``.
+    """
+    stamp = _stamp_ns(msg)
+    where = f"topic {topic} stamp {stamp}"
+    if msgtype == IMAGE_TYPE:
+        enc = msg.encoding
+        if enc == "mono8":
+            bpp, dt = 1, np.dtype(np.uint8)
+        elif enc == "mono16":
+            bpp, dt = 2, np.dtype(">u2" if msg.is_bigendian else "<u2")
+        else:
+            raise InputError(bag, where, enc, "unsupported image encoding (ICD: mono8 or mono16)")
+        h, w, step = int(msg.height), int(msg.width), int(msg.step)
+        data = np.frombuffer(msg.data, dtype=np.uint8)
+        if step < w * bpp or data.size < step * h:
+            raise InputError(bag, where, {"width": w, "height": h, "step": step,
+                                          "data bytes": int(data.size)},
+                             "image size inconsistent with step")
+        rows = data[: step * h].reshape(h, step)[:, : w * bpp]
+        img = np.ascontiguousarray(rows).view(dt)
+        return img if bpp == 1 else img.astype(np.uint16, copy=False)
+    if msgtype == COMPRESSED_IMAGE_TYPE:
+        fmt = msg.format
+        if "png" not in fmt.lower():
+            raise InputError(bag, where, fmt, "unsupported compressed format (ICD: lossless png)")
+        img = cv2.imdecode(np.frombuffer(msg.data, dtype=np.uint8), cv2.IMREAD_UNCHANGED)
+        if img is None:
+            raise InputError(bag, where, fmt, "PNG data cannot be decoded")
+        if img.ndim != 2 or img.dtype not in (np.uint8, np.uint16):
+            raise InputError(bag, where, f"{fmt} {img.dtype} {img.shape}",
+                             "PNG is not a single-channel 8- or 16-bit image")
+        return img
+    raise InputError(bag, f"topic {topic}", msgtype, "not an image message type")
+
+
+def _index(reader, conns, is2, start_ns, stop_ns, stats):
+    """Pass 1: (position in storage order, stamp) of messages to keep, sorted by stamp."""
+    lo = None if start_ns is None else int(start_ns) - RECEIVE_MARGIN_NS
+    hi = None if stop_ns is None else int(stop_ns) + RECEIVE_MARGIN_NS
+    stamps = []
+    n_ooo = 0
+    latest = None
+    for _, _, raw in reader.messages(connections=conns, start=lo, stop=hi):
+        s = _raw_stamp_ns(raw, is2)
+        if latest is not None and s < latest:
+            n_ooo += 1
+        latest = s if latest is None else max(latest, s)
+        stamps.append(s)
+    st = np.array(stamps, dtype=np.int64)
+    pos = np.arange(st.size, dtype=np.int64)
+    inside = np.ones(st.size, bool)
+    if start_ns is not None:
+        inside &= st >= int(start_ns)
+    if stop_ns is not None:
+        inside &= st < int(stop_ns)
+    order = np.lexsort((pos[inside], st[inside]))  # by stamp, then storage order
+    st_in, pos_in = st[inside][order], pos[inside][order]
+    first = np.ones(st_in.size, bool)
+    first[1:] = st_in[1:] != st_in[:-1]
+    if stats is not None:
+        stats.update(messages=int(st.size), outside_window=int((~inside).sum()),
+                     out_of_order=int(n_ooo), duplicates=int((~first).sum()),
+                     kept=int(first.sum()))
+    return pos_in[first], st_in[first], lo, hi
+
+
+def iter_images(paths, topic: str, start_ns: int | None = None, stop_ns: int | None = None,
+                stats: dict | None = None) -> Iterator[tuple[int, np.ndarray]]:
+    """Images of one topic in stamp order, duplicates dropped.
+
+    Parameters
+    ----------
+    paths : path-like or sequence of path-like
+        Bag parts of one recording.
+    topic : str
+        Image topic (``sensor_msgs/msg/Image`` mono8/mono16 or ``CompressedImage`` png).
+    start_ns, stop_ns : int, optional
+        Keep images with ``start_ns <= header.stamp < stop_ns`` (Unix ns, UTC).
+    stats : dict, optional
+        Filled (when the iterator starts) with ``messages`` (read in the widened
+        receive-time window), ``outside_window``, ``out_of_order`` (stored with a stamp
+        earlier than a previous one), ``duplicates`` (same stamp as a kept one, dropped)
+        and ``kept``.
+
+    Yields
+    ------
+    stamp_ns : int
+        ``header.stamp`` in ns since the Unix epoch (exact integer).
+    image : numpy.ndarray, (height, width) uint8 or uint16
+
+    Raises
+    ------
+    InputError
+        Missing topic or no messages (lists the available topics), wrong message
+        type, unsupported encoding or format (names bag, topic, stamp, encoding).
+    """
+    paths = _as_paths(paths)
+    label = _label(paths)
+    with _open(paths) as reader:
+        conns = _connections(reader, paths, topic, (IMAGE_TYPE, COMPRESSED_IMAGE_TYPE))
+        is2 = reader.is2
+        keep_pos, keep_st, lo, hi = _index(reader, conns, is2, start_ns, stop_ns, stats)
+        if keep_pos.size == 0:
+            return
+        # rank of each kept storage position in stamp order
+        rank = {int(p): r for r, p in enumerate(keep_pos)}
+        pending: dict[int, tuple[int, np.ndarray]] = {}
+        nxt = 0
+        for pos, (conn, _, raw) in enumerate(reader.messages(connections=conns, start=lo, stop=hi)):
+            r = rank.get(pos)
+            if r is None:
+                continue
+            msg = reader.deserialize(raw, conn.msgtype)
+            s = _stamp_ns(msg)
+            if s != int(keep_st[r]):  # the two passes must see the same messages
+                raise RuntimeError(f"bag re-read mismatch at message {pos}: {s} != {keep_st[r]}")
+            pending[r] = (s, decode_image(msg, conn.msgtype, bag=label, topic=topic))
+            while nxt in pending:
+                yield pending.pop(nxt)
+                nxt += 1
+
+
+@dataclass(frozen=True)
+class RangeSeries:
+    """Laser range readings of one topic, in stamp order, duplicates dropped.
+
+    Attributes
+    ----------
+    stamp_ns : (N,) int64
+        ``header.stamp``, ns since the Unix epoch (UTC).
+    range_m : (N,) float64
+        Reported range, m (as stored: float32 in the message).
+    valid : (N,) bool
+        False where the range is NaN, infinite or outside ``[min_range, max_range]``.
+    min_range, max_range : (N,) float64
+        Limits reported with each reading, m.
+    """
+
+    stamp_ns: np.ndarray
+    range_m: np.ndarray
+    valid: np.ndarray
+    min_range: np.ndarray
+    max_range: np.ndarray
+
+    def __len__(self) -> int:
+        return int(self.stamp_ns.shape[0])
+
+
+def read_ranges(paths, topic: str, stats: dict | None = None) -> RangeSeries:
+    """Read all ``sensor_msgs/msg/Range`` messages of a topic.
+
+    Parameters
+    ----------
+    paths : path-like or sequence of path-like
+        Bag parts of one recording.
+    topic : str
+        Range topic.
+    stats : dict, optional
+        Filled with ``messages``, ``out_of_order``, ``duplicates``, ``kept``, ``invalid``.
+
+    Returns
+    -------
+    RangeSeries
+        Sorted by stamp; of several readings with the same stamp the first stored is kept.
+
+    Raises
+    ------
+    InputError
+        Missing topic or no messages, wrong message type.
+    """
+    paths = _as_paths(paths)
+    with _open(paths) as reader:
+        conns = _connections(reader, paths, topic, (RANGE_TYPE,))
+        rows = []
+        for conn, _, raw in reader.messages(connections=conns):
+            m = reader.deserialize(raw, conn.msgtype)
+            rows.append((_stamp_ns(m), float(m.range), float(m.min_range), float(m.max_range)))
+    st = np.array([r[0] for r in rows], dtype=np.int64)
+    vals = np.array([r[1:] for r in rows], dtype=np.float64).reshape(-1, 3)
+    n_ooo = int(np.sum(st[1:] < np.maximum.accumulate(st)[:-1])) if st.size else 0
+    order = np.argsort(st, kind="stable")
+    st, vals = st[order], vals[order]
+    first = np.ones(st.size, bool)
+    first[1:] = st[1:] != st[:-1]
+    st, vals = st[first], vals[first]
+    r, lo, hi = vals[:, 0], vals[:, 1], vals[:, 2]
+    with np.errstate(invalid="ignore"):
+        valid = np.isfinite(r) & (r >= lo) & (r <= hi)
+    if stats is not None:
+        stats.update(messages=len(rows), out_of_order=n_ooo, duplicates=int((~first).sum()),
+                     kept=int(st.size), invalid=int((~valid).sum()))
+    return RangeSeries(stamp_ns=st, range_m=r.copy(), valid=valid, min_range=lo.copy(),
+                       max_range=hi.copy())
+
+
+# --------------------------------------------------------------------------- writing
+
+
+class BagWriter:
+    """Write image and range messages to a ROS 1 or ROS 2 bag (simulator, tests).
+
+    Parameters
+    ----------
+    path : path-like
+        First part: a ``.bag`` file for ``"ros1"``, a (new) folder for ROS 2. Further
+        parts (`new_part`) are named ``<stem>_<k><suffix>`` next to it.
+    kind : {"ros1", "ros2-sqlite3", "ros2-mcap"}
+
+    Notes
+    -----
+    Use as a context manager. Messages are written in the order added; ``receive_ns``
+    (default: the stamp) is the bag time. `paths` lists the parts written.
+    """
+
+    def __init__(self, path, kind: str):
+        if kind not in BAG_KINDS:
+            raise ValueError(f"kind: expected one of {BAG_KINDS}, got {kind!r}")
+        self.kind = kind
+        self._base = Path(path)
+        if kind == "ros1" and self._base.suffix != ".bag":
+            raise ValueError(f"path: a ROS 1 bag must end in .bag, got {self._base}")
+        self._ts = get_typestore(Stores.ROS1_NOETIC if kind == "ros1" else Stores.ROS2_HUMBLE)
+        self.paths: list[Path] = []
+        self._writer = None
+        self._conns: dict[tuple[str, str], object] = {}
+        self._open_part()
+
+    def _open_part(self):
+        k = len(self.paths)
+        p = self._base if k == 0 else self._base.with_name(
+            f"{self._base.stem}_{k}{self._base.suffix}")
+        if self.kind == "ros1":
+            w = Writer1(p)
+        else:
+            plugin = StoragePlugin.MCAP if self.kind == "ros2-mcap" else StoragePlugin.SQLITE3
+            w = Writer2(p, version=9, storage_plugin=plugin)
+        w.open()
+        self._writer, self._conns = w, {}
+        self.paths.append(p)
+
+    def new_part(self) -> Path:
+        """Close the current part and start the next split part; returns its path."""
+        self._writer.close()
+        self._open_part()
+        return self.paths[-1]
+
+    def close(self) -> None:
+        """Close the current part."""
+        if self._writer is not None:
+            self._writer.close()
+            self._writer = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+        return False
+
+    def _header(self, stamp_ns: int):
+        T = self._ts.types
+        sec, nsec = divmod(int(stamp_ns), _NS)
+        stamp = T["builtin_interfaces/msg/Time"](sec=sec, nanosec=nsec)
+        if self.kind == "ros1":
+            return T["std_msgs/msg/Header"](seq=0, stamp=stamp, frame_id="")
+        return T["std_msgs/msg/Header"](stamp=stamp, frame_id="")
+
+    def _write(self, topic, msgtype, msg, stamp_ns, receive_ns):
+        key = (topic, msgtype)
+        if key not in self._conns:
+            self._conns[key] = self._writer.add_connection(topic, msgtype, typestore=self._ts)
+        if self.kind == "ros1":
+            data = self._ts.serialize_ros1(msg, msgtype)
+        else:
+            data = self._ts.serialize_cdr(msg, msgtype)
+        t = int(stamp_ns if receive_ns is None else receive_ns)
+        self._writer.write(self._conns[key], t, data)
+
+    def add_image(self, topic: str, stamp_ns: int, image: np.ndarray, encoding: str = "mono8",
+                  step_padding: int = 0, bigendian: bool = False, receive_ns: int | None = None,
+                  ) -> None:
+        """Add one image.
+
+        Parameters
+        ----------
+        topic : str
+        stamp_ns : int
+            ``header.stamp``, ns since the Unix epoch.
+        image : (H, W) uint8 or uint16
+        encoding : {"mono8", "mono16", "png"} or any other string
+            ``"png"`` writes a ``CompressedImage`` (8 or 16 bit from the dtype); any other
+            string is written as an ``Image`` with that encoding and the raw bytes (for
+            testing rejection of e.g. ``"rgb8"``).
+        step_padding : int
+            Extra bytes at the end of each row (``step = width * bpp + step_padding``).
+        bigendian : bool
+            For mono16: store big-endian with ``is_bigendian = 1``.
+        receive_ns : int, optional
+            Bag receive time; default `stamp_ns`.
+        """
+        img = np.asarray(image)
+        if img.ndim != 2:
+            raise ValueError(f"image: expected shape (H, W), got {img.shape}")
+        T = self._ts.types
+        hdr = self._header(stamp_ns)
+        if encoding == "png":
+            ok, buf = cv2.imencode(".png", img)
+            if not ok:
+                raise ValueError("image: PNG encoding failed")
+            fmt = "png" if img.dtype == np.uint8 else "mono16; png compressed"
+            msg = T[COMPRESSED_IMAGE_TYPE](header=hdr, format=fmt,
+                                           data=np.frombuffer(buf.tobytes(), np.uint8))
+            self._write(topic, COMPRESSED_IMAGE_TYPE, msg, stamp_ns, receive_ns)
+            return
+        if encoding == "mono16":
+            img = img.astype(">u2" if bigendian else "<u2")
+        h, w = img.shape
+        rowbytes = img.view(np.uint8).reshape(h, -1)
+        if step_padding:
+            pad = np.full((h, step_padding), 0xAB, np.uint8)  # junk that must be ignored
+            rowbytes = np.hstack([rowbytes, pad])
+        msg = T[IMAGE_TYPE](header=hdr, height=h, width=w, encoding=encoding,
+                            is_bigendian=int(bool(bigendian)), step=rowbytes.shape[1],
+                            data=np.ascontiguousarray(rowbytes).reshape(-1))
+        self._write(topic, IMAGE_TYPE, msg, stamp_ns, receive_ns)
+
+    def add_range(self, topic: str, stamp_ns: int, range_m: float, min_range: float,
+                  max_range: float, receive_ns: int | None = None) -> None:
+        """Add one ``sensor_msgs/msg/Range`` reading (stored as float32), m."""
+        T = self._ts.types
+        msg = T[RANGE_TYPE](header=self._header(stamp_ns), radiation_type=1,
+                            field_of_view=0.001, min_range=float(min_range),
+                            max_range=float(max_range), range=float(range_m))
+        self._write(topic, RANGE_TYPE, msg, stamp_ns, receive_ns)

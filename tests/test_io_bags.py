@@ -1,0 +1,177 @@
+"""Tests for pipeline.io.bags (ICD sections 3 and 4): write -> read round trips."""
+
+import numpy as np
+import pytest
+
+from pipeline.errors import InputError
+from pipeline.io import bags
+from pipeline.io.bags import BagWriter, iter_images, list_topics, read_ranges
+
+T0 = 1_700_000_000 * 10**9 + 123_456_789  # a stamp with non-zero nanoseconds
+DT = 50_000_000  # 20 Hz
+H, W = 48, 64
+
+
+def bag_path(tmp_path, kind, name="rec"):
+    return tmp_path / (f"{name}.bag" if kind == "ros1" else f"{name}_{kind}")
+
+
+def frame(k, dtype=np.uint8):
+    rng = np.random.default_rng(k)
+    hi = 255 if dtype == np.uint8 else 65535
+    return rng.integers(0, hi + 1, (H, W)).astype(dtype)
+
+
+@pytest.mark.parametrize("kind", bags.BAG_KINDS)
+@pytest.mark.parametrize(
+    "encoding, dtype, bigendian, padding",
+    [
+        ("mono8", np.uint8, False, 0),
+        ("mono8", np.uint8, False, 5),
+        ("mono16", np.uint16, False, 0),
+        ("mono16", np.uint16, True, 0),
+        ("mono16", np.uint16, True, 6),
+        ("png", np.uint8, False, 0),
+        ("png", np.uint16, False, 0),
+    ],
+)
+def test_image_round_trip(tmp_path, kind, encoding, dtype, bigendian, padding):
+    p = bag_path(tmp_path, kind)
+    with BagWriter(p, kind) as w:
+        for k in range(4):
+            w.add_image("/cam1/image_raw", T0 + k * DT, frame(k, dtype), encoding=encoding,
+                        step_padding=padding, bigendian=bigendian)
+    got = list(iter_images(w.paths, "/cam1/image_raw"))
+    assert [s for s, _ in got] == [T0 + k * DT for k in range(4)]
+    for k, (s, img) in enumerate(got):
+        assert type(s) is int
+        assert img.shape == (H, W) and img.dtype == dtype
+        assert img.dtype.isnative
+        np.testing.assert_array_equal(img, frame(k, dtype))
+
+
+@pytest.mark.parametrize("kind", bags.BAG_KINDS)
+def test_out_of_order_duplicates_split_parts(tmp_path, kind):
+    # Storage (receive) order differs from stamp order; stamps 2 and 5 repeat; 3 parts.
+    stamp_order = [0, 2, 1, 2, 4, 3, 5, 6, 5, 8, 7, 9]
+    p = bag_path(tmp_path, kind)
+    with BagWriter(p, kind) as w:
+        for j, k in enumerate(stamp_order):
+            if j in (4, 8):
+                w.new_part()
+            w.add_image("/c", T0 + k * DT, frame(k), receive_ns=T0 + j * DT + 10**6)
+            w.add_range("/r", T0 + k * DT, 1.0 + k, 0.1, 100.0, receive_ns=T0 + j * DT)
+    assert len(w.paths) == 3 and all(x.exists() for x in w.paths)
+    topics = list_topics(w.paths)
+    assert topics["/c"] == ("sensor_msgs/msg/Image", 12)
+    assert topics["/r"] == ("sensor_msgs/msg/Range", 12)
+
+    stats = {}
+    got = list(iter_images(w.paths, "/c", stats=stats))
+    assert [s for s, _ in got] == [T0 + k * DT for k in range(10)]
+    for s, img in got:
+        np.testing.assert_array_equal(img, frame((s - T0) // DT))
+    assert stats["duplicates"] == 2
+    assert stats["out_of_order"] == 4  # 1 after 2, 3 after 4, 5 after 6, 7 after 8
+    assert stats["kept"] == 10 and stats["messages"] == 12
+
+    rstats = {}
+    r = read_ranges(w.paths, "/r", stats=rstats)
+    np.testing.assert_array_equal(r.stamp_ns, T0 + np.arange(10) * DT)
+    assert r.stamp_ns.dtype == np.int64
+    np.testing.assert_array_equal(r.range_m, 1.0 + np.arange(10))
+    assert r.valid.all()
+    assert rstats["duplicates"] == 2 and rstats["out_of_order"] == 4
+
+    # Only the first part: a subset, still sorted.
+    sub = [s for s, _ in iter_images(w.paths[:1], "/c")]
+    assert sub == sorted(set(T0 + k * DT for k in stamp_order[:4]))
+
+
+@pytest.mark.parametrize("kind", ["ros1", "ros2-mcap"])
+def test_start_stop_select_by_stamp_not_receive_time(tmp_path, kind):
+    p = bag_path(tmp_path, kind)
+    late = 500_000_000  # receive time 0.5 s after the stamp
+    with BagWriter(p, kind) as w:
+        for k in range(40):
+            w.add_image("/c", T0 + k * DT, frame(k), receive_ns=T0 + k * DT + late)
+    start, stop = T0 + 10 * DT, T0 + 20 * DT
+    stats = {}
+    got = [s for s, _ in iter_images(w.paths, "/c", start_ns=start, stop_ns=stop, stats=stats)]
+    assert got == [T0 + k * DT for k in range(10, 20)]  # [start, stop) on header stamps
+    assert stats["kept"] == 10
+    # Selecting by receive time would have given stamps 0..9 here (received 0.5 s late):
+    # a window ending 1 frame after T0 still finds the frame stamped T0.
+    got = [s for s, _ in iter_images(w.paths, "/c", start_ns=T0 - 10 * DT, stop_ns=T0 + DT)]
+    assert got == [T0]
+
+
+def test_range_validity(tmp_path):
+    p = bag_path(tmp_path, "ros2-sqlite3")
+    with BagWriter(p, "ros2-sqlite3") as w:
+        for k, r in enumerate([1.0, np.nan, np.inf, 0.05, 200.0, 0.1, 100.0]):
+            w.add_range("/r", T0 + k * DT, r, 0.1, 100.0)
+    rs = read_ranges(w.paths, "/r")
+    np.testing.assert_array_equal(rs.valid, [True, False, False, False, False, True, True])
+    assert len(rs) == 7
+    np.testing.assert_allclose(rs.min_range, np.float32(0.1))
+    assert rs.range_m[0] == 1.0
+
+
+@pytest.mark.parametrize("kind", ["ros1", "ros2-sqlite3"])
+@pytest.mark.parametrize("encoding", ["rgb8", "bayer_rggb8", "16UC1"])
+def test_wrong_encoding(tmp_path, kind, encoding):
+    p = bag_path(tmp_path, kind)
+    with BagWriter(p, kind) as w:
+        w.add_image("/c", T0, frame(0), encoding=encoding)
+    with pytest.raises(InputError) as ei:
+        list(iter_images(w.paths, "/c"))
+    e = ei.value
+    assert e.value == encoding
+    assert "/c" in e.field and str(T0) in e.field
+    assert str(w.paths[0]) in e.file
+
+
+def test_jpeg_rejected(tmp_path):
+    import cv2
+    p = bag_path(tmp_path, "ros2-mcap")
+    with BagWriter(p, "ros2-mcap") as w:
+        ts = w._ts
+        msg = ts.types[bags.COMPRESSED_IMAGE_TYPE](
+            header=w._header(T0), format="jpeg",
+            data=np.frombuffer(cv2.imencode(".jpg", frame(0))[1].tobytes(), np.uint8))
+        w._write("/c", bags.COMPRESSED_IMAGE_TYPE, msg, T0, None)
+    with pytest.raises(InputError, match="png") as ei:
+        list(iter_images(w.paths, "/c"))
+    assert ei.value.value == "jpeg"
+
+
+def test_missing_topic_and_wrong_type(tmp_path):
+    p = bag_path(tmp_path, "ros1")
+    with BagWriter(p, "ros1") as w:
+        w.add_image("/cam1/image_raw", T0, frame(0))
+        w.add_range("/lrf1/range", T0, 1.0, 0.1, 10.0)
+    with pytest.raises(InputError) as ei:
+        list(iter_images(w.paths, "/cam2/image_raw"))
+    assert "/cam1/image_raw" in ei.value.problem and "/lrf1/range" in ei.value.problem
+    with pytest.raises(InputError) as ei:
+        read_ranges(w.paths, "/nope")
+    assert "/lrf1/range" in ei.value.problem
+    with pytest.raises(InputError, match="wrong message type"):
+        list(iter_images(w.paths, "/lrf1/range"))
+    with pytest.raises(InputError, match="wrong message type"):
+        read_ranges(w.paths, "/cam1/image_raw")
+    with pytest.raises(InputError, match="does not exist"):
+        list_topics([tmp_path / "none.bag"])
+
+
+def test_stamp_exact_integer_arithmetic(tmp_path):
+    # A stamp whose float64 ns value would round: sec * 1e9 + nsec must stay exact.
+    s = 1_799_999_999 * 10**9 + 999_999_999
+    assert float(s) != s
+    p = bag_path(tmp_path, "ros2-sqlite3")
+    with BagWriter(p, "ros2-sqlite3") as w:
+        w.add_image("/c", s, frame(0))
+        w.add_range("/r", s, 1.0, 0.1, 10.0)
+    assert [t for t, _ in iter_images(w.paths, "/c")] == [s]
+    assert int(read_ranges(w.paths, "/r").stamp_ns[0]) == s
