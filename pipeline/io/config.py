@@ -234,6 +234,9 @@ class ProcessingConfig:
     chunk_seconds: float
     max_gap_s: float
     centroid_window_px: int
+    track_reset_s: float
+    pos_max_gap_s: float
+    range_max_gap_s: float
 
 
 @dataclass(frozen=True)
@@ -397,7 +400,10 @@ def flight_from_dict(d: dict, *, file="<flight config>", base_dir=".",
         output_dir=_abs(repo_root, d["output_dir"]),
         processing=ProcessingConfig(chunk_seconds=float(proc["chunk_seconds"]),
                                     max_gap_s=float(proc["max_gap_s"]),
-                                    centroid_window_px=int(proc["centroid_window_px"])),
+                                    centroid_window_px=int(proc["centroid_window_px"]),
+                                    track_reset_s=float(proc["track_reset_s"]),
+                                    pos_max_gap_s=float(proc["pos_max_gap_s"]),
+                                    range_max_gap_s=float(proc["range_max_gap_s"])),
         raw=raw,
     )
 
