@@ -1,0 +1,47 @@
+"""Bits of ``/quality/flags`` (uint32) in the products. One table, documented in docs/flags.md.
+
+A row is invalid (``/quality/valid`` false, every float NaN) when any *invalidating* bit is set.
+The other bits are informational: the row is valid but was measured in degraded conditions.
+"""
+
+from __future__ import annotations
+
+import enum
+
+
+class Flag(enum.IntFlag):
+    ANT1_NO_MEASUREMENT = 1 << 0   # no antenna-1 pose within the gap limit around this time
+    ANT2_NO_MEASUREMENT = 1 << 1   # same for antenna 2
+    POS_NO_DATA = 1 << 2           # outside the SBET span or inside an SBET gap
+    OUTSIDE_MEASURED_SPAN = 1 << 3  # before the first / after the last measurement of any input
+    ANT1_RANGE_NOT_USED = 1 << 8   # nearest antenna-1 frame: range missing/invalid/outlier, image-only pose
+    ANT2_RANGE_NOT_USED = 1 << 9
+    ANT1_AMBIGUOUS = 1 << 10       # nearest antenna-1 frame: two P3P roots fit the data equally well
+    ANT2_AMBIGUOUS = 1 << 11
+    ANT1_FRAMES_DROPPED = 1 << 12  # an antenna-1 frame was missing or rejected next to this time
+    ANT2_FRAMES_DROPPED = 1 << 13
+
+
+INVALIDATING = Flag.ANT1_NO_MEASUREMENT | Flag.ANT2_NO_MEASUREMENT | Flag.POS_NO_DATA | Flag.OUTSIDE_MEASURED_SPAN
+
+DESCRIPTIONS = {
+    Flag.ANT1_NO_MEASUREMENT: "invalid: no antenna-1 pose within processing.max_gap_s of this time",
+    Flag.ANT2_NO_MEASUREMENT: "invalid: no antenna-2 pose within processing.max_gap_s of this time",
+    Flag.POS_NO_DATA: "invalid: time outside the SBET span or in an SBET gap > processing.pos_max_gap_s",
+    Flag.OUTSIDE_MEASURED_SPAN: "invalid: time outside the span measured by the cameras",
+    Flag.ANT1_RANGE_NOT_USED: "info: a neighbouring antenna-1 frame was solved without its range (missing, invalid or outlier)",
+    Flag.ANT2_RANGE_NOT_USED: "info: a neighbouring antenna-2 frame was solved without its range (missing, invalid or outlier)",
+    Flag.ANT1_AMBIGUOUS: "info: a neighbouring antenna-1 frame had two P3P roots fitting equally well",
+    Flag.ANT2_AMBIGUOUS: "info: a neighbouring antenna-2 frame had two P3P roots fitting equally well",
+    Flag.ANT1_FRAMES_DROPPED: "info: an antenna-1 frame next to this time had no pose (LEDs occluded, too few spots)",
+    Flag.ANT2_FRAMES_DROPPED: "info: an antenna-2 frame next to this time had no pose (LEDs occluded, too few spots)",
+}
+
+
+def flag_attributes() -> dict:
+    """HDF5 attributes describing each bit: ``bit_<n>_<NAME> = description``."""
+    out = {}
+    for f, text in DESCRIPTIONS.items():
+        out[f"bit_{f.bit_length() - 1:02d}_{f.name}"] = text
+    out["invalidating_mask"] = int(INVALIDATING)
+    return out

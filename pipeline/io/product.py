@@ -1,0 +1,78 @@
+"""Writers of the two products, exactly as ICD section 5 lays them out."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+
+from pipeline import __version__
+from pipeline.flags import flag_attributes
+from pipeline.io.h5 import write_h5
+from pipeline.timebase import gps_week_start_iso, utc_epoch_for_week
+
+PRODUCT_VERSION = "1.0"
+
+_BASELINE_META = {
+    "/antenna1/position_ecef": ("m", "antenna 1 origin in WGS84 ECEF"),
+    "/antenna2/position_ecef": ("m", "antenna 2 origin in WGS84 ECEF"),
+    "/antenna1/position_body": ("m", "antenna 1 origin in the POS body frame (FRD)"),
+    "/antenna2/position_body": ("m", "antenna 2 origin in the POS body frame (FRD)"),
+    "/antenna1/attitude_body": ("1", "quaternion [x, y, z, w] of R_body_ant1"),
+    "/antenna2/attitude_body": ("1", "quaternion [x, y, z, w] of R_body_ant2"),
+    "/antenna1/attitude_ned": ("1", "quaternion [x, y, z, w] of R_ned_ant1"),
+    "/antenna2/attitude_ned": ("1", "quaternion [x, y, z, w] of R_ned_ant2"),
+    "/baseline/vector_body": ("m", "p_body_ant2 - p_body_ant1"),
+    "/baseline/vector_ned": ("m", "baseline vector in the NED frame at the body origin"),
+    "/baseline/length": ("m", "norm of the baseline vector"),
+    "/baseline/roll_angle": ("rad", "atan2(-B_down, B_cross), B_cross horizontal perpendicular to the true heading, positive right; positive when antenna 2 is higher"),
+    "/baseline/length_sigma": ("m", "one-sigma uncertainty of the baseline length"),
+    "/baseline/roll_angle_sigma": ("rad", "one-sigma uncertainty of the roll angle"),
+    "/baseline/height_error": ("m", "predicted height error from the baseline uncertainty, paper eqs (9), (10), root-sum-square"),
+}
+
+
+def root_attributes(flight_id: str, gps_week: int, provenance: dict) -> dict:
+    """ICD root attributes. ``provenance`` must be JSON-serialisable and deterministic."""
+    return {
+        "product_version": PRODUCT_VERSION,
+        "software_version": __version__,
+        "flight_id": flight_id,
+        "gps_week": np.int64(gps_week),
+        "provenance": json.dumps(provenance, sort_keys=True, separators=(",", ":")),
+    }
+
+
+def write_baseline(path, arrays: dict, t_gps_s, index, gps_week: int, root_attrs: dict) -> None:
+    """``baseline.h5``: ``arrays`` from :func:`pipeline.products.baseline_at`."""
+    ds = {
+        "/pulse/time": (np.asarray(t_gps_s, np.float64), {
+            "units": f"seconds since {gps_week_start_iso(gps_week)}", "time_scale": "GPS",
+            "description": "radar pulse transmit time, GPS seconds since the start of gps_week"}),
+        "/pulse/index": (np.asarray(index, np.int64), {"units": "1", "description": "pulse index from the pulses file"}),
+    }
+    for name, (units, desc) in _BASELINE_META.items():
+        ds[name] = (np.asarray(arrays[name], np.float64), {"units": units, "description": desc})
+    ds["/quality/valid"] = (np.asarray(arrays["/quality/valid"], bool), {
+        "units": "1", "description": "false where any input needed for the pulse is missing or unusable; then every float in the row is NaN"})
+    ds["/quality/flags"] = (np.asarray(arrays["/quality/flags"], np.uint32), {
+        "units": "1", "description": "bit mask of reasons, see the bit_* attributes", **flag_attributes()})
+    write_h5(path, ds, root_attrs)
+
+
+def write_trajectories(path, traj: dict, t_gps_s, gps_week: int, leap_seconds: int, root_attrs: dict) -> None:
+    """``trajectories.h5``: ISCE3/NISAR-style orbit and attitude groups per antenna."""
+    epoch, offset_s = utc_epoch_for_week(gps_week, leap_seconds)
+    t_rel = np.asarray(t_gps_s, np.float64) - offset_s
+    tattrs = {"units": f"seconds since {epoch}", "time_scale": "UTC",
+              "description": "POS epochs, seconds since a whole-second UTC epoch (leap seconds applied)"}
+    ds = {}
+    for k in (1, 2):
+        tr = traj[k]
+        ds[f"/antenna{k}/orbit/time"] = (t_rel, tattrs)
+        ds[f"/antenna{k}/orbit/position"] = (tr["position"], {"units": "m", "description": f"antenna {k} origin in WGS84 ECEF; NaN without a valid measurement"})
+        ds[f"/antenna{k}/orbit/velocity"] = (tr["velocity"], {"units": "m/s", "description": f"antenna {k} origin velocity in ECEF (derivative of a cubic spline through the positions)"})
+        ds[f"/antenna{k}/attitude/time"] = (t_rel, tattrs)
+        q = tr["quat_xyzw"][:, [3, 0, 1, 2]]
+        ds[f"/antenna{k}/attitude/quaternions"] = (q, {"units": "1", "description": f"quaternion (w, x, y, z), scalar first, of R_ecef_ant{k}"})
+    write_h5(path, ds, root_attrs)

@@ -1,0 +1,170 @@
+"""Per-frame measurement of one side: LED centres, correspondence, resection with the range.
+
+Frames are processed in *track segments* of ``track_reset_s`` (aligned to the Unix epoch, see
+:mod:`pipeline.workflow.plan`). In each segment:
+
+1. the first frame is searched whole (:func:`pipeline.leds.detect_spots`), its spots are
+   matched to the LEDs without a prior (:func:`pipeline.correspond.match_leds`, using the
+   target geometry and the range);
+2. every later frame is measured only in small windows around the previous frame's LED centres
+   (:func:`pipeline.leds.detect_in_windows`), so window k is LED k; a frame in which a window
+   loses its spot is searched whole again and matched with the last good pose as the prior
+   (counted as ``full_searches``);
+3. all frames of the segment are solved in one batched call
+   (:func:`pipeline.resection.solve_poses`) with the segment's first pose as the prior.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, fields
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from pipeline.correspond import assign_with_prior, assign_without_prior
+from pipeline.leds import Spots, detect_in_windows, detect_spots
+from pipeline.resection import PoseStatus, solve_poses
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class FrameTable:
+    """Per-frame results of one side, frames along axis 0 (see docs/processing.md)."""
+
+    stamp_ns: np.ndarray        # (N,) int64, header.stamp as recorded
+    t_gps_s: np.ndarray         # (N,) measurement time, GPS s of week, time_offset applied
+    uv_px: np.ndarray           # (N, 3, 2) LED centres, NaN where not found
+    peak_dn: np.ndarray         # (N, 3)
+    size_px: np.ndarray         # (N, 3)
+    saturated: np.ndarray       # (N, 3) bool
+    n_spots: np.ndarray         # (N,) spots found in a full search (-1: windowed frame)
+    n_rejected: np.ndarray      # (N,) spots found but not assigned to an LED
+    full_search: np.ndarray     # (N,) bool
+    range_m: np.ndarray         # (N,) range interpolated to the frame time, NaN if none
+    range_sigma_m: np.ndarray   # (N,)
+    q_cam_tgt: np.ndarray       # (N, 4) xyzw, NaN rows without pose
+    t_cam_tgt: np.ndarray       # (N, 3)
+    cov_cam_tgt: np.ndarray     # (N, 6, 6) in (t m, theta_cam rad)
+    chi2: np.ndarray            # (N,)
+    dof: np.ndarray             # (N,)
+    n_iter: np.ndarray          # (N,)
+    status: np.ndarray          # (N,) uint8 PoseStatus bits
+
+    @classmethod
+    def empty(cls) -> "FrameTable":
+        z = np.zeros
+        return cls(z(0, np.int64), z(0), z((0, 3, 2)), z((0, 3)), z((0, 3)), z((0, 3), bool),
+                   z(0, np.int64), z(0, np.int64), z(0, bool), z(0), z(0), z((0, 4)), z((0, 3)),
+                   z((0, 6, 6)), z(0), z(0, np.int64), z(0, np.int64), z(0, np.uint8))
+
+    def to_dict(self) -> dict:
+        return {f.name: getattr(self, f.name) for f in fields(self)}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "FrameTable":
+        return cls(**{f.name: np.asarray(d[f.name]) for f in fields(cls)})
+
+    @classmethod
+    def concat(cls, tables) -> "FrameTable":
+        tables = list(tables)
+        if not tables:
+            return cls.empty()
+        return cls(**{f.name: np.concatenate([getattr(t, f.name) for t in tables]) for f in fields(cls)})
+
+    def __len__(self):
+        return int(self.stamp_ns.size)
+
+
+def _take(spots: Spots, idx) -> tuple:
+    """uv, peak, size, saturated of the spots assigned to LEDs 0..2 (idx -1 = none)."""
+    idx = np.asarray(idx)
+    ok = idx >= 0
+    uv = np.full((3, 2), np.nan)
+    peak = np.full(3, np.nan)
+    size = np.full(3, np.nan)
+    sat = np.zeros(3, bool)
+    uv[ok] = spots.uv_px[idx[ok]]
+    peak[ok] = spots.peak_dn[idx[ok]]
+    size[ok] = spots.size_px[idx[ok]]
+    sat[ok] = spots.saturated[idx[ok]]
+    return uv, peak, size, sat
+
+
+def measure_segment(frames, t_gps_s, range_m, range_sigma_m, side, *, window_half_px: int = 12,
+                    prior_gate_m: float = 0.06):
+    """Measure one track segment.
+
+    Parameters
+    ----------
+    frames : sequence of (stamp_ns, image) in stamp order
+    t_gps_s : (N,) measurement times of the frames
+    range_m, range_sigma_m : (N,) range at each frame time (NaN: none)
+    side : SideCalibration
+    window_half_px : half size of the tracking windows, px
+    prior_gate_m : how far (m, at the target) an LED may have moved since the pose used as the
+        prior of a full search; sets the pixel gate of the assignment
+
+    Returns
+    -------
+    FrameTable
+    """
+    n = len(frames)
+    if n == 0:
+        return FrameTable.empty()
+    cam, leds = side.camera, side.leds_tgt
+    uv = np.full((n, 3, 2), np.nan)
+    peak = np.full((n, 3), np.nan)
+    size = np.full((n, 3), np.nan)
+    sat = np.zeros((n, 3), bool)
+    n_spots = np.full(n, -1, np.int64)
+    n_rej = np.zeros(n, np.int64)
+    full = np.zeros(n, bool)
+    last_pose = None   # (Rotation, t) of the last frame matched by a full search
+    prev_uv = None
+    for i, (_, image) in enumerate(frames):
+        if image.shape != (cam.height, cam.width):
+            raise ValueError(f"image: expected shape {(cam.height, cam.width)}, got {image.shape}")
+        got = None
+        if prev_uv is not None:
+            sp = detect_in_windows(image, prev_uv, window_half_px)
+            if sp.valid.all():
+                got = _take(sp, np.arange(3))
+        if got is None:
+            sp = detect_spots(image)
+            if last_pose is None:
+                m = assign_without_prior(cam, side.laser, side.reflector, leds, sp.uv_px, range_m[i],
+                                         sigma_px=side.centroid_sigma_px, sigma_range_m=range_sigma_m[i])
+            else:
+                gate_px = max(cam.fx, cam.fy) * prior_gate_m / float(np.linalg.norm(last_pose[1]))
+                m = assign_with_prior(cam, leds, sp.uv_px, last_pose[0], last_pose[1], gate_px=gate_px)
+            got = _take(sp, m.index)
+            full[i] = True
+            n_spots[i] = len(sp)
+            n_rej[i] = m.n_rejected
+            if last_pose is None and np.all(m.index >= 0):
+                one = solve_poses(cam, side.laser, side.reflector, leds, got[0][None], range_m[i:i + 1],
+                                  sigma_px=side.centroid_sigma_px, sigma_range_m=range_sigma_m[i:i + 1],
+                                  n_threads=1)
+                if one.valid[0]:
+                    last_pose = (one.R_cam_tgt[0], one.t_cam_tgt[0])
+        uv[i], peak[i], size[i], sat[i] = got
+        prev_uv = uv[i] if np.isfinite(uv[i]).all() else None
+    prior = None
+    if last_pose is not None:
+        prior = (Rotation.from_quat(np.tile(last_pose[0].as_quat(), (n, 1))),
+                 np.repeat(np.atleast_2d(last_pose[1]), n, 0))
+    sol = solve_poses(cam, side.laser, side.reflector, leds, uv, range_m,
+                      sigma_px=side.centroid_sigma_px, sigma_range_m=range_sigma_m, prior=prior, n_threads=1)
+    q = sol.R_cam_tgt.as_quat()
+    q[~sol.valid] = np.nan
+    t = np.where(sol.valid[:, None], sol.t_cam_tgt, np.nan)
+    return FrameTable(
+        stamp_ns=np.array([f[0] for f in frames], np.int64), t_gps_s=np.asarray(t_gps_s, float),
+        uv_px=uv, peak_dn=peak, size_px=size, saturated=sat, n_spots=n_spots, n_rejected=n_rej,
+        full_search=full, range_m=np.asarray(range_m, float), range_sigma_m=np.asarray(range_sigma_m, float),
+        q_cam_tgt=q, t_cam_tgt=t, cov_cam_tgt=np.where(sol.valid[:, None, None], sol.cov, np.nan),
+        chi2=sol.chi2, dof=np.asarray(sol.dof, np.int64), n_iter=np.asarray(sol.n_iter, np.int64),
+        status=np.asarray(sol.status, np.uint8),
+    )

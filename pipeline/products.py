@@ -1,0 +1,204 @@
+"""From per-frame antenna poses and the POS to the ICD products (ICD section 5).
+
+Both products sample the same continuous interpolants:
+
+* per side, the antenna pose in ``body`` from the camera frames (cubic spline of
+  ``p_body_ant``, RotationSpline of ``R_body_ant``, gap limit ``max_gap_s``);
+* the POS: cubic spline of the body origin in ECEF and RotationSpline of ``R_ecef_body``
+  (gap limit ``pos_max_gap_s``).
+
+``trajectories.h5`` evaluates them at the POS epochs, ``baseline.h5`` at the pulse times;
+no value is produced outside a segment of either (never extrapolated).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.interpolate import CubicSpline
+from scipy.spatial.transform import Rotation
+
+from pipeline.chain import height_error, length_and_roll
+from pipeline.flags import INVALIDATING, Flag
+from pipeline.frames import R_ecef_ned, ecef2geodetic, geodetic2ecef
+from pipeline.interp import SegmentInterpolator, segment_bounds
+
+
+@dataclass(frozen=True)
+class AntennaTrack:
+    """Per-frame antenna poses of one side, after the chain (only solved frames).
+
+    t_gps_s (N,) frame times; p_body_ant (N, 3) m; R_body_ant Rotation of N;
+    cov_body_ant (N, 6, 6) in (p m, phi_body rad); status (N,) resection status bits;
+    t_dropped_gps_s (D,) times of frames that gave no pose.
+    """
+
+    t_gps_s: np.ndarray
+    p_body_ant: np.ndarray
+    R_body_ant: Rotation | None
+    cov_body_ant: np.ndarray
+    status: np.ndarray
+    t_dropped_gps_s: np.ndarray
+    range_not_used: np.ndarray  # (N,) bool
+    ambiguous: np.ndarray       # (N,) bool
+
+
+@dataclass
+class Sampled:
+    """An antenna track sampled at query times."""
+
+    p_body: np.ndarray       # (M, 3)
+    q_body: np.ndarray       # (M, 4) xyzw
+    cov: np.ndarray          # (M, 6, 6)
+    inside: np.ndarray       # (M,)
+    near_range_not_used: np.ndarray
+    near_ambiguous: np.ndarray
+    near_dropped: np.ndarray
+
+
+def sample_track(track: AntennaTrack, t_query, max_gap_s: float) -> Sampled:
+    """Evaluate one side's interpolants at ``t_query`` (no extrapolation, gaps honoured)."""
+    tq = np.asarray(t_query, float)
+    it = SegmentInterpolator(track.t_gps_s, track.p_body_ant, track.R_body_ant, max_gap_s=max_gap_s)
+    p, q, inside = it(tq)
+    cov = it.propagate_cov(tq, track.cov_body_ant) if track.t_gps_s.size else np.full((tq.size, 6, 6), np.nan)
+
+    def near(mask_t):
+        """True where a flagged frame is among the two frames bracketing the query."""
+        if mask_t.size == 0:
+            return np.zeros(tq.shape, bool)
+        j = np.searchsorted(track.t_gps_s, tq)
+        a = mask_t[np.clip(j - 1, 0, mask_t.size - 1)]
+        b = mask_t[np.clip(j, 0, mask_t.size - 1)]
+        return (a | b) & inside
+
+    dropped = np.zeros(tq.shape, bool)
+    if track.t_dropped_gps_s.size and track.t_gps_s.size:
+        j = np.searchsorted(track.t_gps_s, tq)
+        lo = track.t_gps_s[np.clip(j - 1, 0, track.t_gps_s.size - 1)]
+        hi = track.t_gps_s[np.clip(j, 0, track.t_gps_s.size - 1)]
+        k = np.searchsorted(track.t_dropped_gps_s, lo, side="right")
+        has = k < track.t_dropped_gps_s.size
+        dropped = has & (track.t_dropped_gps_s[np.clip(k, 0, track.t_dropped_gps_s.size - 1)] < hi) & inside
+    return Sampled(p, q, cov, inside, near(track.range_not_used), near(track.ambiguous), dropped)
+
+
+class PosInterpolator:
+    """Body origin position and attitude from the SBET at any time inside its segments."""
+
+    def __init__(self, sbet, max_gap_s: float):
+        self.sbet = sbet
+        p = geodetic2ecef(sbet.lat_rad, sbet.lon_rad, sbet.alt_m)
+        R = R_ecef_ned(sbet.lat_rad, sbet.lon_rad) * sbet.R_ned_body()
+        self.t_gps_s = np.asarray(sbet.t_gps_s, float)
+        self.interp = SegmentInterpolator(self.t_gps_s, p, R, max_gap_s=max_gap_s)
+
+    def __call__(self, t_query, velocity: bool = False):
+        p, q, inside = self.interp(t_query)
+        v = self.interp(t_query, derivative=1)[0] if velocity else None
+        return p, q, inside, v
+
+
+def _rot(q):
+    """Rotation from quaternions with NaN rows replaced by identity (rows masked later)."""
+    q = np.where(np.isfinite(q).all(-1, keepdims=True), q, np.array([0.0, 0.0, 0.0, 1.0]))
+    return Rotation.from_quat(q)
+
+
+def baseline_at(t_gps_s, side1: AntennaTrack, side2: AntennaTrack, pos: PosInterpolator,
+                radar: dict, max_gap_s: float) -> dict:
+    """All per-pulse quantities of ``baseline.h5`` (arrays keyed by dataset path)."""
+    t = np.asarray(t_gps_s, float)
+    s1 = sample_track(side1, t, max_gap_s)
+    s2 = sample_track(side2, t, max_gap_s)
+    p_ecef_body, q_ecef_body, pos_in, _ = pos(t)
+    R_ecef_body = _rot(q_ecef_body)
+    lat, lon, _ = ecef2geodetic(np.nan_to_num(p_ecef_body))
+    R_ned_ecef = R_ecef_ned(lat, lon).inv()
+    R_ned_body = R_ned_ecef * R_ecef_body
+    heading = R_ned_body.as_euler("ZYX")[:, 0]
+
+    flags = np.zeros(t.shape, np.uint32)
+    flags[~s1.inside] |= np.uint32(Flag.ANT1_NO_MEASUREMENT)
+    flags[~s2.inside] |= np.uint32(Flag.ANT2_NO_MEASUREMENT)
+    flags[~pos_in] |= np.uint32(Flag.POS_NO_DATA)
+    lo = max(side1.t_gps_s[:1].tolist() + side2.t_gps_s[:1].tolist() or [np.inf])
+    hi = min(side1.t_gps_s[-1:].tolist() + side2.t_gps_s[-1:].tolist() or [-np.inf])
+    flags[(t < lo) | (t > hi)] |= np.uint32(Flag.OUTSIDE_MEASURED_SPAN)
+    for s, bits in ((s1, (Flag.ANT1_RANGE_NOT_USED, Flag.ANT1_AMBIGUOUS, Flag.ANT1_FRAMES_DROPPED)),
+                    (s2, (Flag.ANT2_RANGE_NOT_USED, Flag.ANT2_AMBIGUOUS, Flag.ANT2_FRAMES_DROPPED))):
+        flags[s.near_range_not_used] |= np.uint32(bits[0])
+        flags[s.near_ambiguous] |= np.uint32(bits[1])
+        flags[s.near_dropped] |= np.uint32(bits[2])
+    valid = (flags & np.uint32(INVALIDATING)) == 0
+
+    out = {}
+    for k, s in ((1, s1), (2, s2)):
+        R_body_ant = _rot(s.q_body)
+        out[f"/antenna{k}/position_body"] = s.p_body
+        out[f"/antenna{k}/position_ecef"] = p_ecef_body + R_ecef_body.apply(np.nan_to_num(s.p_body))
+        out[f"/antenna{k}/attitude_body"] = s.q_body
+        out[f"/antenna{k}/attitude_ned"] = (R_ned_body * R_body_ant).as_quat()
+    B_body = s2.p_body - s1.p_body
+    cov_B_body = s1.cov[:, :3, :3] + s2.cov[:, :3, :3]  # the two sides are measured independently
+    M = R_ned_body.as_matrix()
+    B_ned = np.einsum("nij,nj->ni", M, np.nan_to_num(B_body))
+    cov_B_ned = M @ np.nan_to_num(cov_B_body) @ M.transpose(0, 2, 1)
+    length, roll, s_len, s_roll = length_and_roll(np.where(valid[:, None], B_ned, 1.0), cov_B_ned, heading)
+    out["/baseline/vector_body"] = B_body
+    out["/baseline/vector_ned"] = B_ned
+    out["/baseline/length"] = length
+    out["/baseline/roll_angle"] = roll
+    out["/baseline/length_sigma"] = s_len
+    out["/baseline/roll_angle_sigma"] = s_roll
+    out["/baseline/height_error"] = height_error(length, roll, s_len, s_roll,
+                                                 radar["look_angle"], radar["slant_range"])
+    for k, v in out.items():
+        v = np.array(v, dtype=np.float64)
+        v[~valid] = np.nan
+        out[k] = v
+    out["/quality/valid"] = valid
+    out["/quality/flags"] = flags
+    return out
+
+
+def pos_epochs(sbet) -> np.ndarray:
+    """Uniform POS epochs spanning the SBET: ``t0 + k * dt`` with dt the median spacing.
+
+    SBET records missing inside the span become epochs without a POS value (NaN rows).
+    """
+    t = np.asarray(sbet.t_gps_s, float)
+    if t.size < 2:
+        return t.copy()
+    dt = float(np.median(np.diff(t)))
+    n = int(np.floor((t[-1] - t[0]) / dt + 1e-6)) + 1
+    return t[0] + dt * np.arange(n)
+
+
+def trajectories_at(t_gps_s, side1: AntennaTrack, side2: AntennaTrack, pos: PosInterpolator,
+                    max_gap_s: float) -> dict:
+    """Antenna ECEF positions, velocities and ``R_ecef_ant`` at the POS epochs."""
+    t = np.asarray(t_gps_s, float)
+    p_ecef_body, q_ecef_body, pos_in, _ = pos(t)
+    R_ecef_body = _rot(q_ecef_body)
+    out = {}
+    for k, side in ((1, side1), (2, side2)):
+        s = sample_track(side, t, max_gap_s)
+        ok = s.inside & pos_in
+        p = p_ecef_body + R_ecef_body.apply(np.nan_to_num(s.p_body))
+        p[~ok] = np.nan
+        # velocity: derivative of a cubic spline through the antenna positions at the epochs,
+        # within each run of valid epochs (runs shorter than 2 epochs have no velocity)
+        v = np.full_like(p, np.nan)
+        idx = np.flatnonzero(ok)
+        if idx.size:
+            a, b = segment_bounds(idx.astype(float), 1.5)
+            for i0, i1 in zip(a, b):
+                if i1 - i0 >= 2:
+                    rows = idx[i0:i1]
+                    v[rows] = CubicSpline(t[rows] - t[rows[0]], p[rows], axis=0)(t[rows] - t[rows[0]], 1)
+        q = (R_ecef_body * _rot(s.q_body)).as_quat()
+        q[~ok] = np.nan
+        out[k] = {"position": p, "velocity": v, "quat_xyzw": q, "valid": ok}
+    return out

@@ -1,0 +1,1 @@
+"""Simulators: whole flights with their truth (:mod:`pipeline.sim.flight`)."""

@@ -1,0 +1,242 @@
+"""One function per DAG rule. Each takes plain paths and the plan, reads, calls the package, and
+writes its output atomically. The Snakemake scripts in ``workflow/scripts`` only unpack
+``snakemake.input/output/params`` and call :func:`run`.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import yaml
+from scipy.spatial.transform import Rotation
+
+from pipeline.chain import chain_to_body
+from pipeline.errors import InputError
+from pipeline.interp import SegmentInterpolator
+from pipeline.io.bags import iter_images, read_ranges
+from pipeline.io.config import load_calibration
+from pipeline.io.h5 import read_h5, write_h5
+from pipeline.io.product import root_attributes, write_baseline, write_trajectories
+from pipeline.io.pulses import read_pulses
+from pipeline.io.sbet import read_sbet
+from pipeline.measure import FrameTable, measure_segment
+from pipeline.products import AntennaTrack, PosInterpolator, baseline_at, pos_epochs, trajectories_at
+from pipeline.resection import PoseStatus, UNUSABLE
+from pipeline.timebase import unix_ns_to_gps_s
+from pipeline.workflow.plan import Plan, from_params
+
+log = logging.getLogger("pipeline")
+
+
+# ---------------------------------------------------------------------------------- ranges
+
+def decode_ranges(plan: Plan, side: str, out_path) -> None:
+    """Range readings of one side in GPS time (time_offset applied), with validity."""
+    fl = plan.flight
+    cal = load_calibration(fl.calibration)[side]
+    stats = {}
+    rs = read_ranges(fl.bags, fl.topics[side].range, stats=stats)
+    t = unix_ns_to_gps_s(rs.stamp_ns, fl.gps_week, fl.leap_seconds) + cal.laser_time_offset_s
+    log.info("%s %s: %s", side, fl.topics[side].range, json.dumps(stats, sort_keys=True))
+    if stats.get("out_of_order") or stats.get("duplicates"):
+        log.warning("%s: %d range messages out of stamp order, %d duplicates dropped",
+                    side, stats["out_of_order"], stats["duplicates"])
+    if stats.get("invalid"):
+        log.warning("%s: %d range readings invalid (NaN, inf or outside [min_range, max_range])",
+                    side, stats["invalid"])
+    write_h5(out_path, {"/stamp_ns": (rs.stamp_ns, {}), "/t_gps_s": (t, {}), "/range_m": (rs.range_m, {}),
+                        "/valid": (rs.valid, {})}, {"stats": json.dumps(stats, sort_keys=True)})
+
+
+def range_at(ranges: dict, t_gps_s, sigma_m: float, max_gap_s: float):
+    """Laser range at the frame times: cubic spline of the valid readings within gaps."""
+    ok = ranges["/valid"]
+    it = SegmentInterpolator(ranges["/t_gps_s"][ok], ranges["/range_m"][ok][:, None], max_gap_s=max_gap_s)
+    r, _, inside = it(t_gps_s)
+    var = it.propagate_cov(t_gps_s, np.full((int(ok.sum()), 1, 1), sigma_m**2))
+    return r[:, 0], np.sqrt(var[:, 0, 0])
+
+
+# ---------------------------------------------------------------------------------- frames
+
+def measure_chunk(plan: Plan, side: str, chunk: int, ranges_path, out_path) -> None:
+    """Measure every frame whose stamp falls in chunk ``chunk`` of the plan."""
+    fl = plan.flight
+    cal = load_calibration(fl.calibration)[side]
+    start_ns, stop_ns = plan.chunks[chunk]
+    reset_ns = int(round(fl.processing.track_reset_s * 1e9))
+    ranges = read_h5(ranges_path)
+    topic = fl.topics[side].image
+    stats = {}
+    tables = []
+    seg_frames, seg_key = [], None
+    t_start = time.monotonic()
+    n_done = 0
+
+    def flush():
+        nonlocal seg_frames, n_done
+        if not seg_frames:
+            return
+        st = np.array([f[0] for f in seg_frames], np.int64)
+        t = unix_ns_to_gps_s(st, fl.gps_week, fl.leap_seconds) + cal.camera_time_offset_s
+        r, rs = range_at(ranges, t, cal.laser.sigma, fl.processing.range_max_gap_s)
+        tables.append(measure_segment(seg_frames, t, r, rs, cal))
+        n_done += len(seg_frames)
+        seg_frames = []
+
+    for stamp_ns, image in iter_images(fl.bags, topic, start_ns, stop_ns, stats=stats):
+        if image.shape != (cal.camera.height, cal.camera.width):
+            raise InputError(", ".join(map(str, fl.bags)), f"{topic} image size", image.shape[::-1],
+                             f"differs from the calibration ({cal.camera.width} x {cal.camera.height})",
+                             "check the calibration file and the topic")
+        key = stamp_ns // reset_ns
+        if key != seg_key:
+            flush()
+            seg_key = key
+            if n_done:
+                el = time.monotonic() - t_start
+                log.info("%s chunk %d: %d frames measured, %.1f frames/s", side, chunk, n_done, n_done / el)
+        seg_frames.append((stamp_ns, image))
+    flush()
+    table = FrameTable.concat(tables)
+    log.info("%s chunk %d [%d, %d) ns: %s", side, chunk, start_ns, stop_ns, json.dumps(stats, sort_keys=True))
+    if stats.get("out_of_order") or stats.get("duplicates"):
+        log.warning("%s chunk %d: %d image messages out of stamp order (sorted), %d duplicates dropped",
+                    side, chunk, stats["out_of_order"], stats["duplicates"])
+    _log_status(side, table)
+    write_h5(out_path, {f"/{k}": (v, {}) for k, v in table.to_dict().items()},
+             {"stats": json.dumps(stats, sort_keys=True)})
+
+
+def _log_status(side, table: FrameTable) -> None:
+    for bit in PoseStatus:
+        if bit == PoseStatus.OK:
+            continue
+        k = int(np.count_nonzero(table.status & int(bit)))
+        if k:
+            log.warning("%s: %d frames %s", side, k, bit.name)
+    if len(table):
+        log.info("%s: %d frames, %d full searches, %d spots rejected", side, len(table),
+                 int(table.full_search.sum()), int(table.n_rejected.sum()))
+
+
+def chain_frames(plan: Plan, side: str, chunk_paths, out_path) -> None:
+    """Concatenate the chunks of one side and chain them to the body frame (eqs 1-5)."""
+    cal = load_calibration(plan.flight.calibration)[side]
+    table = FrameTable.concat(FrameTable.from_dict({k[1:]: v for k, v in read_h5(p).items()})
+                              for p in chunk_paths)
+    order = np.argsort(table.t_gps_s, kind="stable")
+    table = FrameTable(**{k: v[order] for k, v in table.to_dict().items()})
+    ok = (table.status & int(UNUSABLE)) == 0
+    R = Rotation.from_quat(np.where(ok[:, None], table.q_cam_tgt, [0, 0, 0, 1]))
+    p, R_ba, cov = chain_to_body(cal.R_body_cam, cal.t_body_cam, R, np.nan_to_num(table.t_cam_tgt),
+                                 cal.R_tgt_ant, cal.t_tgt_ant, np.nan_to_num(table.cov_cam_tgt))
+    q = R_ba.as_quat()
+    p[~ok], q[~ok], cov[~ok] = np.nan, np.nan, np.nan
+    ds = {f"/{k}": (v, {}) for k, v in table.to_dict().items()}
+    ds.update({"/p_body_ant": (p, {}), "/q_body_ant": (q, {}), "/cov_body_ant": (cov, {}), "/ok": (ok, {})})
+    log.info("%s: %d frames, %d with a pose", side, len(table), int(ok.sum()))
+    write_h5(out_path, ds)
+
+
+def load_track(path) -> AntennaTrack:
+    d = read_h5(path)
+    ok = d["/ok"]
+    st = d["/status"][ok]
+    return AntennaTrack(
+        t_gps_s=d["/t_gps_s"][ok], p_body_ant=d["/p_body_ant"][ok],
+        R_body_ant=Rotation.from_quat(d["/q_body_ant"][ok]) if ok.any() else None,
+        cov_body_ant=d["/cov_body_ant"][ok], status=st, t_dropped_gps_s=d["/t_gps_s"][~ok],
+        range_not_used=(st & int(PoseStatus.RANGE_MISSING | PoseStatus.RANGE_OUTLIER)) != 0,
+        ambiguous=(st & int(PoseStatus.AMBIGUOUS)) != 0,
+    )
+
+
+# ---------------------------------------------------------------------------------- products
+
+def _sha256(path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 22), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def provenance(plan: Plan) -> dict:
+    """Flight config, calibration and the SHA-256 of every input file (ICD section 5)."""
+    fl = plan.flight
+    base = Path(fl.config_path).parent
+    files = [plan.input_files["config"], *plan.input_files["bags"], plan.input_files["sbet"],
+             plan.input_files["pulses"], plan.input_files["calibration"]]
+    with open(fl.calibration, encoding="utf-8") as f:
+        calib = yaml.safe_load(f)
+
+    def rel(p):
+        try:
+            return str(Path(p).resolve().relative_to(base.resolve()))
+        except ValueError:
+            return str(p)
+
+    return {"flight_config": fl.raw, "calibration": calib,
+            "sha256": {rel(p): _sha256(p) for p in files}}
+
+
+def write_trajectories_stage(plan: Plan, ant1, ant2, out_path) -> None:
+    fl = plan.flight
+    sbet = read_sbet(fl.sbet)
+    pos = PosInterpolator(sbet, fl.processing.pos_max_gap_s)
+    t = pos_epochs(sbet)
+    traj = trajectories_at(t, load_track(ant1), load_track(ant2), pos, fl.processing.max_gap_s)
+    for k in (1, 2):
+        log.info("antenna %d: %d of %d POS epochs valid", k, int(traj[k]["valid"].sum()), t.size)
+    write_trajectories(out_path, traj, t, fl.gps_week, fl.leap_seconds,
+                       root_attributes(fl.flight_id, fl.gps_week, provenance(plan)))
+
+
+def write_baseline_stage(plan: Plan, ant1, ant2, out_path) -> None:
+    fl = plan.flight
+    sbet = read_sbet(fl.sbet)
+    t, index = read_pulses(fl.pulses)
+    pos = PosInterpolator(sbet, fl.processing.pos_max_gap_s)
+    radar = {"look_angle": fl.radar.look_angle_rad, "slant_range": fl.radar.slant_range_m}
+    arrays = baseline_at(t, load_track(ant1), load_track(ant2), pos, radar, fl.processing.max_gap_s)
+    v = arrays["/quality/valid"]
+    log.info("%d pulses, %d valid (%.2f %%)", t.size, int(v.sum()), 100.0 * v.mean() if v.size else 0.0)
+    if v.any():
+        log.info("baseline length %.6f m (mean), sigma %.3f mm (median); roll sigma %.2f arcsec (median)",
+                 np.nanmean(arrays["/baseline/length"]), 1e3 * np.nanmedian(arrays["/baseline/length_sigma"]),
+                 np.rad2deg(np.nanmedian(arrays["/baseline/roll_angle_sigma"])) * 3600)
+    write_baseline(out_path, arrays, t, index, fl.gps_week,
+                   root_attributes(fl.flight_id, fl.gps_week, provenance(plan)))
+
+
+# ---------------------------------------------------------------------------------- runner
+
+def run(smk, stage: str) -> None:
+    """Entry point of the Snakemake scripts: logging to the rule's log, then the stage."""
+    handlers = [logging.FileHandler(smk.log[0], mode="w"), logging.StreamHandler(sys.stderr)]
+    logging.basicConfig(level=logging.INFO, handlers=handlers, force=True,
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    plan = from_params(smk.params["plan"])
+    try:
+        if stage == "decode_ranges":
+            decode_ranges(plan, smk.wildcards["side"], smk.output[0])
+        elif stage == "measure_frames":
+            measure_chunk(plan, smk.wildcards["side"], int(smk.wildcards["chunk"]), smk.input["ranges"], smk.output[0])
+        elif stage == "chain_frames":
+            chain_frames(plan, smk.wildcards["side"], list(smk.input["chunks"]), smk.output[0])
+        elif stage == "write_trajectories":
+            write_trajectories_stage(plan, smk.input["ant1"], smk.input["ant2"], smk.output[0])
+        elif stage == "write_baseline":
+            write_baseline_stage(plan, smk.input["ant1"], smk.input["ant2"], smk.output[0])
+        else:
+            raise ValueError(f"stage: unknown {stage!r}")
+    except InputError as err:
+        log.error("%s", err)
+        raise

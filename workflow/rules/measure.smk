@@ -1,0 +1,61 @@
+# Per side: decode ranges, measure the frames of each time chunk (LED centres, correspondence,
+# resection with the range), gather the chunks and chain them to the body frame.
+
+
+rule decode_ranges:
+    input:
+        bags=INPUTS["bags"],
+        calibration=INPUTS["calibration"],
+    output:
+        WORK / "{side}" / "ranges.h5",
+    params:
+        plan=PLAN.as_params(),
+    log:
+        OUT / "logs" / "decode_ranges_{side}.log",
+    benchmark:
+        OUT / "benchmarks" / "decode_ranges_{side}.tsv"
+    wildcard_constraints:
+        side="ant[12]",
+    script:
+        "../scripts/decode_ranges.py"
+
+
+rule measure_frames:
+    input:
+        bags=INPUTS["bags"],
+        calibration=INPUTS["calibration"],
+        ranges=WORK / "{side}" / "ranges.h5",
+    output:
+        WORK / "{side}" / "chunk_{chunk}.h5",
+    params:
+        plan=PLAN.as_params(),
+    log:
+        OUT / "logs" / "measure_frames_{side}_{chunk}.log",
+    benchmark:
+        OUT / "benchmarks" / "measure_frames_{side}_{chunk}.tsv"
+    wildcard_constraints:
+        side="ant[12]",
+        chunk=r"\d+",
+    resources:
+        mem_mb=2000,
+        runtime=60,
+    script:
+        "../scripts/measure_frames.py"
+
+
+rule chain_frames:
+    input:
+        chunks=expand(WORK / "{{side}}" / "chunk_{chunk}.h5", chunk=CHUNKS),
+        calibration=INPUTS["calibration"],
+    output:
+        WORK / "{side}" / "frames.h5",
+    params:
+        plan=PLAN.as_params(),
+    log:
+        OUT / "logs" / "chain_frames_{side}.log",
+    benchmark:
+        OUT / "benchmarks" / "chain_frames_{side}.tsv"
+    wildcard_constraints:
+        side="ant[12]",
+    script:
+        "../scripts/chain_frames.py"
