@@ -92,8 +92,9 @@ def _take(spots: Spots, idx) -> tuple:
     return uv, peak, size, sat
 
 
-def measure_segment(frames, t_gps_s, range_m, range_sigma_m, side, *, window_half_px: int = 12,
-                    prior_gate_m: float = 0.06):
+def measure_segment(frames, t_gps_s, range_m, range_sigma_m, side, *, nominal=None,
+                    window_half_px: int = 12, prior_gate_m: float = 0.06,
+                    nominal_gate_m: float = 0.15):
     """Measure one track segment.
 
     Parameters
@@ -102,9 +103,12 @@ def measure_segment(frames, t_gps_s, range_m, range_sigma_m, side, *, window_hal
     t_gps_s : (N,) measurement times of the frames
     range_m, range_sigma_m : (N,) range at each frame time (NaN: none)
     side : SideCalibration
+    nominal : optional (Rotation, t) rough mounting pose (:func:`nominal_pose`), the loose prior
+        of the segment's first full search
     window_half_px : half size of the tracking windows, px
     prior_gate_m : how far (m, at the target) an LED may have moved since the pose used as the
         prior of a full search; sets the pixel gate of the assignment
+    nominal_gate_m : the same for the nominal pose (wing flex away from the nominal)
 
     Returns
     -------
@@ -133,9 +137,13 @@ def measure_segment(frames, t_gps_s, range_m, range_sigma_m, side, *, window_hal
                 got = _take(sp, np.arange(3))
         if got is None:
             sp = detect_spots(image)
-            if last_pose is None:
+            if last_pose is None and (nominal is None or np.isfinite(range_m[i])):
                 m = assign_without_prior(cam, side.laser, side.reflector, leds, sp.uv_px, range_m[i],
-                                         sigma_px=side.centroid_sigma_px, sigma_range_m=range_sigma_m[i])
+                                         sigma_px=side.centroid_sigma_px, sigma_range_m=range_sigma_m[i],
+                                         nominal_R_cam_tgt=None if nominal is None else nominal[0])
+            elif last_pose is None:  # no range: gate around the nominal pose instead
+                gate_px = max(cam.fx, cam.fy) * nominal_gate_m / float(np.linalg.norm(nominal[1]))
+                m = assign_with_prior(cam, leds, sp.uv_px, nominal[0], nominal[1], gate_px=gate_px)
             else:
                 gate_px = max(cam.fx, cam.fy) * prior_gate_m / float(np.linalg.norm(last_pose[1]))
                 m = assign_with_prior(cam, leds, sp.uv_px, last_pose[0], last_pose[1], gate_px=gate_px)
@@ -152,6 +160,8 @@ def measure_segment(frames, t_gps_s, range_m, range_sigma_m, side, *, window_hal
         uv[i], peak[i], size[i], sat[i] = got
         prev_uv = uv[i] if np.isfinite(uv[i]).all() else None
     prior = None
+    if last_pose is None:
+        last_pose = nominal
     if last_pose is not None:
         prior = (Rotation.from_quat(np.tile(last_pose[0].as_quat(), (n, 1))),
                  np.repeat(np.atleast_2d(last_pose[1]), n, 0))
@@ -168,3 +178,47 @@ def measure_segment(frames, t_gps_s, range_m, range_sigma_m, side, *, window_hal
         chi2=sol.chi2, dof=np.asarray(sol.dof, np.int64), n_iter=np.asarray(sol.n_iter, np.int64),
         status=np.asarray(sol.status, np.uint8),
     )
+
+
+def nominal_pose(frames, range_m, range_sigma_m, side, *, cluster_rad: float = 0.05):
+    """Rough mounting pose ``T_cam_tgt`` of one side from frames sampled across the flight.
+
+    Each sampled frame is searched whole and matched without a prior; of the poses found, the
+    largest cluster (rotations within ``cluster_rad`` of each other) wins, ties broken by the
+    lower median chi2. The result is the loose prior of every track-segment start: it rules out
+    P3P roots and glint triples far from the mounting orientation (``nominal_tol_rad`` in
+    :func:`pipeline.correspond.assign_without_prior`), independently of where chunks begin.
+
+    Returns
+    -------
+    (Rotation, t (3,)) or None, and a dict of diagnostics
+    """
+    cam = side.camera
+    uv, rng, rs = [], [], []
+    for i, (_, image) in enumerate(frames):
+        sp = detect_spots(image)
+        m = assign_without_prior(cam, side.laser, side.reflector, side.leds_tgt, sp.uv_px, range_m[i],
+                                 sigma_px=side.centroid_sigma_px, sigma_range_m=range_sigma_m[i])
+        if np.all(m.index >= 0) and not m.ambiguous:
+            uv.append(m.uv_px)
+            rng.append(range_m[i])
+            rs.append(range_sigma_m[i])
+    info = {"sampled": len(frames), "matched": len(uv)}
+    if not uv:
+        return None, info
+    sol = solve_poses(cam, side.laser, side.reflector, side.leds_tgt, np.array(uv), np.array(rng),
+                      sigma_px=side.centroid_sigma_px, sigma_range_m=np.array(rs), n_threads=1)
+    ok = sol.valid & ((sol.status & int(PoseStatus.AMBIGUOUS)) == 0)
+    if not ok.any():
+        return None, info
+    R = sol.R_cam_tgt[np.flatnonzero(ok)]
+    t = sol.t_cam_tgt[ok]
+    chi2 = sol.chi2[ok]
+    q = R.as_quat()
+    ang = 2.0 * np.arccos(np.clip(np.abs(q @ q.T), 0.0, 1.0))  # pairwise rotation angles
+    members = ang <= cluster_rad
+    count = members.sum(1)
+    score = [(-int(count[i]), float(np.median(chi2[members[i]])), i) for i in range(len(R))]
+    best = min(score)[2]
+    info.update(cluster_size=int(count[best]), poses=int(len(R)))
+    return (R[best], t[best]), info

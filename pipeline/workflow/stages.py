@@ -25,11 +25,11 @@ from pipeline.io.h5 import read_h5, write_h5
 from pipeline.io.product import root_attributes, write_baseline, write_trajectories
 from pipeline.io.pulses import read_pulses
 from pipeline.io.sbet import read_sbet
-from pipeline.measure import FrameTable, measure_segment
+from pipeline.measure import FrameTable, measure_segment, nominal_pose
 from pipeline.products import AntennaTrack, PosInterpolator, baseline_at, pos_epochs, trajectories_at
 from pipeline.resection import PoseStatus, UNUSABLE
 from pipeline.timebase import unix_ns_to_gps_s
-from pipeline.workflow.plan import Plan, from_params
+from pipeline.workflow.plan import Plan, bag_span_ns, from_params
 
 log = logging.getLogger("pipeline")
 
@@ -65,13 +65,52 @@ def range_at(ranges: dict, t_gps_s, sigma_m: float, max_gap_s: float):
 
 # ---------------------------------------------------------------------------------- frames
 
-def measure_chunk(plan: Plan, side: str, chunk: int, ranges_path, out_path) -> None:
+#: Frames sampled across the flight for the nominal pose of each side.
+NOMINAL_SAMPLES = 24
+
+
+def estimate_nominal(plan: Plan, side: str, ranges_path, out_path) -> None:
+    """Rough mounting pose of one side from frames spread over the whole recording."""
+    fl = plan.flight
+    cal = load_calibration(fl.calibration)[side]
+    ranges = read_h5(ranges_path)
+    start, stop = bag_span_ns(fl.bags)
+    frames = []
+    for s in np.linspace(start, stop, NOMINAL_SAMPLES, endpoint=False).astype(np.int64):
+        for frame in iter_images(fl.bags, fl.topics[side].image, int(s), int(s) + 200_000_000):
+            frames.append(frame)
+            break
+    st = np.array([f[0] for f in frames], np.int64)
+    t = unix_ns_to_gps_s(st, fl.gps_week, fl.leap_seconds) + cal.camera_time_offset_s
+    r, rs = range_at(ranges, t, cal.laser.sigma, fl.processing.range_max_gap_s)
+    pose, info = nominal_pose(frames, r, rs, cal)
+    log.info("%s nominal pose: %s", side, json.dumps(info, sort_keys=True))
+    if pose is None:
+        log.warning("%s: no nominal pose (no frame with 3 LEDs and a range matched); segment starts "
+                    "will be matched without it", side)
+        q, tt = np.full(4, np.nan), np.full(3, np.nan)
+    else:
+        q, tt = pose[0].as_quat(), pose[1]
+        log.info("%s nominal t_cam_tgt = %s m, rotation %.4f rad from identity", side,
+                 np.array2string(tt, precision=4), pose[0].magnitude())
+    write_h5(out_path, {"/q_cam_tgt": (q, {}), "/t_cam_tgt": (tt, {})}, {"info": json.dumps(info, sort_keys=True)})
+
+
+def load_nominal(path):
+    d = read_h5(path)
+    if not np.all(np.isfinite(d["/q_cam_tgt"])):
+        return None
+    return Rotation.from_quat(d["/q_cam_tgt"]), d["/t_cam_tgt"]
+
+
+def measure_chunk(plan: Plan, side: str, chunk: int, ranges_path, nominal_path, out_path) -> None:
     """Measure every frame whose stamp falls in chunk ``chunk`` of the plan."""
     fl = plan.flight
     cal = load_calibration(fl.calibration)[side]
     start_ns, stop_ns = plan.chunks[chunk]
     reset_ns = int(round(fl.processing.track_reset_s * 1e9))
     ranges = read_h5(ranges_path)
+    nominal = load_nominal(nominal_path)
     topic = fl.topics[side].image
     stats = {}
     tables = []
@@ -86,7 +125,7 @@ def measure_chunk(plan: Plan, side: str, chunk: int, ranges_path, out_path) -> N
         st = np.array([f[0] for f in seg_frames], np.int64)
         t = unix_ns_to_gps_s(st, fl.gps_week, fl.leap_seconds) + cal.camera_time_offset_s
         r, rs = range_at(ranges, t, cal.laser.sigma, fl.processing.range_max_gap_s)
-        tables.append(measure_segment(seg_frames, t, r, rs, cal))
+        tables.append(measure_segment(seg_frames, t, r, rs, cal, nominal=nominal))
         n_done += len(seg_frames)
         seg_frames = []
 
@@ -228,7 +267,10 @@ def run(smk, stage: str) -> None:
         if stage == "decode_ranges":
             decode_ranges(plan, smk.wildcards["side"], smk.output[0])
         elif stage == "measure_frames":
-            measure_chunk(plan, smk.wildcards["side"], int(smk.wildcards["chunk"]), smk.input["ranges"], smk.output[0])
+            measure_chunk(plan, smk.wildcards["side"], int(smk.wildcards["chunk"]), smk.input["ranges"],
+                          smk.input["nominal"], smk.output[0])
+        elif stage == "estimate_nominal":
+            estimate_nominal(plan, smk.wildcards["side"], smk.input["ranges"], smk.output[0])
         elif stage == "chain_frames":
             chain_frames(plan, smk.wildcards["side"], list(smk.input["chunks"]), smk.output[0])
         elif stage == "write_trajectories":
@@ -239,4 +281,7 @@ def run(smk, stage: str) -> None:
             raise ValueError(f"stage: unknown {stage!r}")
     except InputError as err:
         log.error("%s", err)
+        raise
+    except Exception:
+        log.exception("stage %s failed", stage)
         raise

@@ -20,11 +20,31 @@ rule decode_ranges:
         "../scripts/decode_ranges.py"
 
 
+rule estimate_nominal:
+    input:
+        bags=INPUTS["bags"],
+        calibration=INPUTS["calibration"],
+        ranges=WORK / "{side}" / "ranges.h5",
+    output:
+        WORK / "{side}" / "nominal.h5",
+    params:
+        plan=PLAN.as_params(),
+    log:
+        OUT / "logs" / "estimate_nominal_{side}.log",
+    benchmark:
+        OUT / "benchmarks" / "estimate_nominal_{side}.tsv"
+    wildcard_constraints:
+        side="ant[12]",
+    script:
+        "../scripts/estimate_nominal.py"
+
+
 rule measure_frames:
     input:
         bags=INPUTS["bags"],
         calibration=INPUTS["calibration"],
         ranges=WORK / "{side}" / "ranges.h5",
+        nominal=WORK / "{side}" / "nominal.h5",
     output:
         WORK / "{side}" / "chunk_{chunk}.h5",
     params:
