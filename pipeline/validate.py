@@ -1,0 +1,272 @@
+"""Check a flight's inputs before processing: every problem at once.
+
+`validate` reads the flight config and every input it names and returns one message per
+problem, each starting with ``"error: "`` (processing would fail or give a wrong
+product) or ``"warning: "`` (processing runs but part of the product will be invalid or
+the input is unusual). It never stops at the first problem: a config that fails its
+schema is still mined for the input paths it gives, and each input is checked on its own.
+
+Checks
+------
+- flight config: `pipeline.io.config.check_flight` (schema, paths exist, ...);
+- calibration: `pipeline.io.config.check_calibration`;
+- SBET: `pipeline.io.sbet.read_sbet`; pulses: `pipeline.io.pulses.read_pulses`;
+- bags: readable; each configured topic present, with messages and of the ICD type
+  (image: ``sensor_msgs/msg/Image`` or ``CompressedImage``; range: ``sensor_msgs/msg/Range``);
+  the first image of each image topic decodes and has the calibration's width x height;
+- warnings: configured leap seconds differ from the table; range readings invalid;
+  stamps more than `pipeline.io.bags.RECEIVE_MARGIN_NS` from the receive time; pulses
+  outside the SBET span or in SBET gaps wider than ``processing.pos_max_gap_s``; pulses
+  outside each camera's span (time offsets applied).
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+from pipeline.errors import InputError
+
+__all__ = ["validate", "errors_in", "IMAGE_TYPES", "RANGE_TYPES"]
+
+IMAGE_TYPES = ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage")
+RANGE_TYPES = ("sensor_msgs/msg/Range",)
+
+
+def errors_in(messages: list[str]) -> list[str]:
+    """The messages of :func:`validate` that are errors."""
+    return [m for m in messages if m.startswith("error: ")]
+
+
+def _err(msgs, text):
+    msgs.append(f"error: {text}")
+
+
+def _warn(msgs, text):
+    msgs.append(f"warning: {text}")
+
+
+def _lenient_paths(path: Path) -> dict:
+    """Input paths from a config that failed validation (whatever can be salvaged)."""
+    try:
+        with open(path, encoding="utf-8") as f:
+            d = yaml.safe_load(f)
+    except Exception:
+        return {}
+    if not isinstance(d, dict):
+        return {}
+    base = path.parent
+    out = {}
+    for k in ("sbet", "pulses", "calibration"):
+        if isinstance(d.get(k), str):
+            out[k] = Path(os.path.abspath(base / d[k]))
+    if isinstance(d.get("bags"), list) and all(isinstance(b, str) for b in d["bags"]) and d["bags"]:
+        out["bags"] = [Path(os.path.abspath(base / b)) for b in d["bags"]]
+    topics = d.get("topics")
+    if isinstance(topics, dict):
+        t = {}
+        for side in ("ant1", "ant2"):
+            s = topics.get(side)
+            if isinstance(s, dict):
+                t[side] = {k: s[k] for k in ("image", "range") if isinstance(s.get(k), str)}
+        out["topics"] = t
+    for k in ("gps_week", "leap_seconds"):
+        if isinstance(d.get(k), int) and not isinstance(d.get(k), bool):
+            out[k] = d[k]
+    return out
+
+
+def _stamps_and_first(reader, conns, is2):
+    """Header stamps (storage order) and receive times of some connections; the first raw."""
+    from pipeline.io.bags import _raw_stamp_ns
+
+    st, rv, first = [], [], None
+    for conn, recv, raw in reader.messages(connections=conns):
+        if first is None:
+            first = (conn, raw)
+        st.append(_raw_stamp_ns(raw, is2))
+        rv.append(int(recv))
+    return np.array(st, np.int64), np.array(rv, np.int64), first
+
+
+def _check_bags(msgs, bags, topics, calib, gps_week, leap) -> dict:
+    """Bag checks; returns ``{side: t_gps_s of the images}`` where they could be read."""
+    from pipeline.io.bags import RECEIVE_MARGIN_NS, _open, decode_image, read_ranges
+    from pipeline.timebase import leap_seconds_for, unix_ns_to_gps_s
+
+    spans = {}
+    label = ", ".join(str(b) for b in bags)
+    try:
+        ctx = _open(list(bags))
+        reader = ctx.__enter__()
+    except InputError as err:
+        _err(msgs, str(err))
+        return spans
+    try:
+        avail = {name: (info.msgtype, int(info.msgcount)) for name, info in reader.topics.items()}
+        avail_txt = ", ".join(f"{t} [{m}, {n}]" for t, (m, n) in sorted(avail.items())) or "none"
+        checked_leap = False
+        for side in ("ant1", "ant2"):
+            for kind, allowed in (("image", IMAGE_TYPES), ("range", RANGE_TYPES)):
+                topic = topics.get(side, {}).get(kind)
+                if topic is None:
+                    continue
+                key = f"topics.{side}.{kind}"
+                if topic not in avail:
+                    _err(msgs, f"{label}: {key} = {topic!r}: topic not in the bag; available: {avail_txt}")
+                    continue
+                mtype, count = avail[topic]
+                if mtype not in allowed:
+                    _err(msgs, f"{label}: {key} = {topic!r}: message type {mtype}, expected "
+                               f"{' or '.join(allowed)}")
+                    continue
+                if count == 0:
+                    _err(msgs, f"{label}: {key} = {topic!r}: topic has no messages")
+                    continue
+                conns = [c for c in reader.connections if c.topic == topic]
+                try:
+                    st, rv, (conn, raw) = _stamps_and_first(reader, conns, reader.is2)
+                except Exception as err:  # truncated or corrupt message data
+                    _err(msgs, f"{label}: {key} = {topic!r}: cannot read the messages: "
+                               f"{type(err).__name__}: {err}")
+                    continue
+                lag = np.abs(rv - st)
+                n_far = int(np.sum(lag > RECEIVE_MARGIN_NS))
+                if n_far:
+                    _warn(msgs, f"{label}: {topic}: {n_far} of {st.size} messages have a stamp more than "
+                                f"{RECEIVE_MARGIN_NS / 1e9:g} s from their receive time (largest "
+                                f"{lag.max() / 1e9:.3f} s): windowed reads will miss them")
+                if leap is not None and not checked_leap and st.size:
+                    checked_leap = True
+                    try:
+                        table = leap_seconds_for(int(st.min()))
+                        if table != leap:
+                            _warn(msgs, f"leap_seconds = {leap}, but GPS-UTC at the first stamp of "
+                                        f"{topic} is {table} s by the table")
+                    except (ValueError, TypeError) as err:
+                        _err(msgs, f"{label}: {topic}: first stamp {int(st.min())} ns: {err}")
+                if kind == "image":
+                    try:
+                        msg = reader.deserialize(raw, conn.msgtype)
+                        img = decode_image(msg, conn.msgtype, bag=label, topic=topic)
+                    except InputError as err:
+                        _err(msgs, str(err))
+                    except Exception as err:
+                        _err(msgs, f"{label}: {topic}: first image cannot be decoded: "
+                                   f"{type(err).__name__}: {err}")
+                    else:
+                        if calib is not None:
+                            cam = calib[side].camera
+                            h, w = img.shape
+                            if (w, h) != (cam.width, cam.height):
+                                _err(msgs, f"{label}: {topic}: first image is {w} x {h} px, but the "
+                                           f"calibration {side}.camera says width {cam.width}, "
+                                           f"height {cam.height}")
+                    if gps_week is not None and leap is not None and st.size:
+                        off = calib[side].camera_time_offset_s if calib is not None else 0.0
+                        spans[side] = unix_ns_to_gps_s(st, gps_week, leap) + off
+                else:
+                    stats = {}
+                    try:
+                        rs = read_ranges(bags, topic, stats=stats)
+                    except InputError as err:
+                        _err(msgs, str(err))
+                    else:
+                        bad = int((~rs.valid).sum())
+                        if bad:
+                            _warn(msgs, f"{label}: {topic}: {bad} of {len(rs)} range readings invalid "
+                                        "(NaN, infinite or outside [min_range, max_range])")
+    finally:
+        ctx.__exit__(None, None, None)
+    return spans
+
+
+def _coverage(msgs, t_pulse, sbet, spans, pos_max_gap_s):
+    n = t_pulse.size
+    if sbet is not None and len(sbet):
+        ts = sbet.t_gps_s
+        out = int(np.sum((t_pulse < ts[0]) | (t_pulse > ts[-1])))
+        if out:
+            _warn(msgs, f"{out} of {n} pulses outside the SBET span [{ts[0]:.6f}, {ts[-1]:.6f}] s "
+                        "(they will be invalid)")
+        if pos_max_gap_s is not None and ts.size >= 2:
+            gaps = np.flatnonzero(np.diff(ts) > pos_max_gap_s)
+            if gaps.size:
+                lo, hi = ts[gaps], ts[gaps + 1]
+                k = np.searchsorted(ts, t_pulse, side="right") - 1
+                in_gap = np.isin(k, gaps) & (t_pulse > ts[np.clip(k, 0, ts.size - 1)])
+                _warn(msgs, f"SBET has {gaps.size} gaps wider than processing.pos_max_gap_s = "
+                            f"{pos_max_gap_s} s (largest {np.max(hi - lo):.3f} s); "
+                            f"{int(in_gap.sum())} pulses fall in them")
+    for side, t in sorted(spans.items()):
+        if t.size == 0:
+            continue
+        out = int(np.sum((t_pulse < t.min()) | (t_pulse > t.max())))
+        if out:
+            _warn(msgs, f"{out} of {n} pulses outside the {side} camera span "
+                        f"[{t.min():.6f}, {t.max():.6f}] s (they will be invalid)")
+
+
+def validate(flight_path) -> list[str]:
+    """All problems of a flight's inputs, errors and warnings, in one list.
+
+    Parameters
+    ----------
+    flight_path : str or path-like
+        Flight config YAML (ICD section 4).
+
+    Returns
+    -------
+    list of str
+        Messages starting with ``"error: "`` or ``"warning: "``; empty when all is well.
+        Errors come first for each input, in the order config, calibration, SBET, pulses,
+        bags, coverage.
+    """
+    from pipeline.io.config import check_calibration, check_flight, load_calibration, load_flight
+    from pipeline.io.pulses import read_pulses
+    from pipeline.io.sbet import read_sbet
+
+    path = Path(flight_path)
+    msgs: list[str] = []
+    probs = check_flight(path)
+    for p in probs:
+        _err(msgs, p)
+    pos_max_gap_s = None
+    if not probs:
+        fl = load_flight(path)
+        inputs = {"sbet": fl.sbet, "pulses": fl.pulses, "calibration": fl.calibration,
+                  "bags": list(fl.bags),
+                  "topics": {s: {"image": t.image, "range": t.range} for s, t in fl.topics.items()},
+                  "gps_week": fl.gps_week, "leap_seconds": fl.leap_seconds}
+        pos_max_gap_s = fl.processing.pos_max_gap_s
+    else:
+        inputs = _lenient_paths(path)
+    calib = None
+    if "calibration" in inputs and inputs["calibration"].exists():
+        cprobs = check_calibration(inputs["calibration"])
+        for p in cprobs:
+            _err(msgs, p)
+        if not cprobs:
+            calib = load_calibration(inputs["calibration"])
+    sbet = None
+    if "sbet" in inputs and inputs["sbet"].exists():
+        try:
+            sbet = read_sbet(inputs["sbet"])
+        except InputError as err:
+            _err(msgs, str(err))
+    t_pulse = None
+    if "pulses" in inputs and inputs["pulses"].exists():
+        try:
+            t_pulse, _ = read_pulses(inputs["pulses"])
+        except InputError as err:
+            _err(msgs, str(err))
+    spans = {}
+    if inputs.get("bags") and all(b.exists() for b in inputs["bags"]):
+        spans = _check_bags(msgs, inputs["bags"], inputs.get("topics", {}), calib,
+                            inputs.get("gps_week"), inputs.get("leap_seconds"))
+    if t_pulse is not None:
+        _coverage(msgs, t_pulse, sbet, spans, pos_max_gap_s)
+    return msgs

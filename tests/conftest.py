@@ -1,0 +1,61 @@
+"""Shared fixtures: small simulated flights, processed once per test session."""
+
+from __future__ import annotations
+
+import subprocess
+from pathlib import Path
+
+import pytest
+import yaml
+
+from pipeline.cli import REPO, snakemake_cmd
+from pipeline.sim.flight import load_scenario, merge, simulate
+
+SMALL = REPO / "tests" / "data" / "small_scenario.yaml"
+
+
+def run_dag(flight_yaml, cores=2, check=True, extra=()):
+    """Run the Snakemake DAG on a flight config; returns the CompletedProcess."""
+    proc = subprocess.run(snakemake_cmd(flight_yaml, cores, ["--quiet", "all", *extra]), cwd=REPO,
+                          capture_output=True, text=True)
+    if check and proc.returncode:
+        raise AssertionError(f"snakemake failed ({proc.returncode}):\n{proc.stdout[-4000:]}\n{proc.stderr[-8000:]}")
+    return proc
+
+
+def with_processing(flight_yaml, out_yaml, output_dir, **processing):
+    """A copy of a flight config with another output_dir and processing knobs."""
+    d = yaml.safe_load(Path(flight_yaml).read_text())
+    d["output_dir"] = str(output_dir)
+    if processing:
+        d["processing"] = dict(d.get("processing", {}), **processing)
+    # relative input paths stay valid: keep the copy beside the original
+    Path(out_yaml).write_text(yaml.safe_dump(d, sort_keys=False))
+    return Path(out_yaml)
+
+
+@pytest.fixture(scope="session")
+def small_flight(tmp_path_factory):
+    """The small flight (ROS 2 sqlite3, mono8), simulated and processed: (simdir, outdir)."""
+    root = tmp_path_factory.mktemp("small")
+    sim, out = root / "sim", root / "out"
+    flight = simulate(load_scenario(SMALL), sim, output_dir=out)
+    run_dag(flight)
+    return sim, out
+
+
+@pytest.fixture(scope="session")
+def variant_flight(tmp_path_factory):
+    """ROS 1, split in 3 parts, PNG images, crossing a GPS week boundary: (simdir, outdir)."""
+    root = tmp_path_factory.mktemp("variant")
+    sim, out = root / "sim", root / "out"
+    sc = merge(load_scenario(SMALL), {
+        "flight_id": "variant", "seed": 11,
+        # GPS week 2316 starts 2024-05-26T00:00:00 GPS = 2024-05-25T23:59:42 UTC
+        "start_utc": "2024-05-25T23:59:41",
+        "bag": {"format": "ros1", "parts": 3, "encoding": "png"},
+        "write_leap_seconds": False,
+    })
+    flight = simulate(sc, sim, output_dir=out)
+    run_dag(flight)
+    return sim, out

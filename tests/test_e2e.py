@@ -1,0 +1,138 @@
+"""End to end: simulated flights through the Snakemake DAG, checked against ICD section 5 and truth."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+
+import h5py
+import numpy as np
+import pytest
+import yaml
+
+from pipeline.evaluate import compare
+from pipeline.io.h5 import read_h5
+from conftest import run_dag, with_processing
+
+ICD_BASELINE = {
+    "/pulse/time": ((None,), np.float64), "/pulse/index": ((None,), np.int64),
+    **{f"/antenna{k}/{n}": ((None, w), np.float64) for k in (1, 2)
+       for n, w in (("position_ecef", 3), ("position_body", 3), ("attitude_body", 4), ("attitude_ned", 4))},
+    "/baseline/vector_body": ((None, 3), np.float64), "/baseline/vector_ned": ((None, 3), np.float64),
+    "/baseline/length": ((None,), np.float64), "/baseline/roll_angle": ((None,), np.float64),
+    "/baseline/length_sigma": ((None,), np.float64), "/baseline/roll_angle_sigma": ((None,), np.float64),
+    "/baseline/height_error": ((None,), np.float64),
+    "/quality/valid": ((None,), np.bool_), "/quality/flags": ((None,), np.uint32),
+}
+
+
+def _sha(p):
+    return hashlib.sha256(open(p, "rb").read()).hexdigest()
+
+
+def test_baseline_product_layout(small_flight):
+    sim, out = small_flight
+    with h5py.File(out / "baseline.h5", "r") as f:
+        n = f["/pulse/time"].shape[0]
+        for name, (shape, dtype) in ICD_BASELINE.items():
+            d = f[name]
+            assert d.dtype == dtype, name
+            assert d.shape == (n,) + shape[1:], name
+            assert "units" in d.attrs and "description" in d.attrs, name
+        assert f["/pulse/time"].attrs["units"] == "seconds since 2024-05-26T00:00:00"
+        assert f["/pulse/time"].attrs["time_scale"] == "GPS"
+        for a in ("product_version", "software_version", "flight_id", "gps_week", "provenance"):
+            assert a in f.attrs
+        prov = json.loads(f.attrs["provenance"])
+        assert prov["flight_config"]["flight_id"] == "small"
+        assert "ant1" in prov["calibration"]
+        assert any(k.endswith("sbet.out") for k in prov["sha256"])
+        valid = f["/quality/valid"][()]
+        assert 0.9 < valid.mean() < 1.0  # the first/last pulses lie outside the measured span
+        for name, (_, dtype) in ICD_BASELINE.items():
+            if dtype == np.float64 and name != "/pulse/time":
+                v = f[name][()]
+                assert np.all(np.isnan(v[~valid])), name
+                assert np.all(np.isfinite(v[valid])), name
+        flags = f["/quality/flags"][()]
+        assert np.all(flags[~valid] != 0)
+
+
+def test_trajectories_layout(small_flight):
+    sim, out = small_flight
+    with h5py.File(out / "trajectories.h5", "r") as f:
+        for k in (1, 2):
+            t = f[f"antenna{k}/orbit/time"]
+            assert t.attrs["units"] == "seconds since 2024-05-26T00:00:00"
+            dt = np.diff(t[()])
+            assert np.allclose(dt, dt[0], rtol=0, atol=1e-9)  # uniform POS epochs
+            assert f[f"antenna{k}/orbit/position"].shape == (t.shape[0], 3)
+            assert f[f"antenna{k}/orbit/velocity"].shape == (t.shape[0], 3)
+            q = f[f"antenna{k}/attitude/quaternions"][()]
+            ok = np.isfinite(q).all(1)
+            assert ok.sum() > 0.5 * q.shape[0]
+            np.testing.assert_allclose(np.linalg.norm(q[ok], axis=1), 1.0, atol=1e-12)
+
+
+def test_accuracy_against_truth_and_sigma_calibration(small_flight):
+    sim, out = small_flight
+    s = compare(out / "baseline.h5", sim / "truth.h5")
+    # the reported sigmas describe the actual errors (ICD calibration target 0.7-1.4)
+    assert 0.7 <= s["length_error_over_sigma_rms"] <= 1.4
+    assert 0.7 <= s["roll_error_over_sigma_rms"] <= 1.4
+    # no bias beyond the statistical spread of ~800 correlated samples (~10 independent frames)
+    assert abs(s["length_bias_mm"]) < 1.5 * s["length_sigma_median_mm"]
+
+
+def test_trajectory_positions_match_truth(small_flight):
+    sim, out = small_flight
+    tr = read_h5(out / "trajectories.h5")
+    truth = read_h5(sim / "truth.h5")
+    b = read_h5(out / "baseline.h5")
+    # antenna ECEF positions at the pulses and at the POS epochs sample the same interpolants:
+    # check the trajectory against the product's own per-pulse positions at common instants
+    offset = 18.0  # leap seconds: trajectory times are UTC seconds since the week's UTC day
+    t_traj = tr["/antenna1/orbit/time"] + offset
+    common, i_tr, i_b = np.intersect1d(np.round(t_traj, 6), np.round(b["/pulse/time"], 6), return_indices=True)
+    assert common.size > 10
+    for k in (1, 2):
+        p_tr = tr[f"/antenna{k}/orbit/position"][i_tr]
+        p_b = b[f"/antenna{k}/position_ecef"][i_b]
+        ok = np.isfinite(p_tr).all(1) & np.isfinite(p_b).all(1)
+        np.testing.assert_allclose(p_tr[ok], p_b[ok], atol=1e-6)
+        err = p_b[ok] - truth[f"/antenna{k}/position_ecef"][i_b][ok]
+        assert np.sqrt(np.mean(np.sum(err**2, 1))) < 3e-3
+
+
+def test_rerun_is_byte_identical(small_flight, tmp_path):
+    sim, out = small_flight
+    before = {n: _sha(out / n) for n in ("baseline.h5", "trajectories.h5")}
+    for n in before:
+        (out / n).unlink()
+    run_dag(sim / "flight.yaml")
+    assert {n: _sha(out / n) for n in before} == before
+
+
+def test_chunked_equals_unchunked(small_flight, tmp_path):
+    sim, out = small_flight
+    flight = with_processing(sim / "flight.yaml", sim / "flight_chunked.yaml", tmp_path / "chunked",
+                             chunk_seconds=1.0)
+    run_dag(flight)
+    a, b = read_h5(out / "baseline.h5"), read_h5(tmp_path / "chunked" / "baseline.h5")
+    assert a.keys() == b.keys()
+    for k in a:
+        np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+    chunks = sorted((tmp_path / "chunked" / "work" / "ant1").glob("chunk_*.h5"))
+    assert len(chunks) >= 3  # the 1.6 s flight spans several 1 s chunks (plus margins)
+
+
+def test_variant_inputs_ros1_split_png_week_crossing(variant_flight):
+    sim, out = variant_flight
+    flight = yaml.safe_load((sim / "flight.yaml").read_text())
+    assert len(flight["bags"]) == 3 and "leap_seconds" not in flight
+    b = read_h5(out / "baseline.h5")
+    assert b["/pulse/time"].max() > 604800.0  # the pulses run into the next GPS week
+    s = compare(out / "baseline.h5", sim / "truth.h5")
+    assert s["valid"] > 0.9 * s["pulses"]
+    assert 0.7 <= s["length_error_over_sigma_rms"] <= 1.4
+    assert 0.7 <= s["roll_error_over_sigma_rms"] <= 1.4
