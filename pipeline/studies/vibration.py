@@ -43,6 +43,34 @@ def run_one(freq_hz, rate_hz, amp_m, duration_s, seed, workdir) -> dict:
     return s
 
 
+def plot(rows, out: Path, rate_hz: float) -> None:
+    """Length and roll-angle errors against the mode frequency, with the reported sigmas."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fr = [r["freq_hz"] for r in rows]
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
+    ax = axes[0]
+    ax.plot(fr, [r["length_rms_mm"] for r in rows], "o-", label="length RMS error")
+    ax.plot(fr, [r["length_sigma_median_mm"] for r in rows], "s--", label="reported sigma (median)")
+    ax.set_ylim(0, 1.5 * max(r["length_rms_mm"] for r in rows))
+    ax.set_ylabel("mm")
+    ax.set_title(f"baseline length, {rate_hz:g} Hz cameras")
+    ax = axes[1]
+    ax.semilogy(fr, [r["roll_rms_arcsec"] for r in rows], "o-", label="roll RMS error")
+    ax.semilogy(fr, [r["roll_sigma_median_arcsec"] for r in rows], "s--", label="reported sigma (median)")
+    ax.set_ylabel("arcsec")
+    ax.set_title(f"roll angle, {rate_hz:g} Hz cameras")
+    for ax in axes:
+        ax.set_xlabel("wing mode frequency (Hz)")
+        ax.grid(True, which="both", alpha=0.3)
+        ax.legend()
+    fig.tight_layout()
+    fig.savefig(out / "vibration.png", dpi=110)
+    plt.close(fig)
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", default="docs/figures")
@@ -51,8 +79,12 @@ def main(argv=None):
     ap.add_argument("--amp-mm", type=float, default=5.0, help="mode amplitude, mm")
     ap.add_argument("--duration", type=float, default=1.5, help="flight length, s")
     ap.add_argument("--seed", type=int, default=3)
+    ap.add_argument("--replot", action="store_true", help="only redraw the figure from vibration.json")
     args = ap.parse_args(argv)
     out = Path(args.out)
+    if args.replot:
+        plot(json.loads((out / "vibration.json").read_text()), out, args.rate)
+        return
     out.mkdir(parents=True, exist_ok=True)
     rows = []
     with tempfile.TemporaryDirectory(prefix="vibration-") as tmp:
@@ -80,25 +112,7 @@ def main(argv=None):
                      f"{r['length_error_over_sigma_rms']:.2f} | {r['roll_rms_arcsec']:.3f} | "
                      f"{r['roll_error_over_sigma_rms']:.2f} | {r['cubic_model_error_mm']:.5f} |")
     (out / "vibration.md").write_text("\n".join(lines) + "\n")
-    try:
-        import matplotlib
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-        fig, ax = plt.subplots(figsize=(6, 4))
-        fr = [r["freq_hz"] for r in rows]
-        ax.semilogy(fr, [r["length_rms_mm"] for r in rows], "o-", label="length RMS error")
-        ax.semilogy(fr, [r["length_sigma_median_mm"] for r in rows], "s--", label="reported sigma (median)")
-        ax.semilogy(fr, [max(r["cubic_model_error_mm"], 1e-6) for r in rows], ":", label="cubic interpolation model")
-        ax.set_xlabel("wing mode frequency (Hz)")
-        ax.set_ylabel("mm")
-        ax.set_title(f"baseline length error, {args.rate:g} Hz cameras")
-        ax.grid(True, which="both", alpha=0.3)
-        ax.legend()
-        fig.tight_layout()
-        fig.savefig(out / "vibration.png", dpi=110)
-    except ImportError:
-        pass
-
+    plot(rows, out, args.rate)
 
 if __name__ == "__main__":
     main()
