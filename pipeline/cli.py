@@ -1,4 +1,12 @@
-"""Command line: ``insar-baseline`` (also ``python -m pipeline``).
+"""Command line: ``insar-baseline`` (also ``python -m pipeline``). See docs/cli.md.
+
+Commands:
+  run FLIGHT [--cores N] [--profile DIR]   process a flight, then write the report and print a summary
+  validate FLIGHT                           check every input of a flight, list all problems
+  inspect BAG... [--json]                   topics, counts, rates, time spans, gaps of a recording
+  report OUTPUT_DIR [--truth TRUTH.h5]      write OUTPUT_DIR/report/index.html
+  simulate SCENARIO OUTDIR                  simulate a flight with its truth
+  demo                                      simulate, process and evaluate the demo flight
 
 Exit codes: 0 success; 1 processing failed; 2 bad input (the message names file, field, value);
 3 wrong usage.
@@ -51,7 +59,56 @@ def cmd_run(args) -> int:
     if args.profile:
         extra += ["--workflow-profile", str(args.profile)]
     rc = subprocess.call(snakemake_cmd(args.flight, cores, extra), cwd=REPO)
-    return EXIT_OK if rc == 0 else EXIT_FAILED
+    if rc != 0:
+        return EXIT_FAILED
+    from pipeline.io.config import load_flight
+
+    out = load_flight(args.flight, repo_root=REPO).output_dir
+    return _report_and_summary(out, None)
+
+
+def _report_and_summary(output_dir, truth) -> int:
+    """Write the report of a processed flight and print its summary (stdout)."""
+    from pipeline.errors import InputError
+    from pipeline.report import format_summary, summary, write_report
+
+    try:
+        index = write_report(output_dir, truth_path=truth)
+        s = summary(output_dir)
+    except InputError as err:
+        print(f"error: the products were written but the report failed: {err}", file=sys.stderr)
+        return EXIT_FAILED
+    print(format_summary(s))
+    print(f"report: {index}")
+    return EXIT_OK
+
+
+def cmd_report(args) -> int:
+    from pipeline.report import format_summary, summary, write_report
+
+    index = write_report(args.output_dir, truth_path=args.truth)  # InputError -> exit 2 in main
+    print(format_summary(summary(args.output_dir)))
+    print(f"report: {index}")
+    return EXIT_OK
+
+
+def cmd_inspect(args) -> int:
+    from pipeline.inspect_bags import format_inspection, inspect
+
+    info = inspect(args.bags, gps_week=args.gps_week, leap_seconds=args.leap_seconds)
+    print(json.dumps(info, indent=2, sort_keys=True) if args.json else format_inspection(info))
+    return EXIT_OK
+
+
+def cmd_validate(args) -> int:
+    from pipeline.validate import errors_in, validate
+
+    msgs = validate(args.flight)
+    for m in msgs:
+        print(m)
+    n_err = len(errors_in(msgs))
+    print(f"{args.flight}: {n_err} errors, {len(msgs) - n_err} warnings", file=sys.stderr)
+    return EXIT_INPUT if n_err else EXIT_OK
 
 
 def cmd_demo(args) -> int:
@@ -72,15 +129,23 @@ def cmd_demo(args) -> int:
     (REPO / out / "accuracy.json").write_text(json.dumps(stats, indent=2, sort_keys=True) + "\n")
     print(f"\nAccuracy of {REPO / out / 'baseline.h5'} against the simulator's truth:")
     print(format_report(stats))
-    return EXIT_OK
+    return _report_and_summary(REPO / out, simdir / "truth.h5")
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with the documented usage exit code (3) instead of argparse's 2."""
+
+    def error(self, message):
+        self.print_usage(sys.stderr)
+        self.exit(EXIT_USAGE, f"{self.prog}: error: {message}\n")
 
 
 def main(argv=None) -> int:
     from pipeline.errors import InputError
 
-    ap = argparse.ArgumentParser(prog="insar-baseline", description=__doc__,
-                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    sub = ap.add_subparsers(dest="cmd", required=True)
+    ap = _Parser(prog="insar-baseline", description=__doc__,
+                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = ap.add_subparsers(dest="cmd", required=True, parser_class=_Parser)
     p = sub.add_parser("run", help="process a flight (the Snakemake DAG)")
     p.add_argument("flight", help="flight config YAML (ICD section 4)")
     p.add_argument("--cores", default="all", help="cores to use (default: all)")
@@ -96,6 +161,19 @@ def main(argv=None) -> int:
     p.add_argument("--cores", default="all")
     p.add_argument("--resimulate", action="store_true", help="simulate again even if present")
     p.set_defaults(func=cmd_demo)
+    p = sub.add_parser("validate", help="check every input of a flight and list all problems")
+    p.add_argument("flight", help="flight config YAML (ICD section 4)")
+    p.set_defaults(func=cmd_validate)
+    p = sub.add_parser("inspect", help="topics, counts, rates, time spans and gaps of a recording")
+    p.add_argument("bags", nargs="+", help="ROS 1 .bag files or ROS 2 bag folders (parts of one recording)")
+    p.add_argument("--json", action="store_true", help="print JSON instead of text")
+    p.add_argument("--gps-week", type=int, help="GPS week for the seconds of week (default: from the stamps)")
+    p.add_argument("--leap-seconds", type=int, help="GPS-UTC, s (default: from the table)")
+    p.set_defaults(func=cmd_inspect)
+    p = sub.add_parser("report", help="write OUTPUT_DIR/report/index.html for a processed flight")
+    p.add_argument("output_dir", help="the flight's output_dir (holds baseline.h5)")
+    p.add_argument("--truth", help="simulator truth.h5: add the error figures")
+    p.set_defaults(func=cmd_report)
     args = ap.parse_args(argv)
     try:
         return args.func(args)
