@@ -8,10 +8,15 @@
 include: "workflow/rules/common.smk"
 include: "workflow/rules/measure.smk"
 include: "workflow/rules/products.smk"
+include: "workflow/rules/report.smk"
+
+
+report: "workflow/report/workflow.rst"
 
 
 rule all:
     input:
         OUT / "baseline.h5",
         OUT / "trajectories.h5",
+        OUT / "report",
     default_target: True

@@ -64,7 +64,11 @@ def cmd_run(args) -> int:
     from pipeline.io.config import load_flight
 
     out = load_flight(args.flight, repo_root=REPO).output_dir
-    return _report_and_summary(out, None)
+    from pipeline.report import format_summary, summary
+
+    print(format_summary(summary(out)))  # the DAG's write_report rule wrote the report
+    print(f"report: {Path(out) / 'report' / 'index.html'}")
+    return EXIT_OK
 
 
 def _report_and_summary(output_dir, truth) -> int:

@@ -19,7 +19,7 @@ from scipy.spatial.transform import Rotation
 from pipeline.chain import chain_to_body
 from pipeline.errors import InputError
 from pipeline.interp import SegmentInterpolator
-from pipeline.io.bags import iter_images, read_ranges
+from pipeline.io.bags import REORDER_BUFFER, ReorderOverflow, iter_images, read_ranges
 from pipeline.io.config import load_calibration
 from pipeline.io.h5 import read_h5, write_h5
 from pipeline.io.product import root_attributes, write_baseline, write_trajectories
@@ -129,20 +129,31 @@ def measure_chunk(plan: Plan, side: str, chunk: int, ranges_path, nominal_path, 
         n_done += len(seg_frames)
         seg_frames = []
 
-    for stamp_ns, image in iter_images(fl.bags, topic, start_ns, stop_ns, stats=stats):
-        if image.shape != (cal.camera.height, cal.camera.width):
-            raise InputError(", ".join(map(str, fl.bags)), f"{topic} image size", image.shape[::-1],
-                             f"differs from the calibration ({cal.camera.width} x {cal.camera.height})",
-                             "check the calibration file and the topic")
-        key = stamp_ns // reset_ns
-        if key != seg_key:
-            flush()
-            seg_key = key
-            if n_done:
-                el = time.monotonic() - t_start
-                log.info("%s chunk %d: %d frames measured, %.1f frames/s", side, chunk, n_done, n_done / el)
-        seg_frames.append((stamp_ns, image))
-    flush()
+    def measure_all(reorder_buffer):
+        nonlocal tables, seg_frames, seg_key, n_done
+        stats.clear()
+        tables, seg_frames, seg_key, n_done = [], [], None, 0
+        for stamp_ns, image in iter_images(fl.bags, topic, start_ns, stop_ns, stats=stats,
+                                           reorder_buffer=reorder_buffer):
+            if image.shape != (cal.camera.height, cal.camera.width):
+                raise InputError(", ".join(map(str, fl.bags)), f"{topic} image size", image.shape[::-1],
+                                 f"differs from the calibration ({cal.camera.width} x {cal.camera.height})",
+                                 "check the calibration file and the topic")
+            key = stamp_ns // reset_ns
+            if key != seg_key:
+                flush()
+                seg_key = key
+                if n_done:
+                    el = time.monotonic() - t_start
+                    log.info("%s chunk %d: %d frames measured, %.1f frames/s", side, chunk, n_done, n_done / el)
+            seg_frames.append((stamp_ns, image))
+        flush()
+
+    try:  # one pass over the bag; two if the images are stored too far out of stamp order
+        measure_all(REORDER_BUFFER)
+    except ReorderOverflow as err:
+        log.warning("%s chunk %d: %s; reading the chunk again in two passes", side, chunk, err)
+        measure_all(None)
     table = FrameTable.concat(tables)
     log.info("%s chunk %d [%d, %d) ns: %s", side, chunk, start_ns, stop_ns, json.dumps(stats, sort_keys=True))
     if stats.get("out_of_order") or stats.get("duplicates"):
@@ -277,6 +288,10 @@ def run(smk, stage: str) -> None:
             write_trajectories_stage(plan, smk.input["ant1"], smk.input["ant2"], smk.output[0])
         elif stage == "write_baseline":
             write_baseline_stage(plan, smk.input["ant1"], smk.input["ant2"], smk.output[0])
+        elif stage == "write_report":
+            from pipeline.report import write_report
+
+            write_report(Path(smk.output[0]).parent)
         else:
             raise ValueError(f"stage: unknown {stage!r}")
     except InputError as err:
