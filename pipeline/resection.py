@@ -270,7 +270,8 @@ def _gn_chunk(model, R, t, z, w, max_iter, tol, Rp, tp, prior_scale):
             a = act[done]
             R[:, :, a], t[:, a] = Ra[:, :, done], ta[:, done]
             n_iter[a] = it + 1
-            chi2[a] = ((r[:, done] ** 2).sum(0) - np.where(bad, 0.0, dec)[done])
+            # the linearised decrement can exceed the residual by rounding when dof = 0
+            chi2[a] = np.maximum((r[:, done] ** 2).sum(0) - np.where(bad, 0.0, dec)[done], 0.0)
             H_out[:, :, a] = H[:, :, done]
             Ld = L[:, :, done]
             cov[:, :, a] = _chol_solve_soa(Ld, np.broadcast_to(np.eye(6)[:, :, None], (6, 6, a.size)))
