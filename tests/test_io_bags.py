@@ -175,3 +175,71 @@ def test_stamp_exact_integer_arithmetic(tmp_path):
         w.add_range("/r", s, 1.0, 0.1, 10.0)
     assert [t for t, _ in iter_images(w.paths, "/c")] == [s]
     assert int(read_ranges(w.paths, "/r").stamp_ns[0]) == s
+
+
+@pytest.mark.parametrize("kind", ["ros1", "ros2-mcap"])
+def test_single_pass_equals_two_pass_and_overflow(tmp_path, kind):
+    # Image of stamp 0 stored 6 messages late, plus duplicates; both paths give the same
+    # images and stats while the reorder buffer holds it, and a buffer too small raises
+    # ReorderOverflow (the caller then reads again with reorder_buffer=None).
+    stamp_order = [1, 2, 3, 4, 3, 5, 6, 0, 7, 9, 8, 9]
+    p = bag_path(tmp_path, kind)
+    with BagWriter(p, kind) as w:
+        for j, k in enumerate(stamp_order):
+            w.add_image("/c", T0 + k * DT, frame(k), receive_ns=T0 + j * DT)
+    ref_stats, one_stats = {}, {}
+    ref = list(iter_images(w.paths, "/c", stats=ref_stats, reorder_buffer=None))
+    one = list(iter_images(w.paths, "/c", stats=one_stats, reorder_buffer=7))
+    assert [s for s, _ in ref] == [T0 + k * DT for k in range(10)]
+    assert [s for s, _ in one] == [s for s, _ in ref]
+    for (_, a), (_, b) in zip(ref, one):
+        np.testing.assert_array_equal(a, b)
+    assert one_stats == ref_stats
+    assert ref_stats["duplicates"] == 2 and ref_stats["kept"] == 10
+    # a window: messages outside it are counted the same way
+    w_ref, w_one = {}, {}
+    a = [s for s, _ in iter_images(w.paths, "/c", T0 + 2 * DT, T0 + 8 * DT, w_ref, None)]
+    b = [s for s, _ in iter_images(w.paths, "/c", T0 + 2 * DT, T0 + 8 * DT, w_one, 2)]
+    assert a == b == [T0 + k * DT for k in range(2, 8)] and w_ref == w_one
+    with pytest.raises(bags.ReorderOverflow, match="reorder buffer"):
+        list(iter_images(w.paths, "/c", reorder_buffer=6))
+
+
+def test_measure_chunk_falls_back_to_two_passes(tmp_path, monkeypatch):
+    # The stage restarts in two passes on ReorderOverflow and logs it.
+    from pipeline.workflow import stages
+
+    calls = []
+
+    def fake_iter(paths, topic, start_ns, stop_ns, stats=None, reorder_buffer=32):
+        calls.append(reorder_buffer)
+        if reorder_buffer is not None:
+            yield T0, np.zeros((2, 2), np.uint8)
+            raise bags.ReorderOverflow("bag", "topic /c message 9", T0 - 1, "late")
+        stats.update(kept=0)
+        return
+
+    monkeypatch.setattr(stages, "iter_images", fake_iter)
+
+    class Cam:
+        width = height = 2
+
+    class Cal:
+        camera = Cam()
+        camera_time_offset_s = 0.0
+
+    class Plan:
+        class flight:
+            calibration, bags, gps_week, leap_seconds = "c", ["b"], 2300, 18
+            topics = {"ant1": type("T", (), {"image": "/c"})}
+            processing = type("P", (), {"track_reset_s": 1.0, "range_max_gap_s": 0.1})
+        chunks = [(T0, T0 + 10 * DT)]
+
+    monkeypatch.setattr(stages, "load_calibration", lambda _: {"ant1": Cal()})
+    monkeypatch.setattr(stages, "read_h5", lambda _: {})
+    monkeypatch.setattr(stages, "load_nominal", lambda _: None)
+    written = {}
+    monkeypatch.setattr(stages, "write_h5", lambda path, ds, attrs: written.update(ds=ds, attrs=attrs))
+    stages.measure_chunk(Plan, "ant1", 0, "r", "n", tmp_path / "out.h5")
+    assert calls == [bags.REORDER_BUFFER, None]
+    assert written["ds"]["/stamp_ns"][0].size == 0  # the first pass's frame was discarded

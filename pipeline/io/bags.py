@@ -12,12 +12,16 @@ filter, widened by `RECEIVE_MARGIN_NS` on both sides (so a message is found as l
 its receive time is within 2 s of its stamp).
 
 Ordering: messages may be stored out of stamp order and may repeat. `iter_images`
-streams in two passes: pass 1 reads only the stamps (parsed from the first bytes of the
-serialized message, no image decoding) and builds the index of messages to yield; pass 2
-reads the messages again in storage order, decodes the selected ones and yields them in
-stamp order, holding back only images that arrived before their turn (memory bounded by
-the out-of-orderness of the recording). Of several messages with the same stamp only the
-first in storage order is kept. Counts go into the optional ``stats`` dict.
+reads the recording once: each serialized message's stamp is parsed from its first bytes,
+the message (raw bytes, not yet decoded) goes into a heap of at most `REORDER_BUFFER`
+messages, and the earliest is decoded and yielded when the heap is full, so a message may
+be stored up to `REORDER_BUFFER` messages after its successors. One that arrives later
+than that (earlier than an image already yielded) cannot be put in order any more: the
+iterator raises `ReorderOverflow`, and the caller restarts with ``reorder_buffer=None``,
+the two-pass path (pass 1 reads only the stamps and builds the index, pass 2 reads again,
+decodes the selected messages and yields them in stamp order). Both paths yield the same
+images and fill ``stats`` with the same counts. Of several messages with the same stamp
+only the first in storage order is kept.
 
 Writing (`BagWriter`, for the simulator and tests): ``kind`` is ``"ros1"``,
 ``"ros2-sqlite3"`` or ``"ros2-mcap"``; `BagWriter.new_part` starts a new split part.
@@ -25,6 +29,7 @@ Writing (`BagWriter`, for the simulator and tests): ``kind`` is ``"ros1"``,
 
 from __future__ import annotations
 
+import heapq
 import struct
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -44,7 +49,7 @@ from pipeline.errors import InputError
 __all__ = [
     "RECEIVE_MARGIN_NS", "IMAGE_TYPE", "COMPRESSED_IMAGE_TYPE", "RANGE_TYPE", "BAG_KINDS",
     "RangeSeries", "list_topics", "iter_images", "read_ranges", "BagWriter",
-    "decode_image",
+    "decode_image", "REORDER_BUFFER", "ReorderOverflow",
 ]
 
 #: Margin by which the receive-time prefilter is widened around [start_ns, stop_ns), ns.
@@ -53,6 +58,8 @@ IMAGE_TYPE = "sensor_msgs/msg/Image"
 COMPRESSED_IMAGE_TYPE = "sensor_msgs/msg/CompressedImage"
 RANGE_TYPE = "sensor_msgs/msg/Range"
 BAG_KINDS = ("ros1", "ros2-sqlite3", "ros2-mcap")
+#: Messages held back by the single-pass `iter_images` to put images in stamp order.
+REORDER_BUFFER = 32
 _NS = 1_000_000_000
 
 
@@ -198,6 +205,15 @@ def decode_image(msg, msgtype: str, *, bag="<bag>", topic="<topic>") -> np.ndarr
     raise InputError(bag, f"topic {topic}", msgtype, "not an image message type")
 
 
+class ReorderOverflow(InputError):
+    """An image is stored later than the reorder buffer allows; restart two-pass.
+
+    Raised by `iter_images` (single pass) after it has yielded images; the images yielded so
+    far are a wrong prefix. ``iter_images(..., reorder_buffer=None)`` reads the recording
+    twice and is exact for any order.
+    """
+
+
 def _index(reader, conns, is2, start_ns, stop_ns, stats):
     """Pass 1: (position in storage order, stamp) of messages to keep, sorted by stamp."""
     lo = None if start_ns is None else int(start_ns) - RECEIVE_MARGIN_NS
@@ -230,7 +246,8 @@ def _index(reader, conns, is2, start_ns, stop_ns, stats):
 
 
 def iter_images(paths, topic: str, start_ns: int | None = None, stop_ns: int | None = None,
-                stats: dict | None = None) -> Iterator[tuple[int, np.ndarray]]:
+                stats: dict | None = None, reorder_buffer: int | None = REORDER_BUFFER,
+                ) -> Iterator[tuple[int, np.ndarray]]:
     """Images of one topic in stamp order, duplicates dropped.
 
     Parameters
@@ -242,24 +259,95 @@ def iter_images(paths, topic: str, start_ns: int | None = None, stop_ns: int | N
     start_ns, stop_ns : int, optional
         Keep images with ``start_ns <= header.stamp < stop_ns`` (Unix ns, UTC).
     stats : dict, optional
-        Filled (when the iterator starts) with ``messages`` (read in the widened
-        receive-time window), ``outside_window``, ``out_of_order`` (stored with a stamp
-        earlier than a previous one), ``duplicates`` (same stamp as a kept one, dropped)
-        and ``kept``.
+        Filled with ``messages`` (read in the widened receive-time window),
+        ``outside_window``, ``out_of_order`` (stored with a stamp earlier than a previous
+        one), ``duplicates`` (same stamp as a kept one, dropped) and ``kept``: when the
+        iterator is exhausted (single pass) or when it starts (two-pass).
+    reorder_buffer : int or None
+        Single pass holding back at most this many raw messages (module docstring);
+        None: the two-pass path, exact for any storage order.
 
     Yields
     ------
     stamp_ns : int
         ``header.stamp`` in ns since the Unix epoch (exact integer).
     image : numpy.ndarray, (height, width) uint8 or uint16
+        A view of the message bytes where the layout allows (no copy).
 
     Raises
     ------
     InputError
         Missing topic or no messages (lists the available topics), wrong message
         type, unsupported encoding or format (names bag, topic, stamp, encoding).
+    ReorderOverflow
+        Single pass only: an image stored more than `reorder_buffer` messages late.
     """
     paths = _as_paths(paths)
+    if reorder_buffer is None:
+        yield from _iter_two_pass(paths, topic, start_ns, stop_ns, stats)
+        return
+    k_max = int(reorder_buffer)
+    if k_max < 1:
+        raise ValueError(f"reorder_buffer: expected an integer >= 1 or None, got {reorder_buffer!r}")
+    label = _label(paths)
+    with _open(paths) as reader:
+        conns = _connections(reader, paths, topic, (IMAGE_TYPE, COMPRESSED_IMAGE_TYPE))
+        is2 = reader.is2
+        lo = None if start_ns is None else int(start_ns) - RECEIVE_MARGIN_NS
+        hi = None if stop_ns is None else int(stop_ns) + RECEIVE_MARGIN_NS
+        s_lo = None if start_ns is None else int(start_ns)
+        s_hi = None if stop_ns is None else int(stop_ns)
+        n_msg = n_out = n_ooo = n_dup = n_kept = 0
+        latest = None
+        last = None  # stamp of the last image yielded
+        heap: list = []  # (stamp, storage position, connection, raw)
+
+        def emit(item):
+            conn, raw = item[2], item[3]
+            msg = reader.deserialize(memoryview(raw), conn.msgtype)
+            return item[0], decode_image(msg, conn.msgtype, bag=label, topic=topic)
+
+        for pos, (conn, _, raw) in enumerate(reader.messages(connections=conns, start=lo, stop=hi)):
+            s = _raw_stamp_ns(raw, is2)
+            n_msg += 1
+            if latest is not None and s < latest:
+                n_ooo += 1
+            latest = s if latest is None or s > latest else latest
+            if (s_lo is not None and s < s_lo) or (s_hi is not None and s >= s_hi):
+                n_out += 1
+                continue
+            if last is not None and s <= last:
+                if s == last:  # the first in storage order was yielded already
+                    n_dup += 1
+                    continue
+                raise ReorderOverflow(label, f"topic {topic} message {pos}", s,
+                                      f"stored after the image of stamp {last} was yielded, more "
+                                      f"than the reorder buffer ({k_max} messages) allows",
+                                      fix="read with reorder_buffer=None (two passes)")
+            heapq.heappush(heap, (s, pos, conn, raw))
+            if len(heap) > k_max:
+                item = heapq.heappop(heap)
+                if item[0] == last:
+                    n_dup += 1
+                    continue
+                last = item[0]
+                n_kept += 1
+                yield emit(item)
+        while heap:
+            item = heapq.heappop(heap)
+            if item[0] == last:
+                n_dup += 1
+                continue
+            last = item[0]
+            n_kept += 1
+            yield emit(item)
+    if stats is not None:
+        stats.update(messages=n_msg, outside_window=n_out, out_of_order=n_ooo, duplicates=n_dup,
+                     kept=n_kept)
+
+
+def _iter_two_pass(paths, topic, start_ns, stop_ns, stats):
+    """The exact two-pass path of `iter_images` (module docstring)."""
     label = _label(paths)
     with _open(paths) as reader:
         conns = _connections(reader, paths, topic, (IMAGE_TYPE, COMPRESSED_IMAGE_TYPE))
@@ -275,7 +363,7 @@ def iter_images(paths, topic: str, start_ns: int | None = None, stop_ns: int | N
             r = rank.get(pos)
             if r is None:
                 continue
-            msg = reader.deserialize(raw, conn.msgtype)
+            msg = reader.deserialize(memoryview(raw), conn.msgtype)
             s = _stamp_ns(msg)
             if s != int(keep_st[r]):  # the two passes must see the same messages
                 raise RuntimeError(f"bag re-read mismatch at message {pos}: {s} != {keep_st[r]}")
