@@ -102,11 +102,14 @@ class Spots:
 
     def select(self, idx):
         """Rows ``idx`` (index array or boolean mask) as a new Spots."""
-        return Spots(**{f.name: getattr(self, f.name)[idx] for f in fields(self)})
+        return Spots(**{name: getattr(self, name)[idx] for name in _FIELDS})
 
 
 # ---------------------------------------------------------------------------------------------
 # input checks and background
+
+_FIELDS = tuple(f.name for f in fields(Spots))
+
 
 def _check_image(image):
     image = np.asarray(image)
@@ -166,10 +169,17 @@ def _gather(image, cu, cv, h):
     x = np.arange(-h, h + 1)
     uu = cu[:, None] + x[None, :]
     vv = cv[:, None] + x[None, :]
-    iu = (uu >= 0) & (uu < W)
-    iv = (vv >= 0) & (vv < H)
-    win = image[np.clip(vv, 0, H - 1)[:, :, None], np.clip(uu, 0, W - 1)[:, None, :]]
-    inside = iv[:, :, None] & iu[:, None, :]
+    n = 2 * h + 1
+    if cu.min() >= h and cv.min() >= h and cu.max() < W - h and cv.max() < H - h:
+        # every window inside the image (the usual case): no clipping, no mask to build
+        win = image[vv[:, :, None], uu[:, None, :]]
+        inside = np.ones((len(cu), n, n), bool)
+    else:
+        iu = (uu >= 0) & (uu < W)
+        iv = (vv >= 0) & (vv < H)
+        win = image[np.minimum(np.maximum(vv, 0), H - 1)[:, :, None],
+                    np.minimum(np.maximum(uu, 0), W - 1)[:, None, :]]
+        inside = iv[:, :, None] & iu[:, None, :]
     return win.astype(np.float64), inside, x.astype(np.float64)
 
 
@@ -185,30 +195,41 @@ def _centroid(sig, w, x):
 
 def _moment_sigma(sig, w, x, du, dv):
     """Second-moment Gaussian sigma (px) of the positive part of sig about (du, dv)."""
-    p = np.clip(sig, 0.0, None) * w
+    p = np.maximum(sig, 0.0) * w
     tot = p.sum(axis=(1, 2))
     r2 = (x[None, None, :] - du[:, None, None]) ** 2 + (x[None, :, None] - dv[:, None, None]) ** 2
     with np.errstate(invalid="ignore", divide="ignore"):
         m2 = (p * r2).sum(axis=(1, 2)) / tot
-    return np.sqrt(np.clip(0.5 * m2 - 1.0 / 12.0, 0.09, None))  # minus the pixel box
+    return np.sqrt(np.maximum(0.5 * m2 - 1.0 / 12.0, 0.09))  # minus the pixel box
 
 
 def _windowed_centroid(sig, w, x, du, dv, s, n_iter=12):
-    """Iterative Gaussian-weighted centroid (SExtractor XWIN): weight sigma = s (M,)."""
+    """Iterative Gaussian-weighted centroid (SExtractor XWIN): weight sigma = s (M,).
+
+    The circular Gaussian weight is separable, ``g = gv (rows) x gu (columns)``, so each
+    iteration works on (M, n) profiles: one product of the windows with the column weights
+    and a few row-vector operations (about a third of the numpy calls and of the arithmetic
+    of forming the (M, n, n) weight). Stops when every step is below 1e-5 px.
+    """
     h = x[-1]
-    for _ in range(n_iter):
-        g = np.exp(-((x[None, None, :] - du[:, None, None]) ** 2
-                     + (x[None, :, None] - dv[:, None, None]) ** 2) / (2.0 * s[:, None, None] ** 2))
-        gw = g * w * sig
-        tot = gw.sum(axis=(1, 2))
-        with np.errstate(invalid="ignore", divide="ignore"):
-            ddu = 2.0 * (gw.sum(axis=1) * (x[None, :] - du[:, None])).sum(axis=1) / tot
-            ddv = 2.0 * (gw.sum(axis=2) * (x[None, :] - dv[:, None])).sum(axis=1) / tot
-        ok = np.isfinite(ddu) & np.isfinite(ddv)
-        du = np.clip(np.where(ok, du + ddu, du), -h, h)
-        dv = np.clip(np.where(ok, dv + ddv, dv), -h, h)
-        if np.all(~ok | ((np.abs(ddu) < 1e-5) & (np.abs(ddv) < 1e-5))):
-            break
+    a = sig * w
+    inv2s2 = -0.5 / (s * s)[:, None]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        for _ in range(n_iter):
+            xu = x[None, :] - du[:, None]
+            xv = x[None, :] - dv[:, None]
+            gu = np.exp(xu * xu * inv2s2)
+            gv = np.exp(xv * xv * inv2s2)
+            col = np.matmul(a, np.stack([gu, gu * xu], axis=2))  # (M, n rows, 2)
+            row = np.matmul(gv[:, None, :], col)[:, 0, :]  # (M, 2): sum g a, sum g a (x - du)
+            tot = row[:, 0]
+            ddu = 2.0 * row[:, 1] / tot
+            ddv = 2.0 * np.einsum("mi,mi->m", gv * xv, col[:, :, 0]) / tot
+            ok = np.isfinite(ddu) & np.isfinite(ddv)
+            du = np.minimum(np.maximum(np.where(ok, du + ddu, du), -h), h)
+            dv = np.minimum(np.maximum(np.where(ok, dv + ddv, dv), -h), h)
+            if not np.any(ok & ((np.abs(ddu) >= 1e-5) | (np.abs(ddv) >= 1e-5))):
+                break
     return du, dv
 
 
@@ -309,10 +330,10 @@ def _measure(image, cu, cv, h, bg, noise, sat_dn, method, threshold_sigma):
     area = np.sum(inside & (sig > threshold_sigma * noise[:, None, None]), axis=(1, 2))
     du, dv, tot = _centroid(sig, w_all, x)
     ok0 = np.isfinite(du) & np.isfinite(dv) & (tot > 0)
-    du = np.where(ok0, np.clip(du, -h, h), 0.0)
-    dv = np.where(ok0, np.clip(dv, -h, h), 0.0)
+    du = np.where(ok0, np.minimum(np.maximum(du, -h), h), 0.0)
+    dv = np.where(ok0, np.minimum(np.maximum(dv, -h), h), 0.0)
     s = _moment_sigma(sig, w_all, x, du, dv)
-    s = np.where(np.isfinite(s), np.clip(s, 0.5, h / 1.5), 1.0)
+    s = np.where(np.isfinite(s), np.minimum(np.maximum(s, 0.5), h / 1.5), 1.0)
     flux = tot
     if method == "centroid":
         pass
@@ -342,7 +363,7 @@ def _measure(image, cu, cv, h, bg, noise, sat_dn, method, threshold_sigma):
 def _half_size(area_px):
     """Centring-window half size from the thresholded area: threshold radius + 2 px."""
     r = np.sqrt(np.maximum(area_px, 1) / math.pi)
-    return np.clip(np.ceil(r).astype(np.int64) + 2, _H_MIN, _H_MAX)
+    return np.minimum(np.maximum(np.ceil(r).astype(np.int64) + 2, _H_MIN), _H_MAX)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -371,8 +392,8 @@ def _search_windows(image, cu, cv, hs, bg, noise, threshold_sigma, min_area_px, 
     res = _measure(image, pu, pv, h, bg[found], noise[found], sat_dn, method, threshold_sigma)
     res = Spots(**res)
     res.area_px = area[found]
-    for f in fields(Spots):
-        getattr(out, f.name)[found] = getattr(res, f.name)
+    for name in _FIELDS:
+        getattr(out, name)[found] = getattr(res, name)
     return out
 
 
@@ -453,8 +474,8 @@ def detect_spots(image, *, max_spots=16, threshold_sigma=5.0, min_area_px=3, roi
         res = _search_windows(image, cu[idx], cv[idx], int(hv), np.full(len(idx), bg),
                               np.full(len(idx), noise), threshold_sigma, min_area_px, sat_dn,
                               method)
-        for fl in fields(Spots):
-            getattr(out, fl.name)[idx] = getattr(res, fl.name)
+        for name in _FIELDS:
+            getattr(out, name)[idx] = getattr(res, name)
     out = out.select(np.flatnonzero(out.valid))
     out = out.select(np.argsort(-out.area_px, kind="stable"))
     # Two components of one spot find the same peak: keep the first (largest) of any pair
@@ -519,8 +540,10 @@ def detect_in_windows(image, centres_uv_px, half_size_px, *, threshold_sigma=5.0
     sat_dn = _saturation_dn(image, saturation_dn)
     res = _search_windows(image, cu, cv, hs, bg, noise, threshold_sigma, min_area_px, sat_dn,
                           method)
-    for f in fields(Spots):
-        getattr(out, f.name)[idx] = getattr(res, f.name)
+    if len(idx) == K:
+        return res
+    for name in _FIELDS:
+        getattr(out, name)[idx] = getattr(res, name)
     return out
 
 
