@@ -30,3 +30,7 @@ run: venv
 
 clean:
 	rm -rf outputs/*/ .snakemake
+
+# Benchmark suite of issue 4 (not part of make test): outputs/bench/bench.{json,md}, ~15 min on 2 cores.
+bench: venv
+	$(PY) -m pipeline.bench --out outputs/bench
