@@ -136,3 +136,22 @@ def test_variant_inputs_ros1_split_png_week_crossing(variant_flight):
     assert s["valid"] > 0.9 * s["pulses"]
     assert 0.7 <= s["length_error_over_sigma_rms"] <= 1.4
     assert 0.7 <= s["roll_error_over_sigma_rms"] <= 1.4
+
+
+def test_products_open_in_xarray_with_named_dimensions(small_flight):
+    xr = pytest.importorskip("xarray")
+    sim, out = small_flight
+    b = xr.open_dataset(out / "baseline.h5", engine="h5netcdf", group="baseline")
+    assert b["vector_body"].dims == ("pulses", "xyz")
+    assert b["length"].dims == ("pulses",)
+    assert b["length"].attrs["units"] == "m"
+    q = xr.open_dataset(out / "baseline.h5", engine="h5netcdf", group="antenna1")
+    assert q["attitude_ned"].dims == ("pulses", "xyzw")
+    p = xr.open_dataset(out / "baseline.h5", engine="h5netcdf", group="pulse", decode_times=False)
+    assert p["time"].attrs["time_scale"] == "GPS"
+    o = xr.open_dataset(out / "trajectories.h5", engine="h5netcdf", group="antenna2/orbit", decode_times=False)
+    assert o["position"].dims == ("time", "xyz") and "time" in o.coords
+    a = xr.open_dataset(out / "trajectories.h5", engine="h5netcdf", group="antenna2/attitude")
+    assert a["quaternions"].dims == ("time", "wxyz")
+    # CF time decoding of the trajectory epochs works
+    assert np.issubdtype(a["time"].dtype, np.datetime64)

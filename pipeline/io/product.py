@@ -35,6 +35,7 @@ _BASELINE_META = {
 def root_attributes(flight_id: str, gps_week: int, provenance: dict) -> dict:
     """ICD root attributes. ``provenance`` must be JSON-serialisable and deterministic."""
     return {
+        "Conventions": "CF-1.8",
         "product_version": PRODUCT_VERSION,
         "software_version": __version__,
         "flight_id": flight_id,
@@ -57,7 +58,11 @@ def write_baseline(path, arrays: dict, t_gps_s, index, gps_week: int, root_attrs
         "units": "1", "description": "false where any input needed for the pulse is missing or unusable; then every float in the row is NaN"})
     ds["/quality/flags"] = (np.asarray(arrays["/quality/flags"], np.uint32), {
         "units": "1", "description": "bit mask of reasons, see the bit_* attributes", **flag_attributes()})
-    write_h5(path, ds, root_attrs)
+    # named dimensions for netCDF readers: rows are pulses, columns xyz or quaternion xyzw
+    columns = {3: "xyz", 4: "xyzw"}
+    dims = {name: ("pulses",) if np.ndim(arr) == 1 else ("pulses", columns[np.shape(arr)[1]])
+            for name, (arr, _) in ds.items()}
+    write_h5(path, ds, {**root_attrs, "title": "dynamic interferometric baseline per radar pulse"}, dims)
 
 
 def write_trajectories(path, traj: dict, t_gps_s, gps_week: int, leap_seconds: int, root_attrs: dict) -> None:
@@ -75,4 +80,10 @@ def write_trajectories(path, traj: dict, t_gps_s, gps_week: int, leap_seconds: i
         ds[f"/antenna{k}/attitude/time"] = (t_rel, tattrs)
         q = tr["quat_xyzw"][:, [3, 0, 1, 2]]
         ds[f"/antenna{k}/attitude/quaternions"] = (q, {"units": "1", "description": f"quaternion (w, x, y, z), scalar first, of R_ecef_ant{k}"})
-    write_h5(path, ds, root_attrs)
+    dims = {}
+    for k in (1, 2):
+        o, a = f"/antenna{k}/orbit", f"/antenna{k}/attitude"
+        dims.update({f"{o}/time": (f"{o}/time",), f"{o}/position": (f"{o}/time", "xyz"),
+                     f"{o}/velocity": (f"{o}/time", "xyz"), f"{a}/time": (f"{a}/time",),
+                     f"{a}/quaternions": (f"{a}/time", "wxyz")})
+    write_h5(path, ds, {**root_attrs, "title": "antenna trajectories at the POS epochs"}, dims)
