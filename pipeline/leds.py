@@ -53,6 +53,10 @@ __all__ = ["Spots", "detect_spots", "detect_in_windows", "estimate_background", 
 METHODS = ("windowed_centroid", "gauss_fit", "centroid")
 _NOISE_FLOOR_DN = 1.0 / math.sqrt(12.0)  # quantisation noise of a noiseless integer image
 _H_MIN, _H_MAX = 3, 15  # half-size limits of the centring window, px
+#: The windowed centroid stops when every step is below this, px: 0.3 % of the CRB of the
+#: paper-like spots (0.035 px), so it adds nothing measurable to the centre error (1e-5 took
+#: two more iterations for the same std/CRB).
+_XWIN_TOL_PX = 1e-4
 
 
 @dataclass
@@ -126,9 +130,22 @@ def _saturation_dn(image, saturation_dn):
     return dmax if saturation_dn is None else min(int(saturation_dn), dmax)
 
 
+def _median_last(x, axis=-1, keepdims=True):
+    """np.median over the last axis (same values: the mean of the two middle elements for an
+    even count), by one np.partition without np.median's generic overhead."""
+    n = x.shape[-1]
+    k = n // 2
+    if n % 2:
+        return np.partition(x, k, axis=-1)[..., k:k + 1]
+    p = np.partition(x, (k - 1, k), axis=-1)
+    return (p[..., k - 1:k] + p[..., k:k + 1]) / 2.0
+
+
 def _clipped_mean_std(x, axis=-1):
     """Mean and std of x (float, NaN = missing) after clipping at median +- 4 x 1.4826 MAD."""
-    med_f = np.nanmedian if np.isnan(x).any() else np.median  # nanmedian is slow
+    med_f = np.nanmedian if np.isnan(x).any() else _median_last  # nanmedian is slow
+    if med_f is _median_last and axis not in (-1, x.ndim - 1):
+        med_f = np.median
     med = med_f(x, axis=axis, keepdims=True)
     mad = 1.4826 * med_f(np.abs(x - med), axis=axis, keepdims=True)
     lim = np.maximum(4.0 * mad, 1.0)  # >= 1 DN so integer data keep their neighbours
@@ -171,9 +188,10 @@ def _gather(image, cu, cv, h):
     vv = cv[:, None] + x[None, :]
     n = 2 * h + 1
     if cu.min() >= h and cv.min() >= h and cu.max() < W - h and cv.max() < H - h:
-        # every window inside the image (the usual case): no clipping, no mask to build
+        # every window inside the image (the usual case): no clipping; `inside` is a
+        # read-only broadcast of True (callers test ``inside.all()`` cheaply via _ALL_INSIDE)
         win = image[vv[:, :, None], uu[:, None, :]]
-        inside = np.ones((len(cu), n, n), bool)
+        inside = _all_inside(len(cu), n)
     else:
         iu = (uu >= 0) & (uu < W)
         iv = (vv >= 0) & (vv < H)
@@ -181,6 +199,23 @@ def _gather(image, cu, cv, h):
                     np.minimum(np.maximum(uu, 0), W - 1)[:, None, :]]
         inside = iv[:, :, None] & iu[:, None, :]
     return win.astype(np.float64), inside, x.astype(np.float64)
+
+
+_ALL_INSIDE: dict = {}
+
+
+def _all_inside(m, n):
+    """(m, n, n) True, shared and read-only (a window wholly inside the image)."""
+    a = _ALL_INSIDE.get((m, n))
+    if a is None:
+        a = np.ones((m, n, n), bool)
+        a.flags.writeable = False
+        _ALL_INSIDE[(m, n)] = a
+    return a
+
+
+def _is_all_inside(inside):
+    return _ALL_INSIDE.get(inside.shape) is inside
 
 
 def _centroid(sig, w, x):
@@ -203,32 +238,37 @@ def _moment_sigma(sig, w, x, du, dv):
     return np.sqrt(np.maximum(0.5 * m2 - 1.0 / 12.0, 0.09))  # minus the pixel box
 
 
-def _windowed_centroid(sig, w, x, du, dv, s, n_iter=12):
+def _windowed_centroid(sig, w, x, du, dv, s, n_iter=12, tol_px=_XWIN_TOL_PX):
     """Iterative Gaussian-weighted centroid (SExtractor XWIN): weight sigma = s (M,).
 
     The circular Gaussian weight is separable, ``g = gv (rows) x gu (columns)``, so each
     iteration works on (M, n) profiles: one product of the windows with the column weights
-    and a few row-vector operations (about a third of the numpy calls and of the arithmetic
-    of forming the (M, n, n) weight). Stops when every step is below 1e-5 px.
+    and a few row-vector operations, instead of forming the (M, n, n) weight. Stops when
+    every step is below ``tol_px``.
     """
     h = x[-1]
+    M, n = sig.shape[0], x.size
     a = sig * w
-    inv2s2 = -0.5 / (s * s)[:, None]
+    inv2s2 = (-0.5 / (s * s))[None, :, None]
+    xx = np.broadcast_to(x, (2, M, n))
+    c = np.empty((2, M))
+    rhs = np.empty((M, n, 2))
     with np.errstate(invalid="ignore", divide="ignore"):
         for _ in range(n_iter):
-            xu = x[None, :] - du[:, None]
-            xv = x[None, :] - dv[:, None]
-            gu = np.exp(xu * xu * inv2s2)
-            gv = np.exp(xv * xv * inv2s2)
-            col = np.matmul(a, np.stack([gu, gu * xu], axis=2))  # (M, n rows, 2)
-            row = np.matmul(gv[:, None, :], col)[:, 0, :]  # (M, 2): sum g a, sum g a (x - du)
+            c[0], c[1] = du, dv
+            xr = xx - c[:, :, None]                      # (2, M, n): x - du, x - dv
+            g = np.exp(xr * xr * inv2s2)                 # gu, gv
+            rhs[:, :, 0] = g[0]
+            np.multiply(g[0], xr[0], out=rhs[:, :, 1])
+            col = np.matmul(a, rhs)                      # (M, n rows, 2)
+            row = np.matmul(g[1][:, None, :], col)[:, 0, :]
             tot = row[:, 0]
             ddu = 2.0 * row[:, 1] / tot
-            ddv = 2.0 * np.einsum("mi,mi->m", gv * xv, col[:, :, 0]) / tot
+            ddv = 2.0 * np.einsum("mi,mi,mi->m", g[1], xr[1], col[:, :, 0]) / tot
             ok = np.isfinite(ddu) & np.isfinite(ddv)
             du = np.minimum(np.maximum(np.where(ok, du + ddu, du), -h), h)
             dv = np.minimum(np.maximum(np.where(ok, dv + ddv, dv), -h), h)
-            if not np.any(ok & ((np.abs(ddu) >= 1e-5) | (np.abs(ddv) >= 1e-5))):
+            if not np.any(ok & ((np.abs(ddu) >= tol_px) | (np.abs(ddv) >= tol_px))):
                 break
     return du, dv
 
@@ -323,11 +363,13 @@ def _measure(image, cu, cv, h, bg, noise, sat_dn, method, threshold_sigma):
     bg, noise (M,) DN. Returns a dict of (M,) arrays (uv_px (M, 2)).
     """
     win, inside, x = _gather(image, cu, cv, h)
-    sat = (win >= sat_dn) & inside
+    full = _is_all_inside(inside)
+    sat = (win >= sat_dn) if full else (win >= sat_dn) & inside
     w_all = inside.astype(np.float64)
     sig = win - bg[:, None, None]
-    peak = np.where(inside, win, -np.inf).max(axis=(1, 2))
-    area = np.sum(inside & (sig > threshold_sigma * noise[:, None, None]), axis=(1, 2))
+    peak = win.max(axis=(1, 2)) if full else np.where(inside, win, -np.inf).max(axis=(1, 2))
+    above = sig > threshold_sigma * noise[:, None, None]
+    area = np.sum(above if full else inside & above, axis=(1, 2))
     du, dv, tot = _centroid(sig, w_all, x)
     ok0 = np.isfinite(du) & np.isfinite(dv) & (tot > 0)
     du = np.where(ok0, np.minimum(np.maximum(du, -h), h), 0.0)
@@ -356,7 +398,8 @@ def _measure(image, cu, cv, h, bg, noise, sat_dn, method, threshold_sigma):
     uv = np.stack([cu + du, cv + dv], axis=1)
     uv[~valid] = np.nan
     return dict(uv_px=uv, flux_dn=flux, peak_dn=peak, size_px=s, area_px=area,
-                saturated=sat.any(axis=(1, 2)), border=~inside.all(axis=(1, 2)),
+                saturated=sat.any(axis=(1, 2)),
+                border=np.zeros(len(cu), bool) if full else ~inside.all(axis=(1, 2)),
                 snr=(peak - bg) / noise, background_dn=bg, noise_dn=noise, valid=valid)
 
 
@@ -369,21 +412,25 @@ def _half_size(area_px):
 # ---------------------------------------------------------------------------------------------
 # public API
 
-def _search_windows(image, cu, cv, hs, bg, noise, threshold_sigma, min_area_px, sat_dn, method):
+def _search_windows(image, cu, cv, hs, bg, noise, threshold_sigma, min_area_px, sat_dn, method,
+                    gathered=None):
     """Find the brightest spot in each (2 hs + 1)^2 window at integer (cu, cv) and centre it.
 
     bg, noise (M,) DN. Returns Spots with M rows (invalid where fewer than min_area_px
     pixels are above threshold).
     """
     M = len(cu)
-    out = Spots.invalid(M)
-    win, inside, _ = _gather(image, cu, cv, hs)
-    above = inside & (win > (bg + threshold_sigma * noise)[:, None, None])
-    area = above.sum(axis=(1, 2))
+    win, inside, _ = _gather(image, cu, cv, hs) if gathered is None else gathered
+    full = _is_all_inside(inside)
+    above = win > (bg + threshold_sigma * noise)[:, None, None]
+    area = (above if full else inside & above).sum(axis=(1, 2))
     found = np.flatnonzero(area >= min_area_px)
     if len(found) == 0:
-        return out
-    k = np.argmax(np.where(inside[found], win[found], -np.inf).reshape(len(found), -1), axis=1)
+        return Spots.invalid(M)
+    if len(found) == M:
+        k = np.argmax((win if full else np.where(inside, win, -np.inf)).reshape(M, -1), axis=1)
+    else:
+        k = np.argmax(np.where(inside[found], win[found], -np.inf).reshape(len(found), -1), axis=1)
     n = 2 * hs + 1
     pu = cu[found] + k % n - hs
     pv = cv[found] + k // n - hs
@@ -392,6 +439,9 @@ def _search_windows(image, cu, cv, hs, bg, noise, threshold_sigma, min_area_px, 
     res = _measure(image, pu, pv, h, bg[found], noise[found], sat_dn, method, threshold_sigma)
     res = Spots(**res)
     res.area_px = area[found]
+    if len(found) == M:
+        return res
+    out = Spots.invalid(M)
     for name in _FIELDS:
         getattr(out, name)[found] = getattr(res, name)
     return out
@@ -517,34 +567,50 @@ def detect_in_windows(image, centres_uv_px, half_size_px, *, threshold_sigma=5.0
     if hs < 2:
         raise ValueError(f"half_size_px: expected an integer >= 2, got {half_size_px!r}")
     K = len(c)
-    out = Spots.invalid(K)
     H, W = image.shape
-    fin = np.all(np.isfinite(c), axis=1)
     with np.errstate(invalid="ignore"):
-        fin &= ((c[:, 0] > -hs) & (c[:, 0] < W - 1 + hs) & (c[:, 1] > -hs)
-                & (c[:, 1] < H - 1 + hs))
+        fin = ((c[:, 0] > -hs) & (c[:, 0] < W - 1 + hs) & (c[:, 1] > -hs)
+               & (c[:, 1] < H - 1 + hs))  # False for NaN
     idx = np.flatnonzero(fin)
     if len(idx) == 0 or image.size == 0:
-        return out
+        return Spots.invalid(K)
     cu = np.rint(c[idx, 0]).astype(np.int64)
     cv = np.rint(c[idx, 1]).astype(np.int64)
-    win, inside, _ = _gather(image, cu, cv, hs)
-    ring = np.zeros(win.shape[1:], bool)
-    ring[[0, -1], :] = True
-    ring[:, [0, -1]] = True
-    border_px = np.where(inside, win, np.nan)[:, ring]
-    with np.errstate(all="ignore"), warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)
-        bg, noise = _clipped_mean_std(border_px, axis=1)
-    bg = np.where(np.isfinite(bg), bg, 0.0)
+    gathered = _gather(image, cu, cv, hs)
+    win, inside, _ = gathered
+    ring = _ring(2 * hs + 1)
+    if _is_all_inside(inside):
+        bg, noise = _clipped_mean_std(win[:, ring], axis=1)
+    else:
+        border_px = np.where(inside, win, np.nan)[:, ring]
+        with np.errstate(all="ignore"), warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            bg, noise = _clipped_mean_std(border_px, axis=1)
+        bg = np.where(np.isfinite(bg), bg, 0.0)
     sat_dn = _saturation_dn(image, saturation_dn)
-    res = _search_windows(image, cu, cv, hs, bg, noise, threshold_sigma, min_area_px, sat_dn,
-                          method)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        res = _search_windows(image, cu, cv, hs, bg, noise, threshold_sigma, min_area_px, sat_dn,
+                              method, gathered)
     if len(idx) == K:
         return res
+    out = Spots.invalid(K)
     for name in _FIELDS:
         getattr(out, name)[idx] = getattr(res, name)
     return out
+
+
+_RINGS: dict = {}
+
+
+def _ring(n):
+    """(n, n) bool, True on the border pixels of an n x n window."""
+    r = _RINGS.get(n)
+    if r is None:
+        r = np.zeros((n, n), bool)
+        r[[0, -1], :] = True
+        r[:, [0, -1]] = True
+        _RINGS[n] = r
+    return r
 
 
 # ---------------------------------------------------------------------------------------------
