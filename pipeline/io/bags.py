@@ -214,10 +214,10 @@ class ReorderOverflow(InputError):
     """
 
 
-def _index(reader, conns, is2, start_ns, stop_ns, stats):
+def _index(reader, conns, is2, start_ns, stop_ns, stats, margin=(RECEIVE_MARGIN_NS, RECEIVE_MARGIN_NS)):
     """Pass 1: (position in storage order, stamp) of messages to keep, sorted by stamp."""
-    lo = None if start_ns is None else int(start_ns) - RECEIVE_MARGIN_NS
-    hi = None if stop_ns is None else int(stop_ns) + RECEIVE_MARGIN_NS
+    lo = None if start_ns is None else int(start_ns) - int(margin[0])
+    hi = None if stop_ns is None else int(stop_ns) + int(margin[1])
     stamps = []
     n_ooo = 0
     latest = None
@@ -247,6 +247,7 @@ def _index(reader, conns, is2, start_ns, stop_ns, stats):
 
 def iter_images(paths, topic: str, start_ns: int | None = None, stop_ns: int | None = None,
                 stats: dict | None = None, reorder_buffer: int | None = REORDER_BUFFER,
+                receive_margin_ns: tuple[int, int] = (RECEIVE_MARGIN_NS, RECEIVE_MARGIN_NS),
                 ) -> Iterator[tuple[int, np.ndarray]]:
     """Images of one topic in stamp order, duplicates dropped.
 
@@ -266,6 +267,11 @@ def iter_images(paths, topic: str, start_ns: int | None = None, stop_ns: int | N
     reorder_buffer : int or None
         Single pass holding back at most this many raw messages (module docstring);
         None: the two-pass path, exact for any storage order.
+    receive_margin_ns : (before, after) ints
+        The receive-time prefilter reads ``[start_ns - before, stop_ns + after)``. Every
+        message read before ``start_ns`` in stamp is read for nothing: a caller that wants
+        only the first image after ``start_ns`` can lower ``before`` (images received more
+        than ``before`` ahead of their stamp are then not seen).
 
     Yields
     ------
@@ -283,8 +289,9 @@ def iter_images(paths, topic: str, start_ns: int | None = None, stop_ns: int | N
         Single pass only: an image stored more than `reorder_buffer` messages late.
     """
     paths = _as_paths(paths)
+    before, after = (int(m) for m in receive_margin_ns)
     if reorder_buffer is None:
-        yield from _iter_two_pass(paths, topic, start_ns, stop_ns, stats)
+        yield from _iter_two_pass(paths, topic, start_ns, stop_ns, stats, (before, after))
         return
     k_max = int(reorder_buffer)
     if k_max < 1:
@@ -293,8 +300,8 @@ def iter_images(paths, topic: str, start_ns: int | None = None, stop_ns: int | N
     with _open(paths) as reader:
         conns = _connections(reader, paths, topic, (IMAGE_TYPE, COMPRESSED_IMAGE_TYPE))
         is2 = reader.is2
-        lo = None if start_ns is None else int(start_ns) - RECEIVE_MARGIN_NS
-        hi = None if stop_ns is None else int(stop_ns) + RECEIVE_MARGIN_NS
+        lo = None if start_ns is None else int(start_ns) - before
+        hi = None if stop_ns is None else int(stop_ns) + after
         s_lo = None if start_ns is None else int(start_ns)
         s_hi = None if stop_ns is None else int(stop_ns)
         n_msg = n_out = n_ooo = n_dup = n_kept = 0
@@ -346,13 +353,13 @@ def iter_images(paths, topic: str, start_ns: int | None = None, stop_ns: int | N
                      kept=n_kept)
 
 
-def _iter_two_pass(paths, topic, start_ns, stop_ns, stats):
+def _iter_two_pass(paths, topic, start_ns, stop_ns, stats, margin=(RECEIVE_MARGIN_NS, RECEIVE_MARGIN_NS)):
     """The exact two-pass path of `iter_images` (module docstring)."""
     label = _label(paths)
     with _open(paths) as reader:
         conns = _connections(reader, paths, topic, (IMAGE_TYPE, COMPRESSED_IMAGE_TYPE))
         is2 = reader.is2
-        keep_pos, keep_st, lo, hi = _index(reader, conns, is2, start_ns, stop_ns, stats)
+        keep_pos, keep_st, lo, hi = _index(reader, conns, is2, start_ns, stop_ns, stats, margin)
         if keep_pos.size == 0:
             return
         # rank of each kept storage position in stamp order

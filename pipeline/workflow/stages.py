@@ -19,7 +19,7 @@ from scipy.spatial.transform import Rotation
 from pipeline.chain import chain_to_body
 from pipeline.errors import InputError
 from pipeline.interp import SegmentInterpolator
-from pipeline.io.bags import REORDER_BUFFER, ReorderOverflow, iter_images, read_ranges
+from pipeline.io.bags import RECEIVE_MARGIN_NS, REORDER_BUFFER, ReorderOverflow, iter_images, read_ranges
 from pipeline.io.config import load_calibration
 from pipeline.io.h5 import read_h5, write_h5
 from pipeline.io.product import root_attributes, write_baseline, write_trajectories
@@ -67,6 +67,8 @@ def range_at(ranges: dict, t_gps_s, sigma_m: float, max_gap_s: float):
 
 #: Frames sampled across the flight for the nominal pose of each side.
 NOMINAL_SAMPLES = 24
+#: How far before its stamp an image may have been received and still be sampled, ns.
+NOMINAL_LEAD_NS = 100_000_000
 
 
 def estimate_nominal(plan: Plan, side: str, ranges_path, out_path) -> None:
@@ -77,7 +79,10 @@ def estimate_nominal(plan: Plan, side: str, ranges_path, out_path) -> None:
     start, stop = bag_span_ns(fl.bags)
     frames = []
     for s in np.linspace(start, stop, NOMINAL_SAMPLES, endpoint=False).astype(np.int64):
-        for frame in iter_images(fl.bags, fl.topics[side].image, int(s), int(s) + 200_000_000):
+        # the first image after s: read from just before s (not the full receive margin,
+        # which would read 2 s of the recording per sample) and hold back only a few
+        for frame in iter_images(fl.bags, fl.topics[side].image, int(s), int(s) + 200_000_000,
+                                 reorder_buffer=4, receive_margin_ns=(NOMINAL_LEAD_NS, RECEIVE_MARGIN_NS)):
             frames.append(frame)
             break
     st = np.array([f[0] for f in frames], np.int64)
