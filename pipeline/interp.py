@@ -109,10 +109,29 @@ class SegmentInterpolator:
         w = np.where((idx >= a[:, None]) & (idx < b[:, None]) & inside[:, None], w, 0.0)
         return np.clip(idx, 0, max(self.t_s.size - 1, 0)), w
 
-    def propagate_cov(self, t_query, cov) -> np.ndarray:
-        """Covariance (M, d, d) of the interpolated value from sample covariances (N, d, d)."""
-        idx, w = self.noise_weights(t_query)
-        out = np.einsum("mk,mkij->mij", w**2, np.asarray(cov, float)[idx])
-        _, inside = self.locate(t_query)
+    def propagate_cov(self, t_query, cov, block: int = 65536) -> np.ndarray:
+        """Covariance (M, d, d) of the interpolated value from sample covariances (N, d, d).
+
+        ``out[m] = sum_k w[m, k]^2 cov[idx[m, k]]`` as a sparse (M x N) by dense (N x d^2)
+        product, ``block`` queries at a time: neither the (M, 2K, d, d) gather of the sample
+        covariances nor any other array of more than ``block`` rows is formed.
+        """
+        from scipy.sparse import csr_matrix
+
+        tq = np.asarray(t_query, float)
+        cov = np.asarray(cov, float)
+        d = cov.shape[1:]
+        flat = cov.reshape(cov.shape[0], -1)
+        out = np.full((tq.size,) + d, np.nan)
+        if flat.shape[0] == 0:
+            return out
+        for a in range(0, tq.size, block):
+            b = min(a + block, tq.size)
+            idx, w = self.noise_weights(tq[a:b])
+            m, k = idx.shape
+            W = csr_matrix(((w * w).ravel(), idx.ravel(), np.arange(0, m * k + 1, k)),
+                           shape=(m, flat.shape[0]))
+            out[a:b] = (W @ flat).reshape((m,) + d)
+        _, inside = self.locate(tq)
         out[~inside] = np.nan
         return out

@@ -61,3 +61,22 @@ def test_noise_propagation_matches_monte_carlo():
 def test_rejects_unsorted():
     with pytest.raises(ValueError, match="strictly increasing"):
         SegmentInterpolator(np.array([0.0, 0.2, 0.1]), np.zeros((3, 1)), max_gap_s=1)
+
+
+def test_propagate_cov_sparse_blocks_equal_the_direct_sum():
+    # The blocked sparse product equals sum_k w^2 cov[idx] formed directly, across a gap,
+    # at segment ends and outside (NaN), for any block size.
+    rng = np.random.default_rng(4)
+    t = np.r_[np.arange(0, 2, 0.01), np.arange(2.3, 3, 0.01)]
+    t = np.sort(t + rng.normal(0, 1e-4, t.size))
+    it = SegmentInterpolator(t, np.zeros((t.size, 1)), max_gap_s=0.05)
+    A = rng.normal(size=(t.size, 6, 6))
+    cov = A @ A.transpose(0, 2, 1)
+    tq = rng.uniform(-0.1, 3.1, 5000)
+    idx, w = it.noise_weights(tq)
+    ref = np.einsum("mk,mkij->mij", w**2, cov[idx])
+    _, inside = it.locate(tq)
+    ref[~inside] = np.nan
+    for block in (7, 1000, 65536):
+        np.testing.assert_allclose(it.propagate_cov(tq, cov, block=block), ref, rtol=1e-12, atol=1e-12)
+    assert np.isnan(it.propagate_cov(tq, cov)[~inside]).all() and (~inside).any()
