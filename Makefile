@@ -31,6 +31,14 @@ run: venv
 clean:
 	rm -rf outputs/*/ .snakemake
 
+# A real single-node SLURM cluster on this machine (root; Debian packages, daemons started by
+# hand), then a small flight through the SLURM executor, byte-identical to the local run.
+# Not part of `make test`; see docs/slurm.md for what it needs and how long it takes.
+.PHONY: test-slurm
+test-slurm: venv
+	bash scripts/slurm/setup-single-node.sh
+	INSAR_SLURM_TEST=1 $(PY) -m pytest -q -p no:cacheprovider --basetemp=/tmp/insar-slurm-test tests/slurm
+
 # Benchmark suite of issue 4 (not part of make test): outputs/bench/bench.{json,md}, ~15 min on 2 cores.
 bench: venv
 	$(PY) -m pipeline.bench --out outputs/bench
