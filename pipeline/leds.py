@@ -254,7 +254,7 @@ def _windowed_centroid(sig, w, x, du, dv, s, n_iter=12, tol_px=_XWIN_TOL_PX):
     c = np.empty((2, M))
     rhs = np.empty((M, n, 2))
     with np.errstate(invalid="ignore", divide="ignore"):
-        for it in range(n_iter):
+        for _ in range(n_iter):
             c[0], c[1] = du, dv
             xr = xx - c[:, :, None]                      # (2, M, n): x - du, x - dv
             g = np.exp(xr * xr * inv2s2)                 # gu, gv
@@ -266,14 +266,6 @@ def _windowed_centroid(sig, w, x, du, dv, s, n_iter=12, tol_px=_XWIN_TOL_PX):
             ddu = 2.0 * row[:, 1] / tot
             ddv = 2.0 * np.einsum("mi,mi,mi->m", g[1], xr[1], col[:, :, 0]) / tot
             ok = np.isfinite(ddu) & np.isfinite(ddv)
-            if it == 1:
-                # The iteration contracts by a nearly constant factor per axis (it is exact in
-                # one step only when s equals the spot's sigma): one Aitken jump to the limit,
-                # factor clipped to [-0.8, 0.8]; the iterations that follow converge from there.
-                ddu = ddu / (1.0 - np.minimum(np.maximum(ddu / prev_u, -0.8), 0.8))
-                ddv = ddv / (1.0 - np.minimum(np.maximum(ddv / prev_v, -0.8), 0.8))
-                ok &= np.isfinite(ddu) & np.isfinite(ddv)
-            prev_u, prev_v = ddu, ddv
             du = np.minimum(np.maximum(np.where(ok, du + ddu, du), -h), h)
             dv = np.minimum(np.maximum(np.where(ok, dv + ddv, dv), -h), h)
             if not np.any(ok & ((np.abs(ddu) >= tol_px) | (np.abs(ddv) >= tol_px))):
