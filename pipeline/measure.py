@@ -134,7 +134,7 @@ def measure_segment(frames, t_gps_s, range_m, range_sigma_m, side, *, nominal=No
         if prev_uv is not None:
             sp = detect_in_windows(image, prev_uv, window_half_px)
             if sp.valid.all():
-                got = _take(sp, np.arange(3))
+                got = (sp.uv_px, sp.peak_dn, sp.size_px, sp.saturated)  # row k is LED k
         if got is None:
             sp = detect_spots(image)
             if last_pose is None and (nominal is None or np.isfinite(range_m[i])):

@@ -59,7 +59,7 @@ COMPRESSED_IMAGE_TYPE = "sensor_msgs/msg/CompressedImage"
 RANGE_TYPE = "sensor_msgs/msg/Range"
 BAG_KINDS = ("ros1", "ros2-sqlite3", "ros2-mcap")
 #: Messages held back by the single-pass `iter_images` to put images in stamp order.
-REORDER_BUFFER = 32
+REORDER_BUFFER = 8
 _NS = 1_000_000_000
 
 
