@@ -22,8 +22,10 @@ Rows (ours vs baseline, ratio = ours / baseline throughput unless said otherwise
   wall time;
 * peak memory and cost growth: 10 s and 60 s flights (cameras at 25 Hz to keep the data
   small; same frame size): peak RSS = max of the jobs' ``max_rss``; cost = sum of the per-rule
-  benchmark seconds (the sum of the jobs' own run times: Snakemake's start-up and scheduling are
-  not in it, so a fixed start-up does not hide the growth); the wall time ratio is reported too.
+  benchmark seconds less one job start-up per job (Python + imports, measured in the same run
+  by timing a do-nothing job), so neither Snakemake's scheduling nor the per-job start-up hides
+  the growth; the raw sum and the wall time ratio are reported too. The 60 s flight has more
+  chunk jobs than the 10 s one, so the raw sum grows by more start-ups than the work does.
 """
 
 from __future__ import annotations
@@ -318,10 +320,14 @@ def bench_pose(cfg: Path, reps: int, log=print) -> dict:
     runs = _interleave({"ours": lambda: _ours_pose(cal, uv, r, seg, priors),
                         "cv2": lambda: _cv2_pose(cal, uv[:n_ref], r[:n_ref])}, reps)
     q1, t1, _ = runs["ours"][0][1]
+    from scipy.spatial.transform import Rotation
+    prior_all = (Rotation.concatenate([p[0] for p in priors]), np.concatenate([p[1] for p in priors]))
+    chunk = _interleave({"chunk": lambda: _ours_pose(cal, uv, r, [(0, N)], [prior_all])}, reps)["chunk"]
     q2, t2 = _cv2_pose(cal, uv, r)
     res = {"frames": N, "frames_cv2": n_ref, "reps": reps, "segments": len(seg),
            "ours_fps": _med_rate(runs["ours"], N), "cv2_fps": _med_rate(runs["cv2"], n_ref),
            "ratio": _med_ratio(runs["ours"], runs["cv2"], N, n_ref),
+           "chunk_call_fps": _med_rate(chunk, N),
            "errors_ours": _pose_errors(q1, t1, R, t), "errors_cv2": _pose_errors(q2, t2, R, t)}
     log(f"  pose: ours {res['ours_fps']:.0f} fps, cv2 {res['cv2_fps']:.0f} fps")
     return res
@@ -379,9 +385,35 @@ def run_dag(cfg: Path, cores=2) -> dict:
         row = dict(zip(head, vals))
         rules[tsv.stem] = {"s": float(row["s"]), "max_rss_mb": float(row["max_rss"])}
     measure = [v["s"] for k, v in rules.items() if k.startswith("measure_frames")]
+    peak = max(rules, key=lambda k: rules[k]["max_rss_mb"])
     return {"wall_s": wall, "rules": rules, "sum_rule_s": sum(v["s"] for v in rules.values()),
             "sum_measure_s": sum(measure), "n_jobs": len(rules),
-            "peak_rss_mb": max(v["max_rss_mb"] for v in rules.values()), "output_dir": str(out)}
+            "peak_rss_mb": rules[peak]["max_rss_mb"], "peak_rss_rule": peak, "output_dir": str(out)}
+
+
+def rule_groups(d: dict) -> dict:
+    """Seconds per rule name (summed over sides and chunks)."""
+    g: dict = {}
+    for k, v in d["rules"].items():
+        name = k.rsplit("_ant", 1)[0]
+        g[name] = g.get(name, 0.0) + v["s"]
+    return dict(sorted(g.items()))
+
+
+def job_startup_s(reps=3) -> float:
+    """Median wall time of a do-nothing job: Python starting and importing the stage module."""
+    cmd = [sys.executable, "-c", "import pipeline.workflow.stages, snakemake.script"]
+    ts = []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        subprocess.run(cmd, cwd=ROOT, check=True, capture_output=True)
+        ts.append(time.perf_counter() - t0)
+    return statistics.median(ts)
+
+
+def net_cost(d: dict, startup_s: float) -> float:
+    """Sum of the jobs' seconds less one start-up per job (the work that grows with the flight)."""
+    return d["sum_rule_s"] - d["n_jobs"] * startup_s
 
 
 # --------------------------------------------------------------------------- report
@@ -406,7 +438,9 @@ def table(r: dict) -> list[dict]:
     f, p, po, pr = r["frames_raw"], r["frames_png"], r["pose"], r["products"]
     d, g10, g60 = r["dag_100hz_10s"], r["dag_25hz_10s"], r["dag_25hz_60s"]
     rss = g60["peak_rss_mb"] / g10["peak_rss_mb"] - 1.0
-    cost = g60["sum_rule_s"] / g10["sum_rule_s"]
+    su = r["job_startup_s"]
+    cost_raw = g60["sum_rule_s"] / g10["sum_rule_s"]
+    cost = net_cost(g60, su) / net_cost(g10, su)
     wall = g60["wall_s"] / g10["wall_s"]
     rtf = r["flight_s_100hz"] / d["wall_s"]
     e1, e2 = po["errors_ours"], po["errors_cv2"]
@@ -436,12 +470,15 @@ def table(r: dict) -> list[dict]:
         dict(stage="whole DAG, 2 cores, two 100 Hz raw cameras", ours=f"{d['wall_s']:.1f} s wall",
              baseline=f"flight {r['flight_s_100hz']:.0f} s", ratio=f"{rtf:.2f}x real time",
              target=">= 3x", met=rtf >= T["dag_rtf"]),
-        dict(stage="peak memory (max job RSS)", ours=f"{g60['peak_rss_mb']:.0f} MB (60 s)",
-             baseline=f"{g10['peak_rss_mb']:.0f} MB (10 s)", ratio=f"{rss:+.1%}",
+        dict(stage="peak memory (max job RSS)", ours=f"{g60['peak_rss_mb']:.0f} MB ({r['long_s']:g} s)",
+             baseline=f"{g10['peak_rss_mb']:.0f} MB ({r['short_s']:g} s)", ratio=f"{rss:+.1%}",
              target="within 10%", met=abs(rss) <= T["rss_growth"]),
-        dict(stage="cost growth (sum of job seconds)", ours=f"{g60['sum_rule_s']:.1f} s (60 s)",
-             baseline=f"{g10['sum_rule_s']:.1f} s (10 s)", ratio=f"{cost:.2f} (wall {wall:.2f})",
-             target="6 +- 10%", met=abs(cost / 6.0 - 1.0) <= T["cost_growth"]),
+        dict(stage="cost growth (job seconds less start-ups)",
+             ours=f"{net_cost(g60, su):.1f} s ({r['long_s']:g} s, {g60['n_jobs']} jobs)",
+             baseline=f"{net_cost(g10, su):.1f} s ({r['short_s']:g} s, {g10['n_jobs']} jobs)",
+             ratio=f"{cost:.2f} (raw sum {cost_raw:.2f}, wall {wall:.2f})",
+             target=f"{r['long_s'] / r['short_s']:g} +- 10%",
+             met=abs(cost / (r["long_s"] / r["short_s"]) - 1.0) <= T["cost_growth"]),
     ]
 
 
@@ -454,11 +491,24 @@ def markdown(rows, r) -> str:
         out.append(f"| {row['stage']} | {row['ours']} | {row['baseline']} | {row['ratio']} | "
                    f"{row['target']} | {'yes' if row['met'] else 'NO'} |")
     g = r["dag_25hz_10s"], r["dag_25hz_60s"], r["dag_100hz_10s"]
-    out += ["", "Cost of the whole DAG (sum of per-rule benchmark seconds / wall seconds / measure_frames seconds):",
-            ""]
-    for name, d in zip(("10 s, 25 Hz", "60 s, 25 Hz", "10 s, 100 Hz"), g):
-        out.append(f"- {name}: {d['sum_rule_s']:.1f} s / {d['wall_s']:.1f} s / {d['sum_measure_s']:.1f} s, "
-                   f"{d['n_jobs']} jobs, peak RSS {d['peak_rss_mb']:.0f} MB")
+    su = r["job_startup_s"]
+    out += ["", f"Whole DAG runs (job start-up, measured: {su:.2f} s per job). Per run: sum of the per-rule "
+            "benchmark seconds / the same less one start-up per job / wall seconds / measure_frames seconds:", ""]
+    S, L = r["short_s"], r["long_s"]
+    for name, d in zip((f"{S:g} s, 25 Hz", f"{L:g} s, 25 Hz", f"{S:g} s, 100 Hz"), g):
+        out.append(f"- {name}: {d['sum_rule_s']:.1f} s / {net_cost(d, su):.1f} s / {d['wall_s']:.1f} s / "
+                   f"{d['sum_measure_s']:.1f} s, {d['n_jobs']} jobs, peak RSS {d['peak_rss_mb']:.0f} MB "
+                   f"({d['peak_rss_rule']})")
+    g10, g60, d100 = g
+    out += ["", f"- camera rate: {S:g} s at 100 Hz costs {net_cost(d100, su) / net_cost(g10, su):.2f}x the "
+            f"{S:g} s at 25 Hz (net job seconds; 4x the frames)",
+            f"- marginal real-time factor at 25 Hz ({L - S:g} s more flight / extra wall time): "
+            f"{(L - S) / max(g60['wall_s'] - g10['wall_s'], 1e-9):.2f}x",
+            f"- per-rule seconds, {L:g} s / {S:g} s at 25 Hz: " + ", ".join(
+                f"{k} {v:.1f}/{r['rule_groups_10'].get(k, 0.0):.1f}" for k, v in r["rule_groups_60"].items())]
+    po = r["pose"]
+    out += [f"- pose solve with one call per 10 s chunk instead of per 1 s segment: {po['chunk_call_fps']:.0f} "
+            f"frames/s ({po['chunk_call_fps'] / po['cv2_fps']:.0f}x the reference)"]
     return "\n".join(out) + "\n"
 
 
@@ -466,7 +516,7 @@ def main(argv=None) -> None:
     ap = argparse.ArgumentParser(prog="python -m pipeline.bench", description=__doc__.splitlines()[0])
     ap.add_argument("--out", default="outputs/bench", type=Path)
     ap.add_argument("--reps", type=int, default=5, help="repetitions of each interleaved micro-benchmark")
-    ap.add_argument("--frames", type=int, default=300, help="frames per repetition (raw rows)")
+    ap.add_argument("--frames", type=int, default=1000, help="frames per repetition (raw rows; a 10 s chunk)")
     ap.add_argument("--quick", action="store_true", help="short flights (a smoke run, not the table)")
     a = ap.parse_args(argv)
     out = a.out.resolve()
@@ -480,13 +530,16 @@ def main(argv=None) -> None:
     g10 = flight(out, short_s, 25.0, "mono8", log)
     g60 = flight(out, long_s, 25.0, "mono8", log)
     r["flight_s_100hz"] = float(short_s)
+    r["short_s"], r["long_s"] = float(short_s), float(long_s)
     log("whole DAG runs ...")
     r["dag_100hz_10s"] = run_dag(raw100)
     r["dag_25hz_10s"] = run_dag(g10)
     r["dag_25hz_60s"] = run_dag(g60)
+    r["job_startup_s"] = job_startup_s()
+    r["rule_groups_10"], r["rule_groups_60"] = rule_groups(r["dag_25hz_10s"]), rule_groups(r["dag_25hz_60s"])
     log("micro-benchmarks ...")
     r["frames_raw"] = bench_frames(raw100, a.frames, a.reps, log)
-    r["frames_png"] = bench_png(png, min(a.frames, 150), a.reps, log)
+    r["frames_png"] = bench_png(png, 150, a.reps, log)
     r["pose"] = bench_pose(raw100, a.reps, log)
     r["products"] = bench_products(Path(r["dag_100hz_10s"]["output_dir"]), raw100, 500_000, 3, out, log)
     r["machine"]["loadavg_end"] = os.getloadavg()[0]
