@@ -18,7 +18,8 @@ Rows (ours vs baseline, ratio = ours / baseline throughput unless said otherwise
   errors of both against the truth are reported;
 * interpolation + product writing: :func:`pipeline.products.baseline_at` +
   :func:`pipeline.io.product.write_baseline` for 500,000 pulses, pulses/s;
-* whole DAG (Snakemake, 2 cores, two 100 Hz raw cameras): real-time factor = flight duration /
+* whole DAG (Snakemake, 2 cores, two 100 Hz raw cameras; each flight run twice, interleaved, the
+  run with the least wall time kept): real-time factor = flight duration /
   wall time;
 * peak memory and cost growth: 10 s and 60 s flights (cameras at 25 Hz to keep the data
   small; same frame size): peak RSS = max of the jobs' ``max_rss``; cost = sum of the per-rule
@@ -517,6 +518,7 @@ def main(argv=None) -> None:
     ap.add_argument("--out", default="outputs/bench", type=Path)
     ap.add_argument("--reps", type=int, default=5, help="repetitions of each interleaved micro-benchmark")
     ap.add_argument("--frames", type=int, default=1000, help="frames per repetition (raw rows; a 10 s chunk)")
+    ap.add_argument("--dag-reps", type=int, default=2, help="runs of each whole-DAG flight (min wall kept)")
     ap.add_argument("--quick", action="store_true", help="short flights (a smoke run, not the table)")
     a = ap.parse_args(argv)
     out = a.out.resolve()
@@ -532,9 +534,14 @@ def main(argv=None) -> None:
     r["flight_s_100hz"] = float(short_s)
     r["short_s"], r["long_s"] = float(short_s), float(long_s)
     log("whole DAG runs ...")
-    r["dag_100hz_10s"] = run_dag(raw100)
-    r["dag_25hz_10s"] = run_dag(g10)
-    r["dag_25hz_60s"] = run_dag(g60)
+    runs = {"dag_100hz_10s": [], "dag_25hz_10s": [], "dag_25hz_60s": []}
+    for _ in range(a.dag_reps):  # interleaved; the run least disturbed by other load is kept
+        for key, cfg in (("dag_100hz_10s", raw100), ("dag_25hz_10s", g10), ("dag_25hz_60s", g60)):
+            runs[key].append(run_dag(cfg))
+            log(f"  {key}: {runs[key][-1]['wall_s']:.1f} s wall")
+    for key, rr in runs.items():
+        r[key] = min(rr, key=lambda d: d["wall_s"])
+        r[key]["wall_s_all"] = [d["wall_s"] for d in rr]
     r["job_startup_s"] = job_startup_s()
     r["rule_groups_10"], r["rule_groups_60"] = rule_groups(r["dag_25hz_10s"]), rule_groups(r["dag_25hz_60s"])
     log("micro-benchmarks ...")
