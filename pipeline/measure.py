@@ -94,7 +94,7 @@ def _take(spots: Spots, idx) -> tuple:
 
 def measure_segment(frames, t_gps_s, range_m, range_sigma_m, side, *, nominal=None,
                     window_half_px: int = 12, prior_gate_m: float = 0.06,
-                    nominal_gate_m: float = 0.15):
+                    nominal_gate_m: float = 0.15, solve: bool = True):
     """Measure one track segment.
 
     Parameters
@@ -109,14 +109,17 @@ def measure_segment(frames, t_gps_s, range_m, range_sigma_m, side, *, nominal=No
     prior_gate_m : how far (m, at the target) an LED may have moved since the pose used as the
         prior of a full search; sets the pixel gate of the assignment
     nominal_gate_m : the same for the nominal pose (wing flex away from the nominal)
+    solve : False: return the LED measurements unsolved (a `DetectedSegment`), to solve the
+        segments of a whole chunk in one batched call with :func:`solve_segments` (the same
+        poses: the solver treats every frame on its own)
 
     Returns
     -------
-    FrameTable
+    FrameTable (``solve=False``: DetectedSegment)
     """
     n = len(frames)
     if n == 0:
-        return FrameTable.empty()
+        return FrameTable.empty() if solve else DetectedSegment.empty()
     cam, leds = side.camera, side.leds_tgt
     uv = np.full((n, 3, 2), np.nan)
     peak = np.full((n, 3), np.nan)
@@ -159,25 +162,88 @@ def measure_segment(frames, t_gps_s, range_m, range_sigma_m, side, *, nominal=No
                     last_pose = (one.R_cam_tgt[0], one.t_cam_tgt[0])
         uv[i], peak[i], size[i], sat[i] = got
         prev_uv = uv[i] if np.isfinite(uv[i]).all() else None
-    prior = None
     if last_pose is None:
         last_pose = nominal
-    if last_pose is not None:
-        prior = (Rotation.from_quat(np.tile(last_pose[0].as_quat(), (n, 1))),
-                 np.repeat(np.atleast_2d(last_pose[1]), n, 0))
-    sol = solve_poses(cam, side.laser, side.reflector, leds, uv, range_m,
-                      sigma_px=side.centroid_sigma_px, sigma_range_m=range_sigma_m, prior=prior, n_threads=1)
-    q = sol.R_cam_tgt.as_quat()
-    q[~sol.valid] = np.nan
-    t = np.where(sol.valid[:, None], sol.t_cam_tgt, np.nan)
-    return FrameTable(
+    seg = DetectedSegment(
         stamp_ns=np.array([f[0] for f in frames], np.int64), t_gps_s=np.asarray(t_gps_s, float),
         uv_px=uv, peak_dn=peak, size_px=size, saturated=sat, n_spots=n_spots, n_rejected=n_rej,
         full_search=full, range_m=np.asarray(range_m, float), range_sigma_m=np.asarray(range_sigma_m, float),
-        q_cam_tgt=q, t_cam_tgt=t, cov_cam_tgt=np.where(sol.valid[:, None, None], sol.cov, np.nan),
+        prior=last_pose)
+    return solve_segments([seg], side)[0] if solve else seg
+
+
+@dataclass
+class DetectedSegment:
+    """LED measurements of one track segment before the pose solve (see FrameTable), and the
+    prior of its solve: the segment's first matched pose, else the nominal pose, else None."""
+
+    stamp_ns: np.ndarray
+    t_gps_s: np.ndarray
+    uv_px: np.ndarray
+    peak_dn: np.ndarray
+    size_px: np.ndarray
+    saturated: np.ndarray
+    n_spots: np.ndarray
+    n_rejected: np.ndarray
+    full_search: np.ndarray
+    range_m: np.ndarray
+    range_sigma_m: np.ndarray
+    prior: tuple | None
+
+    @classmethod
+    def empty(cls) -> "DetectedSegment":
+        e = FrameTable.empty()
+        return cls(**{f.name: getattr(e, f.name) for f in fields(cls) if f.name != "prior"}, prior=None)
+
+    def __len__(self):
+        return int(self.stamp_ns.size)
+
+
+def solve_segments(segments, side) -> list:
+    """Poses of several track segments in one batched :func:`pipeline.resection.solve_poses` call.
+
+    Each frame is solved with its own segment's prior (frames of a segment without one have no
+    prior), so the result equals solving each segment alone; one call for a chunk's segments
+    instead of one per segment saves the solver's fixed cost per call (docs/performance.md).
+
+    Returns
+    -------
+    list of FrameTable, one per segment
+    """
+    segments = [s for s in segments]
+    out = [FrameTable.empty() for _ in segments]
+    keep = [i for i, s in enumerate(segments) if len(s)]
+    if not keep:
+        return out
+    cam, leds = side.camera, side.leds_tgt
+    segs = [segments[i] for i in keep]
+    cat = {f.name: np.concatenate([getattr(s, f.name) for s in segs])
+           for f in fields(DetectedSegment) if f.name != "prior"}
+    n = cat["stamp_ns"].size
+    prior = None
+    if any(s.prior is not None for s in segs):
+        q = np.concatenate([np.tile(s.prior[0].as_quat() if s.prior is not None else [0.0, 0.0, 0.0, 1.0],
+                                    (len(s), 1)) for s in segs])
+        t = np.concatenate([np.repeat(np.atleast_2d(s.prior[1]) if s.prior is not None
+                                      else np.full((1, 3), np.nan), len(s), 0) for s in segs])
+        prior = (Rotation.from_quat(q), t)
+    sigma_px = side.centroid_sigma_px
+    sol = solve_poses(cam, side.laser, side.reflector, leds, cat["uv_px"], cat["range_m"],
+                      sigma_px=sigma_px, sigma_range_m=cat["range_sigma_m"], prior=prior, n_threads=1)
+    q = sol.R_cam_tgt.as_quat()
+    q[~sol.valid] = np.nan
+    t = np.where(sol.valid[:, None], sol.t_cam_tgt, np.nan)
+    table = FrameTable(
+        **cat, q_cam_tgt=q, t_cam_tgt=t, cov_cam_tgt=np.where(sol.valid[:, None, None], sol.cov, np.nan),
         chi2=sol.chi2, dof=np.asarray(sol.dof, np.int64), n_iter=np.asarray(sol.n_iter, np.int64),
         status=np.asarray(sol.status, np.uint8),
     )
+    a = 0
+    for i, s in zip(keep, segs):
+        out[i] = FrameTable(**{f.name: getattr(table, f.name)[a:a + len(s)] for f in fields(FrameTable)})
+        a += len(s)
+    assert a == n
+    return out
 
 
 def nominal_pose(frames, range_m, range_sigma_m, side, *, cluster_rad: float = 0.05):

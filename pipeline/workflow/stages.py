@@ -25,7 +25,7 @@ from pipeline.io.h5 import read_h5, write_h5
 from pipeline.io.product import root_attributes, write_baseline, write_trajectories
 from pipeline.io.pulses import read_pulses
 from pipeline.io.sbet import read_sbet
-from pipeline.measure import FrameTable, measure_segment, nominal_pose
+from pipeline.measure import FrameTable, measure_segment, nominal_pose, solve_segments
 from pipeline.products import AntennaTrack, PosInterpolator, baseline_at, pos_epochs, trajectories_at
 from pipeline.resection import PoseStatus, UNUSABLE
 from pipeline.timebase import unix_ns_to_gps_s
@@ -130,7 +130,7 @@ def measure_chunk(plan: Plan, side: str, chunk: int, ranges_path, nominal_path, 
         st = np.array([f[0] for f in seg_frames], np.int64)
         t = unix_ns_to_gps_s(st, fl.gps_week, fl.leap_seconds) + cal.camera_time_offset_s
         r, rs = range_at(ranges, t, cal.laser.sigma, fl.processing.range_max_gap_s)
-        tables.append(measure_segment(seg_frames, t, r, rs, cal, nominal=nominal))
+        tables.append(measure_segment(seg_frames, t, r, rs, cal, nominal=nominal, solve=False))
         n_done += len(seg_frames)
         seg_frames = []
 
@@ -159,7 +159,8 @@ def measure_chunk(plan: Plan, side: str, chunk: int, ranges_path, nominal_path, 
     except ReorderOverflow as err:
         log.warning("%s chunk %d: %s; reading the chunk again in two passes", side, chunk, err)
         measure_all(None)
-    table = FrameTable.concat(tables)
+    # every segment's frames solved in one call (the same poses as one call per segment)
+    table = FrameTable.concat(solve_segments(tables, cal))
     log.info("%s chunk %d [%d, %d) ns: %s", side, chunk, start_ns, stop_ns, json.dumps(stats, sort_keys=True))
     if stats.get("out_of_order") or stats.get("duplicates"):
         log.warning("%s chunk %d: %d image messages out of stamp order (sorted), %d duplicates dropped",
