@@ -12,8 +12,10 @@ Rows (ours vs baseline, ratio = ours / baseline throughput unless said otherwise
 * the same vs naive OpenCV on the full frame (raw read, ``cv2.threshold``,
   ``cv2.connectedComponentsWithStats``, centroids of the components);
 * PNG frames, decode + LED centres vs raw read + ``cv2.imdecode`` alone;
-* pose solve: one batched :func:`pipeline.resection.solve_poses` per 1 s segment with the
-  segment's first pose as the prior (as in measure_segment) vs per frame ``cv2.solveP3P``, root
+* pose solve: one batched :func:`pipeline.resection.solve_poses` per 10 s chunk, each frame with
+  its 1 s segment's first pose as the prior (as measure_chunk does through
+  :func:`pipeline.measure.solve_segments`; one call per segment is reported too) vs per frame
+  ``cv2.solveP3P``, root
   chosen by the predicted laser range, ``cv2.solvePnPRefineLM``; same noisy inputs; the pose
   errors of both against the truth are reported;
 * interpolation + product writing: :func:`pipeline.products.baseline_at` +
@@ -318,17 +320,23 @@ def bench_pose(cfg: Path, reps: int, log=print) -> dict:
     seg = list(zip(np.r_[0, edges], np.r_[edges, N]))
     n_ref = min(N, 300)
     priors = _segment_priors(cal, uv, r, seg)
-    runs = _interleave({"ours": lambda: _ours_pose(cal, uv, r, seg, priors),
-                        "cv2": lambda: _cv2_pose(cal, uv[:n_ref], r[:n_ref])}, reps)
-    q1, t1, _ = runs["ours"][0][1]
     from scipy.spatial.transform import Rotation
     prior_all = (Rotation.concatenate([p[0] for p in priors]), np.concatenate([p[1] for p in priors]))
-    chunk = _interleave({"chunk": lambda: _ours_pose(cal, uv, r, [(0, N)], [prior_all])}, reps)["chunk"]
+    # ours: one call for the chunk, each frame with its segment's prior (measure_chunk ->
+    # solve_segments); per_segment: one call per 1 s segment (before: measure_segment's own call)
+    runs = _interleave({"ours": lambda: _ours_pose(cal, uv, r, [(0, N)], [prior_all]),
+                        "cv2": lambda: _cv2_pose(cal, uv[:n_ref], r[:n_ref]),
+                        "per_segment": lambda: _ours_pose(cal, uv, r, seg, priors)}, reps)
+    q1, t1, _ = runs["ours"][0][1]
+    q3, t3, _ = runs["per_segment"][0][1]
+    same = bool(np.array_equal(q1, q3, equal_nan=True) and np.array_equal(t1, t3, equal_nan=True))
     q2, t2 = _cv2_pose(cal, uv, r)
     res = {"frames": N, "frames_cv2": n_ref, "reps": reps, "segments": len(seg),
            "ours_fps": _med_rate(runs["ours"], N), "cv2_fps": _med_rate(runs["cv2"], n_ref),
            "ratio": _med_ratio(runs["ours"], runs["cv2"], N, n_ref),
-           "chunk_call_fps": _med_rate(chunk, N),
+           "per_segment_fps": _med_rate(runs["per_segment"], N),
+           "per_segment_ratio": _med_ratio(runs["per_segment"], runs["cv2"], N, n_ref),
+           "per_segment_same_poses": same,
            "errors_ours": _pose_errors(q1, t1, R, t), "errors_cv2": _pose_errors(q2, t2, R, t)}
     log(f"  pose: ours {res['ours_fps']:.0f} fps, cv2 {res['cv2_fps']:.0f} fps")
     return res
@@ -384,10 +392,12 @@ def run_dag(cfg: Path, cores=2) -> dict:
         lines = tsv.read_text().splitlines()
         head, vals = lines[0].split("\t"), lines[1].split("\t")
         row = dict(zip(head, vals))
-        rules[tsv.stem] = {"s": float(row["s"]), "max_rss_mb": float(row["max_rss"])}
+        rules[tsv.stem] = {"s": float(row["s"]), "max_rss_mb": float(row["max_rss"]),
+                           "cpu_s": float(row.get("cpu_time", "nan")), "io_in_mb": float(row.get("io_in", "nan"))}
     measure = [v["s"] for k, v in rules.items() if k.startswith("measure_frames")]
     peak = max(rules, key=lambda k: rules[k]["max_rss_mb"])
     return {"wall_s": wall, "rules": rules, "sum_rule_s": sum(v["s"] for v in rules.values()),
+            "sum_cpu_s": sum(v["cpu_s"] for v in rules.values()),
             "sum_measure_s": sum(measure), "n_jobs": len(rules),
             "peak_rss_mb": rules[peak]["max_rss_mb"], "peak_rss_rule": peak, "output_dir": str(out)}
 
@@ -498,7 +508,8 @@ def markdown(rows, r) -> str:
     S, L = r["short_s"], r["long_s"]
     for name, d in zip((f"{S:g} s, 25 Hz", f"{L:g} s, 25 Hz", f"{S:g} s, 100 Hz"), g):
         out.append(f"- {name}: {d['sum_rule_s']:.1f} s / {net_cost(d, su):.1f} s / {d['wall_s']:.1f} s / "
-                   f"{d['sum_measure_s']:.1f} s, {d['n_jobs']} jobs, peak RSS {d['peak_rss_mb']:.0f} MB "
+                   f"{d['sum_measure_s']:.1f} s, {d['n_jobs']} jobs, {d['sum_cpu_s']:.1f} CPU s, "
+                   f"peak RSS {d['peak_rss_mb']:.0f} MB "
                    f"({d['peak_rss_rule']})")
     g10, g60, d100 = g
     out += ["", f"- camera rate: {S:g} s at 100 Hz costs {net_cost(d100, su) / net_cost(g10, su):.2f}x the "
@@ -508,8 +519,8 @@ def markdown(rows, r) -> str:
             f"- per-rule seconds, {L:g} s / {S:g} s at 25 Hz: " + ", ".join(
                 f"{k} {v:.1f}/{r['rule_groups_10'].get(k, 0.0):.1f}" for k, v in r["rule_groups_60"].items())]
     po = r["pose"]
-    out += [f"- pose solve with one call per 10 s chunk instead of per 1 s segment: {po['chunk_call_fps']:.0f} "
-            f"frames/s ({po['chunk_call_fps'] / po['cv2_fps']:.0f}x the reference)"]
+    out += [f"- pose solve with one call per 1 s segment instead of per 10 s chunk: {po['per_segment_fps']:.0f} "
+            f"frames/s ({po['per_segment_ratio']:.1f}x the reference); same poses: {po['per_segment_same_poses']}"]
     return "\n".join(out) + "\n"
 
 
