@@ -61,6 +61,16 @@ BAG_KINDS = ("ros1", "ros2-sqlite3", "ros2-mcap")
 #: Messages held back by the single-pass `iter_images` to put images in stamp order.
 REORDER_BUFFER = 8
 _NS = 1_000_000_000
+#: The fix named when a recording cannot be read to the end.
+DAMAGED_FIX = ("the recording is truncated or damaged: copy it again from the recorder, or "
+               "repair its index (ROS 1: rosbag reindex; ROS 2: ros2 bag reindex)")
+
+
+def _damaged(paths, topic, where, err) -> InputError:
+    """The InputError for a bag that opened but could not be read (any rosbags/sqlite/mcap
+    error while iterating or deserializing: truncated file, corrupt chunk, bad CDR)."""
+    return InputError(_label(paths), f"topic {topic}", where,
+                      f"cannot read the recording: {type(err).__name__}: {err}", fix=DAMAGED_FIX)
 
 
 def _as_paths(paths) -> list[Path]:
@@ -86,14 +96,20 @@ def _open(paths: list[Path]) -> Iterator[AnyReader]:
     if missing:
         raise InputError(_label(paths), "bags", missing, "bag does not exist")
     store = get_typestore(Stores.ROS2_HUMBLE if is2 else Stores.ROS1_NOETIC)
-    reader = AnyReader(paths, default_typestore=store)
     try:
+        reader = AnyReader(paths, default_typestore=store)
         reader.open()
     except Exception as err:  # rosbags raises several types for unreadable bags
         raise InputError(_label(paths), "bags", [str(p) for p in paths],
-                         f"cannot open bag: {type(err).__name__}: {err}") from None
+                         f"cannot open bag: {type(err).__name__}: {err}", fix=DAMAGED_FIX) from None
     try:
         yield reader
+    except InputError:
+        raise
+    except Exception as err:  # safety net: any rosbags/sqlite/mcap/CDR error while reading
+        raise InputError(_label(paths), "bags", [str(p) for p in paths],
+                         f"cannot read the recording: {type(err).__name__}: {err}",
+                         fix=DAMAGED_FIX) from None
     finally:
         reader.close()
 
@@ -284,7 +300,9 @@ def iter_images(paths, topic: str, start_ns: int | None = None, stop_ns: int | N
     ------
     InputError
         Missing topic or no messages (lists the available topics), wrong message
-        type, unsupported encoding or format (names bag, topic, stamp, encoding).
+        type, unsupported encoding or format (names bag, topic, stamp, encoding); a
+        recording that cannot be read to the end (truncated, corrupt chunk or message:
+        names the last stamp read and the rosbags error).
     ReorderOverflow
         Single pass only: an image stored more than `reorder_buffer` messages late.
     """
@@ -311,6 +329,7 @@ def iter_images(paths, topic: str, start_ns: int | None = None, stop_ns: int | N
 
         def emit(item):
             conn, raw = item[2], item[3]
+            # a memoryview: rosbags then slices the message without copying the image bytes
             msg = reader.deserialize(memoryview(raw), conn.msgtype)
             return item[0], decode_image(msg, conn.msgtype, bag=label, topic=topic)
 
@@ -359,21 +378,37 @@ def _iter_two_pass(paths, topic, start_ns, stop_ns, stats, margin=(RECEIVE_MARGI
     with _open(paths) as reader:
         conns = _connections(reader, paths, topic, (IMAGE_TYPE, COMPRESSED_IMAGE_TYPE))
         is2 = reader.is2
-        keep_pos, keep_st, lo, hi = _index(reader, conns, is2, start_ns, stop_ns, stats, margin)
+        try:
+            keep_pos, keep_st, lo, hi = _index(reader, conns, is2, start_ns, stop_ns, stats, margin)
+        except Exception as err:  # truncated file, corrupt chunk, short message
+            raise _damaged(paths, topic, "reading the stamps", err) from None
         if keep_pos.size == 0:
             return
         # rank of each kept storage position in stamp order
         rank = {int(p): r for r, p in enumerate(keep_pos)}
         pending: dict[int, tuple[int, np.ndarray]] = {}
         nxt = 0
-        for pos, (conn, _, raw) in enumerate(reader.messages(connections=conns, start=lo, stop=hi)):
+        messages = enumerate(reader.messages(connections=conns, start=lo, stop=hi))
+        last = None
+        while True:
+            try:
+                pos, (conn, _, raw) = next(messages)
+            except StopIteration:
+                break
+            except Exception as err:
+                raise _damaged(paths, topic, f"message after stamp {last}", err) from None
             r = rank.get(pos)
             if r is None:
                 continue
-            msg = reader.deserialize(memoryview(raw), conn.msgtype)
-            s = _stamp_ns(msg)
+            try:
+                msg = reader.deserialize(memoryview(raw), conn.msgtype)
+                s = _stamp_ns(msg)
+            except Exception as err:
+                raise _damaged(paths, topic, f"message with stamp {int(keep_st[r])}", err) from None
             if s != int(keep_st[r]):  # the two passes must see the same messages
-                raise RuntimeError(f"bag re-read mismatch at message {pos}: {s} != {keep_st[r]}")
+                raise InputError(label, f"topic {topic}", s, f"message {pos} changed between two "
+                                 f"reads (stamp {int(keep_st[r])} before)", fix=DAMAGED_FIX)
+            last = s
             pending[r] = (s, decode_image(msg, conn.msgtype, bag=label, topic=topic))
             while nxt in pending:
                 yield pending.pop(nxt)
@@ -426,15 +461,20 @@ def read_ranges(paths, topic: str, stats: dict | None = None) -> RangeSeries:
     Raises
     ------
     InputError
-        Missing topic or no messages, wrong message type.
+        Missing topic or no messages, wrong message type, a recording that cannot be
+        read to the end.
     """
     paths = _as_paths(paths)
     with _open(paths) as reader:
         conns = _connections(reader, paths, topic, (RANGE_TYPE,))
         rows = []
-        for conn, _, raw in reader.messages(connections=conns):
-            m = reader.deserialize(raw, conn.msgtype)
-            rows.append((_stamp_ns(m), float(m.range), float(m.min_range), float(m.max_range)))
+        try:
+            for conn, _, raw in reader.messages(connections=conns):
+                m = reader.deserialize(raw, conn.msgtype)
+                rows.append((_stamp_ns(m), float(m.range), float(m.min_range), float(m.max_range)))
+        except Exception as err:  # truncated file, corrupt chunk, bad CDR
+            last = f"message after stamp {rows[-1][0]}" if rows else "first message"
+            raise _damaged(paths, topic, last, err) from None
     st = np.array([r[0] for r in rows], dtype=np.int64)
     vals = np.array([r[1:] for r in rows], dtype=np.float64).reshape(-1, 3)
     n_ooo = int(np.sum(st[1:] < np.maximum.accumulate(st)[:-1])) if st.size else 0

@@ -455,12 +455,12 @@ def _calibration_problems(d: Any) -> list[Problem]:
         for keys in (("camera", "T_body_cam", "quaternion"), ("target", "T_tgt_ant", "quaternion")):
             q = _num_array(_get(d, side, *keys), (4,))
             if q is not None and np.all(np.isfinite(q)):
-                probs += _unit_problem(list(q), _fmt_path((side,) + keys), "quaternion")
+                probs += _unit_problem(q.tolist(), _fmt_path((side,) + keys), "quaternion")
         for keys, what in ((("lrf", "direction"), "beam direction"),
                            (("target", "reflector", "normal"), "reflector normal")):
             v = _num_array(_get(d, side, *keys), (3,))
             if v is not None and np.all(np.isfinite(v)):
-                probs += _unit_problem(list(v), _fmt_path((side,) + keys), what)
+                probs += _unit_problem(v.tolist(), _fmt_path((side,) + keys), what)
         leds = _num_array(_get(d, side, "target", "leds"), (3, 3))
         if leds is not None and np.all(np.isfinite(leds)):
             a, b, c = leds

@@ -10,7 +10,9 @@ given, so the bytes depend on the content only.
 
 from __future__ import annotations
 
+import errno
 import os
+import shutil
 import tempfile
 from pathlib import Path
 
@@ -47,6 +49,13 @@ def write_h5(path, datasets: dict, root_attrs: dict | None = None, dims: dict | 
     # writes a given output at a time (Snakemake), so they are nobody's
     for stale in path.parent.glob(f".{path.name}.*.tmp"):
         stale.unlink(missing_ok=True)
+    # HDF5 cannot always fail cleanly when the disk fills up while it writes (errors in its
+    # close path end the process without Python's cleanup), so the space is checked first
+    need = sum(np.asarray(a).nbytes for a, _ in datasets.values()) + 8192 * (len(datasets) + 1) + (1 << 16)
+    free = shutil.disk_usage(path.parent).free
+    if free < need:
+        raise OSError(errno.ENOSPC, f"cannot write {path}: No space left on device "
+                      f"({free} bytes free, about {need} needed)")
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     os.close(fd)
     try:

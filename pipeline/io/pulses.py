@@ -45,7 +45,11 @@ def _read_header(path: Path) -> list[str]:
     if not first.strip():
         raise InputError(path, "line 1", first, "file is empty (no header line)",
                          fix="the first line must be a CSV header with a 'time' column")
-    header = [h.strip() for h in next(csv.reader([first]))]
+    try:
+        header = [h.strip() for h in next(csv.reader([first]))]
+    except csv.Error as err:  # e.g. a bare carriage return inside the header line
+        raise InputError(path, "line 1", first, f"header is not a CSV line: {err}",
+                         fix="the first line must be a CSV header with a 'time' column") from None
     if _TIME not in header:
         raise InputError(path, "header", header, "required column 'time' is missing",
                          fix="name the GPS-seconds column 'time'")
