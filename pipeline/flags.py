@@ -1,4 +1,4 @@
-"""Bits of ``/quality/flags`` (uint32) in the products. One table, documented in docs/flags.md.
+"""Bits of ``/quality/flags`` (uint32) in the products. One table, documented in docs/faults.md.
 
 A row is invalid (``/quality/valid`` false, every float NaN) when any *invalidating* bit is set.
 The other bits are informational: the row is valid but was measured in degraded conditions.
@@ -20,6 +20,8 @@ class Flag(enum.IntFlag):
     ANT2_AMBIGUOUS = 1 << 11
     ANT1_FRAMES_DROPPED = 1 << 12  # an antenna-1 frame was missing or rejected next to this time
     ANT2_FRAMES_DROPPED = 1 << 13
+    ANT1_SATURATED = 1 << 14       # a neighbouring antenna-1 frame had saturated LED spots
+    ANT2_SATURATED = 1 << 15
 
 
 INVALIDATING = Flag.ANT1_NO_MEASUREMENT | Flag.ANT2_NO_MEASUREMENT | Flag.POS_NO_DATA | Flag.OUTSIDE_MEASURED_SPAN
@@ -35,6 +37,8 @@ DESCRIPTIONS = {
     Flag.ANT2_AMBIGUOUS: "info: a neighbouring antenna-2 frame had two P3P roots fitting equally well",
     Flag.ANT1_FRAMES_DROPPED: "info: an antenna-1 frame next to this time had no pose (LEDs occluded, too few spots)",
     Flag.ANT2_FRAMES_DROPPED: "info: an antenna-2 frame next to this time had no pose (LEDs occluded, too few spots)",
+    Flag.ANT1_SATURATED: "info: a neighbouring antenna-1 frame had saturated LED spots (their centre sigma inflated, pipeline.measure.SATURATED_SIGMA_FACTOR)",
+    Flag.ANT2_SATURATED: "info: a neighbouring antenna-2 frame had saturated LED spots (their centre sigma inflated, pipeline.measure.SATURATED_SIGMA_FACTOR)",
 }
 
 

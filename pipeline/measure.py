@@ -77,6 +77,11 @@ class FrameTable:
         return int(self.stamp_ns.size)
 
 
+#: Frames with a saturated LED spot are solved with this many times the calibration's
+#: centroid_sigma (docs/faults.md): the flat-topped spot's centre scatters ~3x more.
+SATURATED_SIGMA_FACTOR = 4.0
+
+
 def _take(spots: Spots, idx) -> tuple:
     """uv, peak, size, saturated of the spots assigned to LEDs 0..2 (idx -1 = none)."""
     idx = np.asarray(idx)
@@ -227,7 +232,9 @@ def solve_segments(segments, side) -> list:
         t = np.concatenate([np.repeat(np.atleast_2d(s.prior[1]) if s.prior is not None
                                       else np.full((1, 3), np.nan), len(s), 0) for s in segs])
         prior = (Rotation.from_quat(q), t)
-    sigma_px = side.centroid_sigma_px
+    # a saturated spot is centred on its flat top: unbiased but less precise than the
+    # calibration's centroid_sigma (docs/leds.md: < 0.1 px for a spot 6x over the ceiling)
+    sigma_px = np.where(cat["saturated"].any(axis=1), SATURATED_SIGMA_FACTOR, 1.0) * side.centroid_sigma_px
     sol = solve_poses(cam, side.laser, side.reflector, leds, cat["uv_px"], cat["range_m"],
                       sigma_px=sigma_px, sigma_range_m=cat["range_sigma_m"], prior=prior, n_threads=1)
     q = sol.R_cam_tgt.as_quat()
@@ -243,6 +250,138 @@ def solve_segments(segments, side) -> list:
         out[i] = FrameTable(**{f.name: getattr(table, f.name)[a:a + len(s)] for f in fields(FrameTable)})
         a += len(s)
     assert a == n
+    return out
+
+
+#: A laser reading is an outlier when it is more than this many sigmas from the cubic
+#: through its 4 nearest accepted neighbours (false alarms ~2e-9 per reading for Gaussian noise)...
+RANGE_OUTLIER_K = 6.0
+#: ... and also more than this many sigmas from the quadratic extrapolations of the 3 readings
+#: before it and of the 3 after it (so the neighbours of a spike, which it drags away from
+#: their two-sided prediction, are not rejected with it).
+RANGE_OUTLIER_K_SIDE = 2.5
+#: At most this many rounds of rejection (each round tests again without the readings rejected).
+RANGE_OUTLIER_ROUNDS = 20
+
+
+def _lagrange_weights(dt_nodes):
+    """Weights (M, K) of the polynomial through K nodes at offsets ``dt_nodes`` (M, K), at 0."""
+    K = dt_nodes.shape[1]
+    w = np.ones_like(dt_nodes)
+    for j in range(K):
+        for k in range(K):
+            if j != k:
+                w[:, j] *= (0.0 - dt_nodes[:, k]) / (dt_nodes[:, j] - dt_nodes[:, k])
+    return w
+
+
+def range_outliers(t_s, range_m, valid, sigma_m: float, max_gap_s: float, *,
+                   k_sigma: float = RANGE_OUTLIER_K, k_side: float = RANGE_OUTLIER_K_SIDE,
+                   rounds: int = RANGE_OUTLIER_ROUNDS):
+    """Laser readings inconsistent with their neighbours (spikes), found before interpolation.
+
+    A spike in one reading would otherwise leak into the cubic-interpolated ranges of the
+    frames around it (spline weights 1, -0.27, 0.07, ... per reading), where the solver's
+    per-frame range gate sees only part of it. Within runs of accepted readings no more than
+    ``max_gap_s`` apart (the interpolation's own gap limit), each reading ``r_i`` is compared
+    with three predictions from its accepted neighbours:
+
+    * two-sided: the cubic through the 2 readings before and the 2 after (1 and 3 next to a
+      run end); residual standard deviation ``s sqrt(1 + sum w^2)``, ~1.39 s on a uniform grid;
+    * left / right: the quadratic through the 3 readings before / after it, extrapolated;
+      ~4.5 s.
+
+    It is a candidate when the two-sided residual exceeds ``k_sigma`` and each available
+    one-sided residual exceeds ``k_side`` (in their own sigmas); near a run end, where a
+    side is missing, the available tests decide, and a run end has only its one-sided test,
+    against ``k_sigma``. A reading next to a spike is pulled off by the two-sided and one
+    one-sided prediction, but the prediction from its other side is clean, so it is not a
+    candidate. Of candidates within 3 readings of each other only the worst is rejected in a
+    round (a spike drags the predictions of its neighbours), and a run end only once no
+    interior candidate is that close; pairs and bursts of 3 outliers go in two rounds.
+    Clusters of outliers can take a good neighbour with them (harmless: the interpolation
+    bridges it); isolated spikes above the sensitivity are always found.
+    ``s`` is the larger of the calibration's ``sigma_m`` and the robust (MAD) spread of the
+    two-sided residuals, so data noisier than calibrated are not thinned out. Rounds repeat
+    without the readings rejected until none is. Sensitivity for an isolated spike: about
+    ``max(k_sigma 1.39, k_side 4.5) s`` = 11 s (1.1 mm for s = 0.1 mm). The predictions'
+    own error on smooth motion, e.g. amplitude A at angular frequency w sampled every h, is
+    ``A (w h)^4 / 6`` (two-sided) and ``A (w h)^3`` (one-sided): 0.02 mm and 0.19 mm for
+    1 mm at 9 Hz sampled at 100 Hz. Runs of fewer than 5 readings are not tested.
+
+    Parameters
+    ----------
+    t_s : (N,) increasing reading times, s
+    range_m : (N,) readings, m
+    valid : (N,) bool, readings the reader accepted (finite, within [min_range, max_range])
+    sigma_m : calibrated range noise, m
+    max_gap_s : runs are split where readings are more than this apart, s
+
+    Returns
+    -------
+    (N,) bool, True for rejected readings (always False where ``valid`` is False)
+    """
+    t_s = np.asarray(t_s, float)
+    r = np.asarray(range_m, float)
+    out = np.zeros(t_s.shape, bool)
+    s_eff = None
+    for _ in range(rounds):
+        acc = np.flatnonzero(np.asarray(valid, bool) & ~out)
+        if acc.size < 5:
+            break
+        ta, ra = t_s[acc], r[acc]
+        brk = np.concatenate([[True], np.diff(ta) > max_gap_s])
+        run = np.cumsum(brk) - 1
+        start = np.flatnonzero(brk)
+        length = np.diff(np.concatenate([start, [acc.size]]))[run]
+        pos = np.arange(acc.size) - start[run]
+        long_run = length >= 5
+
+        def z_of(i, off):
+            nodes = i[:, None] + off
+            w = _lagrange_weights(ta[nodes] - ta[i][:, None])
+            res = ra[i] - np.einsum("mk,mk->m", w, ra[nodes])
+            return res, np.sqrt(1.0 + np.sum(w * w, axis=1))
+
+        # two-sided cubic
+        i2 = np.flatnonzero(long_run & (pos >= 1) & (pos <= length - 2))
+        off = np.tile(np.array([-2, -1, 1, 2]), (i2.size, 1))
+        off[pos[i2] == 1] = [-1, 1, 2, 3]
+        off[pos[i2] == length[i2] - 2] = [-3, -2, -1, 1]
+        res2, sc2 = z_of(i2, off)
+        if s_eff is None:  # the clean data's spread, fixed after the first round
+            s_eff = max(float(sigma_m), 1.4826 * float(np.median(np.abs(res2) / sc2)) if i2.size else 0.0)
+        z2 = np.full(acc.size, np.nan)
+        z2[i2] = np.abs(res2) / (sc2 * s_eff)
+        zs = []
+        for sel, o in ((pos >= 3, [-1, -2, -3]), (pos <= length - 4, [1, 2, 3])):
+            i1 = np.flatnonzero(long_run & sel)
+            res1, sc1 = z_of(i1, np.tile(np.array(o), (i1.size, 1)))
+            z1 = np.full(acc.size, np.nan)
+            z1[i1] = np.abs(res1) / (sc1 * s_eff)
+            zs.append(z1)
+        zl, zr = zs
+        with np.errstate(invalid="ignore"):
+            side_ok = (np.isnan(zl) | (zl > k_side)) & (np.isnan(zr) | (zr > k_side))
+            cand = np.where(np.isfinite(z2), (z2 > k_sigma) & side_ok,
+                            long_run & (np.isfinite(zl) | np.isfinite(zr))
+                            & (np.isnan(zl) | (zl > k_sigma)) & (np.isnan(zr) | (zr > k_sigma)))
+        if not cand.any():
+            break
+        # of candidates within 3 readings of each other (the reach of the stencils) the worst
+        # first; a run end only when no interior candidate is that close (an outlier next to
+        # it drags its one-sided prediction with weight 3)
+        interior = np.isfinite(z2)
+        key = np.where(cand, np.where(interior, z2, np.fmax(zl, zr)), 0.0)
+        top = np.where(interior, key, 0.0)
+        near_interior = np.zeros(acc.size, bool)
+        for d in (-3, -2, -1, 1, 2, 3):
+            j = np.clip(np.arange(acc.size) + d, 0, acc.size - 1)
+            same = run[j] == run
+            top = np.maximum(top, np.where(same & interior[j], key[j], 0.0))
+            near_interior |= same & cand[j] & interior[j]
+        bad = cand & np.where(interior, key >= top, ~near_interior)
+        out[acc[bad]] = True
     return out
 
 

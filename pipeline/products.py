@@ -42,6 +42,7 @@ class AntennaTrack:
     t_dropped_gps_s: np.ndarray
     range_not_used: np.ndarray  # (N,) bool
     ambiguous: np.ndarray       # (N,) bool
+    saturated: np.ndarray | None = None  # (N,) bool, a saturated LED spot in the frame
 
 
 @dataclass
@@ -55,6 +56,7 @@ class Sampled:
     near_range_not_used: np.ndarray
     near_ambiguous: np.ndarray
     near_dropped: np.ndarray
+    near_saturated: np.ndarray
 
 
 def sample_track(track: AntennaTrack, t_query, max_gap_s: float) -> Sampled:
@@ -62,6 +64,8 @@ def sample_track(track: AntennaTrack, t_query, max_gap_s: float) -> Sampled:
     tq = np.asarray(t_query, float)
     it = SegmentInterpolator(track.t_gps_s, track.p_body_ant, track.R_body_ant, max_gap_s=max_gap_s)
     p, q, inside = it(tq)
+    if q is None:  # no frame of this side has a pose: every query is outside
+        q = np.full(tq.shape + (4,), np.nan)
     cov = it.propagate_cov(tq, track.cov_body_ant) if track.t_gps_s.size else np.full((tq.size, 6, 6), np.nan)
 
     def near(mask_t):
@@ -80,8 +84,12 @@ def sample_track(track: AntennaTrack, t_query, max_gap_s: float) -> Sampled:
         hi = track.t_gps_s[np.clip(j, 0, track.t_gps_s.size - 1)]
         k = np.searchsorted(track.t_dropped_gps_s, lo, side="right")
         has = k < track.t_dropped_gps_s.size
-        dropped = has & (track.t_dropped_gps_s[np.clip(k, 0, track.t_dropped_gps_s.size - 1)] < hi) & inside
-    return Sampled(p, q, cov, inside, near(track.range_not_used), near(track.ambiguous), dropped)
+        # inside the measured span, also across a gap too long to interpolate (then the row is
+        # invalid for ANTk_NO_MEASUREMENT, and this bit says why: frames were dropped)
+        span = (tq >= track.t_gps_s[0]) & (tq <= track.t_gps_s[-1])
+        dropped = has & (track.t_dropped_gps_s[np.clip(k, 0, track.t_dropped_gps_s.size - 1)] < hi) & span
+    sat = track.saturated if track.saturated is not None else np.zeros(track.t_gps_s.shape, bool)
+    return Sampled(p, q, cov, inside, near(track.range_not_used), near(track.ambiguous), dropped, near(sat))
 
 
 class PosInterpolator:
@@ -114,7 +122,11 @@ def baseline_at(t_gps_s, side1: AntennaTrack, side2: AntennaTrack, pos: PosInter
     s2 = sample_track(side2, t, max_gap_s)
     p_ecef_body, q_ecef_body, pos_in, _ = pos(t)
     R_ecef_body = _rot(q_ecef_body)
-    lat, lon, _ = ecef2geodetic(np.nan_to_num(p_ecef_body))
+    # rows without a POS value (masked below) get a point on the equator, not the Earth's
+    # centre, where the geodetic latitude is undefined
+    p_geo = np.where(pos_in[:, None] & np.isfinite(p_ecef_body).all(-1, keepdims=True), p_ecef_body,
+                     np.array([6378137.0, 0.0, 0.0]))
+    lat, lon, _ = ecef2geodetic(p_geo)
     R_ned_ecef = R_ecef_ned(lat, lon).inv()
     R_ned_body = R_ned_ecef * R_ecef_body
     heading = R_ned_body.as_euler("ZYX")[:, 0]
@@ -126,11 +138,14 @@ def baseline_at(t_gps_s, side1: AntennaTrack, side2: AntennaTrack, pos: PosInter
     lo = max(side1.t_gps_s[:1].tolist() + side2.t_gps_s[:1].tolist() or [np.inf])
     hi = min(side1.t_gps_s[-1:].tolist() + side2.t_gps_s[-1:].tolist() or [-np.inf])
     flags[(t < lo) | (t > hi)] |= np.uint32(Flag.OUTSIDE_MEASURED_SPAN)
-    for s, bits in ((s1, (Flag.ANT1_RANGE_NOT_USED, Flag.ANT1_AMBIGUOUS, Flag.ANT1_FRAMES_DROPPED)),
-                    (s2, (Flag.ANT2_RANGE_NOT_USED, Flag.ANT2_AMBIGUOUS, Flag.ANT2_FRAMES_DROPPED))):
+    for s, bits in ((s1, (Flag.ANT1_RANGE_NOT_USED, Flag.ANT1_AMBIGUOUS, Flag.ANT1_FRAMES_DROPPED,
+                          Flag.ANT1_SATURATED)),
+                    (s2, (Flag.ANT2_RANGE_NOT_USED, Flag.ANT2_AMBIGUOUS, Flag.ANT2_FRAMES_DROPPED,
+                          Flag.ANT2_SATURATED))):
         flags[s.near_range_not_used] |= np.uint32(bits[0])
         flags[s.near_ambiguous] |= np.uint32(bits[1])
         flags[s.near_dropped] |= np.uint32(bits[2])
+        flags[s.near_saturated] |= np.uint32(bits[3])
     valid = (flags & np.uint32(INVALIDATING)) == 0
 
     out = {}

@@ -9,6 +9,7 @@ not depend on where the chunks begin: a chunked run equals the unchunked run bit
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -52,8 +53,62 @@ def bag_span_ns(bags) -> tuple[int, int]:
         with AnyReader([Path(b) for b in bags]) as reader:
             return int(reader.start_time), int(reader.end_time)
     except Exception as err:  # rosbags raises its own error types for unreadable bags
-        raise InputError(", ".join(str(b) for b in bags), "bags", "", f"cannot open the recording: {err}",
-                         "check that every part of the recording is present and readable") from err
+        raise InputError(", ".join(str(b) for b in bags), "bags", [str(b) for b in bags],
+                         f"cannot open the recording: {type(err).__name__}: {err}",
+                         "check that every part of the recording is present and readable; a truncated "
+                         "or damaged bag must be copied again or reindexed (rosbag reindex / "
+                         "ros2 bag reindex)") from None
+
+
+def check_output_dir(flight, config_path) -> None:
+    """``output_dir`` must be (or be creatable as) a writable directory, checked before any job.
+
+    Checks the nearest existing ancestor with ``os.access`` (no side effect: nothing is
+    created at parse time). Root passes permission bits but not a read-only file system.
+    A full disk is only found when a job writes; see docs/faults.md.
+    """
+    out = Path(flight.output_dir)
+    value = flight.raw.get("output_dir", str(out))
+    p = out
+    while not p.exists() and p != p.parent:
+        p = p.parent
+    if not p.is_dir():
+        raise InputError(config_path, "output_dir", value, f"{p} exists and is not a directory",
+                         "choose another output_dir")
+    if not os.access(p, os.W_OK | os.X_OK):
+        what = "is not writable" if p == out else f"cannot be created: {p} is not writable"
+        raise InputError(config_path, "output_dir", value, f"{out} {what}",
+                         "choose a writable output_dir or fix its permissions / mount")
+
+
+#: Message types a configured topic may carry (ICD section 4).
+TOPIC_TYPES = {"image": ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage"),
+               "range": ("sensor_msgs/msg/Range",)}
+
+
+def check_topics(flight, config_path) -> None:
+    """Every topic of the flight config is in the recording, with messages of an ICD type.
+
+    Bag metadata only (no message is read), so it runs at parse time, before any job.
+    """
+    from pipeline.io.bags import list_topics
+
+    topics = list_topics(flight.bags)
+    avail = ", ".join(f"{t} [{m}, {n}]" for t, (m, n) in sorted(topics.items())) or "none"
+    for side in sorted(flight.topics):
+        for kind in ("image", "range"):
+            topic = getattr(flight.topics[side], kind)
+            key = f"topics.{side}.{kind}"
+            if topic not in topics:
+                raise InputError(config_path, key, topic, f"topic not in the recording; available: {avail}",
+                                 "check the topics in the flight config")
+            msgtype, count = topics[topic]
+            if msgtype not in TOPIC_TYPES[kind]:
+                raise InputError(config_path, key, topic, f"wrong message type {msgtype}, expected "
+                                 f"{' or '.join(TOPIC_TYPES[kind])}", "check the topics in the flight config")
+            if count == 0:
+                raise InputError(config_path, key, topic, f"topic has no messages; available: {avail}",
+                                 "check the topics in the flight config and that the recorder ran")
 
 
 def chunk_grid(start_ns: int, stop_ns: int, chunk_ns: int) -> tuple:
@@ -68,6 +123,7 @@ def make_plan(config: dict, config_path) -> Plan:
     config_path = Path(config_path)
     flight = flight_from_dict(config, file=config_path, base_dir=config_path.parent)
     load_calibration(flight.calibration)  # fail now, before any job starts
+    check_output_dir(flight, config_path)
     p = flight.processing
     chunk_ns = int(round(p.chunk_seconds * NS))
     reset_ns = int(round(p.track_reset_s * NS))
@@ -75,6 +131,7 @@ def make_plan(config: dict, config_path) -> Plan:
         raise InputError(config_path, "processing.chunk_seconds", p.chunk_seconds,
                          f"must be a multiple of processing.track_reset_s = {p.track_reset_s}")
     start, stop = bag_span_ns(flight.bags)
+    check_topics(flight, config_path)
     chunks = chunk_grid(start - SPAN_MARGIN_NS, stop + SPAN_MARGIN_NS, chunk_ns)
     files = {"bags": bag_files(flight.bags), "sbet": str(flight.sbet), "pulses": str(flight.pulses),
              "calibration": str(flight.calibration), "config": str(config_path)}

@@ -16,6 +16,7 @@ import numpy as np
 import yaml
 from scipy.spatial.transform import Rotation
 
+from pipeline.calibration import check_beam_geometry
 from pipeline.chain import chain_to_body
 from pipeline.errors import InputError
 from pipeline.interp import SegmentInterpolator
@@ -25,7 +26,8 @@ from pipeline.io.h5 import read_h5, write_h5
 from pipeline.io.product import root_attributes, write_baseline, write_trajectories
 from pipeline.io.pulses import read_pulses
 from pipeline.io.sbet import read_sbet
-from pipeline.measure import FrameTable, measure_segment, nominal_pose, solve_segments
+from pipeline.leds import detect_spots
+from pipeline.measure import FrameTable, measure_segment, nominal_pose, solve_segments, range_outliers
 from pipeline.products import AntennaTrack, PosInterpolator, baseline_at, pos_epochs, trajectories_at
 from pipeline.resection import PoseStatus, UNUSABLE
 from pipeline.timebase import unix_ns_to_gps_s
@@ -50,13 +52,24 @@ def decode_ranges(plan: Plan, side: str, out_path) -> None:
     if stats.get("invalid"):
         log.warning("%s: %d range readings invalid (NaN, inf or outside [min_range, max_range])",
                     side, stats["invalid"])
+    # spikes are rejected here, before the readings are interpolated to the frame times
+    outlier = range_outliers(t, rs.range_m, rs.valid, cal.laser.sigma, fl.processing.range_max_gap_s)
+    stats["outliers"] = int(outlier.sum())
+    if stats["outliers"]:
+        log.warning("%s: %d range readings rejected as outliers (inconsistent with their neighbours, "
+                    "pipeline.measure.range_outliers) at stamps %s", side, stats["outliers"],
+                    rs.stamp_ns[outlier][:20].tolist())
     write_h5(out_path, {"/stamp_ns": (rs.stamp_ns, {}), "/t_gps_s": (t, {}), "/range_m": (rs.range_m, {}),
-                        "/valid": (rs.valid, {})}, {"stats": json.dumps(stats, sort_keys=True)})
+                        "/valid": (rs.valid, {}), "/outlier": (outlier, {})},
+             {"stats": json.dumps(stats, sort_keys=True)})
 
 
 def range_at(ranges: dict, t_gps_s, sigma_m: float, max_gap_s: float):
-    """Laser range at the frame times: cubic spline of the valid readings within gaps."""
-    ok = ranges["/valid"]
+    """Laser range at the frame times: cubic spline of the valid readings within gaps.
+
+    Readings rejected as outliers by :func:`decode_ranges` are left out like invalid ones.
+    """
+    ok = ranges["/valid"] & ~ranges.get("/outlier", np.zeros_like(ranges["/valid"]))
     it = SegmentInterpolator(ranges["/t_gps_s"][ok], ranges["/range_m"][ok][:, None], max_gap_s=max_gap_s)
     r, _, inside = it(t_gps_s)
     var = it.propagate_cov(t_gps_s, np.full((int(ok.sum()), 1, 1), sigma_m**2))
@@ -85,10 +98,26 @@ def estimate_nominal(plan: Plan, side: str, ranges_path, out_path) -> None:
                                  reorder_buffer=4, receive_margin_ns=(NOMINAL_LEAD_NS, RECEIVE_MARGIN_NS)):
             frames.append(frame)
             break
+    for stamp_ns, image in frames[:1]:  # the first job that reads images: fail early
+        check_image_size(fl.bags, fl.topics[side].image, stamp_ns, image, cal, fl.calibration)
     st = np.array([f[0] for f in frames], np.int64)
     t = unix_ns_to_gps_s(st, fl.gps_week, fl.leap_seconds) + cal.camera_time_offset_s
     r, rs = range_at(ranges, t, cal.laser.sigma, fl.processing.range_max_gap_s)
     pose, info = nominal_pose(frames, r, rs, cal)
+    if pose is not None:  # the beam must not graze the plate (needs the plate's orientation)
+        check_beam_geometry(cal, pose[0], name=side, file=fl.calibration)
+    else:
+        n_usable = sum(1 for (_, image), ri in zip(frames, r) if np.isfinite(ri) and len(detect_spots(image)) >= 3)
+        if n_usable >= min(3, len(frames)) and n_usable:
+            # frames with the LEDs and a range, none consistent with the calibration: a wrong
+            # calibration of this side, not a bad frame (LEDs off or no range only warn below)
+            raise InputError(fl.calibration, f"{side}.lrf.direction", [float(v) for v in cal.laser.direction],
+                             f"no sampled frame matches the calibration: {n_usable} of {len(frames)} frames "
+                             "have 3 or more spots and a valid range, none is consistent with the LED "
+                             "layout, the camera and the laser beam / reflector plate (e.g. a beam nearly "
+                             "parallel to the plate, or pointing off the target)",
+                             f"check {side}.lrf.origin, {side}.lrf.direction, {side}.target.leds and "
+                             f"{side}.target.reflector")
     log.info("%s nominal pose: %s", side, json.dumps(info, sort_keys=True))
     if pose is None:
         log.warning("%s: no nominal pose (no frame with 3 LEDs and a range matched); segment starts "
@@ -99,6 +128,16 @@ def estimate_nominal(plan: Plan, side: str, ranges_path, out_path) -> None:
         log.info("%s nominal t_cam_tgt = %s m, rotation %.4f rad from identity", side,
                  np.array2string(tt, precision=4), pose[0].magnitude())
     write_h5(out_path, {"/q_cam_tgt": (q, {}), "/t_cam_tgt": (tt, {})}, {"info": json.dumps(info, sort_keys=True)})
+
+
+def check_image_size(bags, topic, stamp_ns, image, cal, calibration_file) -> None:
+    """InputError when an image's size differs from the calibration's width x height."""
+    if image.shape != (cal.camera.height, cal.camera.width):
+        raise InputError(", ".join(map(str, bags)), f"topic {topic} stamp {stamp_ns} image size (width, height)",
+                         tuple(image.shape[::-1]),
+                         f"differs from the calibration {calibration_file} "
+                         f"(camera.width x camera.height = {cal.camera.width} x {cal.camera.height})",
+                         "check the calibration file and the image topic of this side")
 
 
 def load_nominal(path):
@@ -180,6 +219,10 @@ def _log_status(side, table: FrameTable) -> None:
     if len(table):
         log.info("%s: %d frames, %d full searches, %d spots rejected", side, len(table),
                  int(table.full_search.sum()), int(table.n_rejected.sum()))
+        n_sat = int(table.saturated.sum())
+        if n_sat:  # handled: the centres stay unbiased (docs/leds.md, docs/faults.md)
+            log.warning("%s: %d LED spots saturated in %d frames (centred on the flat top; kept)",
+                        side, n_sat, int(table.saturated.any(axis=1).sum()))
 
 
 def chain_frames(plan: Plan, side: str, chunk_paths, out_path) -> None:
@@ -211,7 +254,36 @@ def load_track(path) -> AntennaTrack:
         cov_body_ant=d["/cov_body_ant"][ok], status=st, t_dropped_gps_s=d["/t_gps_s"][~ok],
         range_not_used=(st & int(PoseStatus.RANGE_MISSING | PoseStatus.RANGE_OUTLIER)) != 0,
         ambiguous=(st & int(PoseStatus.AMBIGUOUS)) != 0,
+        saturated=d["/saturated"][ok].any(axis=1),
     )
+
+
+# ---------------------------------------------------------------------------------- inputs
+
+def check_inputs(plan: Plan, out_path) -> None:
+    """Read the SBET and the pulse file completely, before any long job (docs/faults.md).
+
+    Every other job depends on this one, so a bad SBET or pulse file stops the run before
+    the frames are measured (and before any product is written).
+    """
+    fl = plan.flight
+    sbet = read_sbet(fl.sbet)
+    t, index = read_pulses(fl.pulses)
+    t_pos = sbet.t_gps_s
+    summary = {"sbet_records": len(sbet), "sbet_span_gps_s": [float(t_pos[0]), float(t_pos[-1])],
+               "pulses": int(t.size), "pulse_span_gps_s": [float(t[0]), float(t[-1])]}
+    gaps = np.flatnonzero(np.diff(t_pos) > fl.processing.pos_max_gap_s)
+    summary["sbet_gaps"] = [[float(t_pos[i]), float(t_pos[i + 1])] for i in gaps[:100]]
+    outside = int(np.count_nonzero((t < t_pos[0]) | (t > t_pos[-1])))
+    summary["pulses_outside_sbet"] = outside
+    log.info("inputs: %s", json.dumps(summary, sort_keys=True))
+    if gaps.size:
+        log.warning("SBET %s: %d gaps longer than processing.pos_max_gap_s = %g s; pulses in them are "
+                    "flagged POS_NO_DATA", fl.sbet, gaps.size, fl.processing.pos_max_gap_s)
+    if outside:
+        log.warning("pulses %s: %d of %d pulses outside the SBET span [%.6f, %.6f]; flagged POS_NO_DATA",
+                    fl.pulses, outside, t.size, t_pos[0], t_pos[-1])
+    write_h5(out_path, {}, {"summary": json.dumps(summary, sort_keys=True)})
 
 
 # ---------------------------------------------------------------------------------- products
@@ -272,6 +344,18 @@ def write_baseline_stage(plan: Plan, ant1, ant2, out_path) -> None:
                    root_attributes(fl.flight_id, fl.gps_week, provenance(plan)))
 
 
+def write_products_stage(plan: Plan, ant1, ant2, baseline_path, trajectories_path) -> None:
+    """Both products in one job: if either cannot be written, the job fails and Snakemake
+    removes both (each file is itself written atomically, :func:`pipeline.io.h5.write_h5`)."""
+    try:
+        write_baseline_stage(plan, ant1, ant2, baseline_path)
+        write_trajectories_stage(plan, ant1, ant2, trajectories_path)
+    except BaseException:
+        for p in (baseline_path, trajectories_path):
+            Path(p).unlink(missing_ok=True)
+        raise
+
+
 # ---------------------------------------------------------------------------------- runner
 
 def run(smk, stage: str) -> None:
@@ -281,7 +365,9 @@ def run(smk, stage: str) -> None:
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     plan = from_params(smk.params["plan"])
     try:
-        if stage == "decode_ranges":
+        if stage == "check_inputs":
+            check_inputs(plan, smk.output[0])
+        elif stage == "decode_ranges":
             decode_ranges(plan, smk.wildcards["side"], smk.output[0])
         elif stage == "measure_frames":
             measure_chunk(plan, smk.wildcards["side"], int(smk.wildcards["chunk"]), smk.input["ranges"],
@@ -290,6 +376,9 @@ def run(smk, stage: str) -> None:
             estimate_nominal(plan, smk.wildcards["side"], smk.input["ranges"], smk.output[0])
         elif stage == "chain_frames":
             chain_frames(plan, smk.wildcards["side"], list(smk.input["chunks"]), smk.output[0])
+        elif stage == "write_products":
+            write_products_stage(plan, smk.input["ant1"], smk.input["ant2"], smk.output["baseline"],
+                                 smk.output["trajectories"])
         elif stage == "write_trajectories":
             write_trajectories_stage(plan, smk.input["ant1"], smk.input["ant2"], smk.output[0])
         elif stage == "write_baseline":

@@ -1,11 +1,29 @@
-# Per side: decode ranges, measure the frames of each time chunk (LED centres, correspondence,
+# Check the SBET and pulses first. Per side: decode ranges, measure the frames of each time chunk (LED centres, correspondence,
 # resection with the range), gather the chunks and chain them to the body frame.
+
+
+rule check_inputs:
+    # SBET and pulses read completely before any long job; every job depends on this one
+    input:
+        sbet=INPUTS["sbet"],
+        pulses=INPUTS["pulses"],
+    output:
+        WORK / "inputs.h5",
+    params:
+        plan=PLAN.as_params(),
+    log:
+        OUT / "logs" / "check_inputs.log",
+    benchmark:
+        OUT / "benchmarks" / "check_inputs.tsv"
+    script:
+        "../scripts/check_inputs.py"
 
 
 rule decode_ranges:
     input:
         bags=INPUTS["bags"],
         calibration=INPUTS["calibration"],
+        inputs=WORK / "inputs.h5",
     output:
         WORK / "{side}" / "ranges.h5",
     params:

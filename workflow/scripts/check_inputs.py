@@ -1,4 +1,4 @@
 # Thin Snakemake script: see pipeline.workflow.stages.
 from pipeline.workflow.stages import run
 
-run(snakemake, "write_baseline")  # noqa: F821 (snakemake is injected by the script directive)
+run(snakemake, "check_inputs")  # noqa: F821 (snakemake is injected by the script directive)

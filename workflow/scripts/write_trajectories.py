@@ -1,4 +1,0 @@
-# Thin Snakemake script: see pipeline.workflow.stages.
-from pipeline.workflow.stages import run
-
-run(snakemake, "write_trajectories")  # noqa: F821 (snakemake is injected by the script directive)
