@@ -19,6 +19,10 @@ venv: $(VENV)/.installed
 test: venv
 	$(PY) -m pytest -q
 
+# The fuzz tests of tests/test_fuzz.py with thousands of cases each (make test runs a few dozen).
+fuzz: venv
+	INSAR_FUZZ_PROFILE=fuzz $(PY) -m pytest -q tests/test_fuzz.py
+
 paper: venv
 	$(PY) -m pipeline.studies.paper --out outputs/paper
 

@@ -59,3 +59,21 @@ def variant_flight(tmp_path_factory):
     flight = simulate(sc, sim, output_dir=out)
     run_dag(flight)
     return sim, out
+
+
+# ----------------------------------------------------------------------------- fuzzing profiles
+# tests/test_fuzz.py decorates its tests with FUZZ: a few dozen examples each in `make test`
+# (derandomized, so the suite is reproducible), thousands in `make fuzz`
+# (INSAR_FUZZ_PROFILE=fuzz, random). The profiles are registered, not loaded: other tests keep
+# their own settings.
+import os as _os
+
+from hypothesis import HealthCheck as _HealthCheck, settings as _settings
+
+_FUZZ_COMMON = dict(deadline=None, suppress_health_check=[_HealthCheck.function_scoped_fixture,
+                                                          _HealthCheck.too_slow,
+                                                          _HealthCheck.data_too_large])
+_settings.register_profile("insar-suite", max_examples=40, derandomize=True, database=None, **_FUZZ_COMMON)
+_settings.register_profile("insar-fuzz", max_examples=1500, **_FUZZ_COMMON)
+FUZZ_PROFILE = "insar-" + _os.environ.get("INSAR_FUZZ_PROFILE", "suite")
+FUZZ = _settings(_settings.get_profile(FUZZ_PROFILE))
