@@ -82,6 +82,11 @@ class FrameTable:
 SATURATED_SIGMA_FACTOR = 4.0
 
 
+def _repeat(pose, n: int):
+    """A single pose ``(Rotation, t (3,))`` as the prior of n frames."""
+    return Rotation.from_quat(np.tile(pose[0].as_quat(), (n, 1))), np.repeat(np.atleast_2d(pose[1]), n, 0)
+
+
 def _take(spots: Spots, idx) -> tuple:
     """uv, peak, size, saturated of the spots assigned to LEDs 0..2 (idx -1 = none)."""
     idx = np.asarray(idx)
@@ -159,11 +164,13 @@ def measure_segment(frames, t_gps_s, range_m, range_sigma_m, side, *, nominal=No
             full[i] = True
             n_spots[i] = len(sp)
             n_rej[i] = m.n_rejected
-            if last_pose is None and np.all(m.index >= 0):
+            # the segment's prior: the first frame matched with all 3 LEDs AND a range (an
+            # image-only P3P solution can be an exact wrong root; the range tells them apart)
+            if last_pose is None and np.all(m.index >= 0) and np.isfinite(range_m[i]):
                 one = solve_poses(cam, side.laser, side.reflector, leds, got[0][None], range_m[i:i + 1],
                                   sigma_px=side.centroid_sigma_px, sigma_range_m=range_sigma_m[i:i + 1],
-                                  n_threads=1)
-                if one.valid[0]:
+                                  prior=None if nominal is None else _repeat(nominal, 1), n_threads=1)
+                if one.valid[0] and not one.status[0] & int(PoseStatus.AMBIGUOUS | PoseStatus.RANGE_OUTLIER):
                     last_pose = (one.R_cam_tgt[0], one.t_cam_tgt[0])
         uv[i], peak[i], size[i], sat[i] = got
         prev_uv = uv[i] if np.isfinite(uv[i]).all() else None

@@ -9,6 +9,7 @@ not depend on where the chunks begin: a chunked run equals the unchunked run bit
 
 from __future__ import annotations
 
+import hashlib
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -28,9 +29,25 @@ class Plan:
     input_files: dict         # {"bags": [...files...], "sbet": path, ...} for Snakemake inputs
 
     def as_params(self) -> dict:
-        """Plain data for Snakemake ``params`` (picklable, stable)."""
+        """Plain data for Snakemake ``params`` (picklable, stable).
+
+        ``code`` is the hash of the package's source: Snakemake tracks a rule's script but not
+        the modules it imports, and a changed parameter makes it rerun the rule, so products are
+        never left from older code.
+        """
         return {"config_path": str(self.flight.config_path), "config": self.flight.raw,
-                "chunks": [list(c) for c in self.chunks]}
+                "chunks": [list(c) for c in self.chunks], "code": code_hash()}
+
+
+def code_hash() -> str:
+    """SHA-256 of every Python source file and schema of the package, in path order."""
+    root = Path(__file__).resolve().parent.parent
+    h = hashlib.sha256()
+    for p in sorted(root.rglob("*")):
+        if p.suffix in (".py", ".json") and "__pycache__" not in p.parts:
+            h.update(str(p.relative_to(root)).encode())
+            h.update(p.read_bytes())
+    return h.hexdigest()
 
 
 def bag_files(bags) -> list[str]:
