@@ -327,11 +327,18 @@ def iter_images(paths, topic: str, start_ns: int | None = None, stop_ns: int | N
         last = None  # stamp of the last image yielded
         heap: list = []  # (stamp, storage position, connection, raw)
 
-        def emit(item):
-            conn, raw = item[2], item[3]
+        def release():
+            """Pop the earliest held image: (stamp, image), or None for a repeated stamp."""
+            nonlocal last, n_dup, n_kept
+            s, _, conn, raw = heapq.heappop(heap)
+            if s == last:
+                n_dup += 1
+                return None
+            last = s
+            n_kept += 1
             # a memoryview: rosbags then slices the message without copying the image bytes
             msg = reader.deserialize(memoryview(raw), conn.msgtype)
-            return item[0], decode_image(msg, conn.msgtype, bag=label, topic=topic)
+            return s, decode_image(msg, conn.msgtype, bag=label, topic=topic)
 
         for pos, (conn, _, raw) in enumerate(reader.messages(connections=conns, start=lo, stop=hi)):
             s = _raw_stamp_ns(raw, is2)
@@ -351,22 +358,11 @@ def iter_images(paths, topic: str, start_ns: int | None = None, stop_ns: int | N
                                       f"than the reorder buffer ({k_max} messages) allows",
                                       fix="read with reorder_buffer=None (two passes)")
             heapq.heappush(heap, (s, pos, conn, raw))
-            if len(heap) > k_max:
-                item = heapq.heappop(heap)
-                if item[0] == last:
-                    n_dup += 1
-                    continue
-                last = item[0]
-                n_kept += 1
-                yield emit(item)
+            if len(heap) > k_max and (frame := release()) is not None:
+                yield frame
         while heap:
-            item = heapq.heappop(heap)
-            if item[0] == last:
-                n_dup += 1
-                continue
-            last = item[0]
-            n_kept += 1
-            yield emit(item)
+            if (frame := release()) is not None:
+                yield frame
     if stats is not None:
         stats.update(messages=n_msg, outside_window=n_out, out_of_order=n_ooo, duplicates=n_dup,
                      kept=n_kept)
