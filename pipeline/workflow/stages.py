@@ -315,41 +315,43 @@ def provenance(plan: Plan) -> dict:
             "sha256": {rel(p): _sha256(p) for p in files}}
 
 
-def write_trajectories_stage(plan: Plan, ant1, ant2, out_path) -> None:
+def write_trajectories_stage(plan: Plan, tracks, pos, sbet, attrs: dict, out_path) -> None:
+    """``trajectories.h5``: both antennas at the POS epochs."""
     fl = plan.flight
-    sbet = read_sbet(fl.sbet)
-    pos = PosInterpolator(sbet, fl.processing.pos_max_gap_s)
     t = pos_epochs(sbet)
-    traj = trajectories_at(t, load_track(ant1), load_track(ant2), pos, fl.processing.max_gap_s)
+    traj = trajectories_at(t, tracks[0], tracks[1], pos, fl.processing.max_gap_s)
     for k in (1, 2):
         log.info("antenna %d: %d of %d POS epochs valid", k, int(traj[k]["valid"].sum()), t.size)
-    write_trajectories(out_path, traj, t, fl.gps_week, fl.leap_seconds,
-                       root_attributes(fl.flight_id, fl.gps_week, provenance(plan)))
+    write_trajectories(out_path, traj, t, fl.gps_week, fl.leap_seconds, attrs)
 
 
-def write_baseline_stage(plan: Plan, ant1, ant2, out_path) -> None:
+def write_baseline_stage(plan: Plan, tracks, pos, attrs: dict, out_path) -> None:
+    """``baseline.h5``: both antennas and the baseline at the pulse times."""
     fl = plan.flight
-    sbet = read_sbet(fl.sbet)
     t, index = read_pulses(fl.pulses)
-    pos = PosInterpolator(sbet, fl.processing.pos_max_gap_s)
     radar = {"look_angle": fl.radar.look_angle_rad, "slant_range": fl.radar.slant_range_m}
-    arrays = baseline_at(t, load_track(ant1), load_track(ant2), pos, radar, fl.processing.max_gap_s)
+    arrays = baseline_at(t, tracks[0], tracks[1], pos, radar, fl.processing.max_gap_s)
     v = arrays["/quality/valid"]
     log.info("%d pulses, %d valid (%.2f %%)", t.size, int(v.sum()), 100.0 * v.mean() if v.size else 0.0)
     if v.any():
         log.info("baseline length %.6f m (mean), sigma %.3f mm (median); roll sigma %.2f arcsec (median)",
                  np.nanmean(arrays["/baseline/length"]), 1e3 * np.nanmedian(arrays["/baseline/length_sigma"]),
                  np.rad2deg(np.nanmedian(arrays["/baseline/roll_angle_sigma"])) * 3600)
-    write_baseline(out_path, arrays, t, index, fl.gps_week,
-                   root_attributes(fl.flight_id, fl.gps_week, provenance(plan)))
+    write_baseline(out_path, arrays, t, index, fl.gps_week, attrs)
 
 
 def write_products_stage(plan: Plan, ant1, ant2, baseline_path, trajectories_path) -> None:
     """Both products in one job: if either cannot be written, the job fails and Snakemake
-    removes both (each file is itself written atomically, :func:`pipeline.io.h5.write_h5`)."""
+    removes both (each file is itself written atomically, :func:`pipeline.io.h5.write_h5`).
+    The inputs are read, and hashed for the provenance, once for both."""
+    fl = plan.flight
     try:
-        write_baseline_stage(plan, ant1, ant2, baseline_path)
-        write_trajectories_stage(plan, ant1, ant2, trajectories_path)
+        sbet = read_sbet(fl.sbet)
+        pos = PosInterpolator(sbet, fl.processing.pos_max_gap_s)
+        tracks = (load_track(ant1), load_track(ant2))
+        attrs = root_attributes(fl.flight_id, fl.gps_week, provenance(plan))
+        write_baseline_stage(plan, tracks, pos, attrs, baseline_path)
+        write_trajectories_stage(plan, tracks, pos, sbet, attrs, trajectories_path)
     except BaseException:
         for p in (baseline_path, trajectories_path):
             Path(p).unlink(missing_ok=True)
@@ -379,10 +381,6 @@ def run(smk, stage: str) -> None:
         elif stage == "write_products":
             write_products_stage(plan, smk.input["ant1"], smk.input["ant2"], smk.output["baseline"],
                                  smk.output["trajectories"])
-        elif stage == "write_trajectories":
-            write_trajectories_stage(plan, smk.input["ant1"], smk.input["ant2"], smk.output[0])
-        elif stage == "write_baseline":
-            write_baseline_stage(plan, smk.input["ant1"], smk.input["ant2"], smk.output[0])
         elif stage == "write_report":
             from pipeline.report import write_report
 
