@@ -110,3 +110,19 @@ def test_report_bad_inputs(report_copy, tmp_path):
         f["pulse/time"] = np.arange(3.0)
     with pytest.raises(InputError, match="cannot compare"):
         write_report(report_copy, truth_path=tmp_path / "truth.h5")
+
+
+def test_report_of_the_demo_flight(tmp_path):
+    """The demo flight's own scenario (paper camera, 100 Hz, ROS 2 mcap in parts), shortened to
+    0.6 s: the DAG's write_report rule writes every figure, non-empty, and `insar-baseline demo`'s
+    report with the truth adds the error figures."""
+    from conftest import run_dag
+    from pipeline.cli import REPO
+    from pipeline.sim.flight import load_scenario, merge, simulate
+
+    sc = merge(load_scenario(REPO / "config" / "demo.yaml"), {"duration_s": 0.6})
+    flight = simulate(sc, tmp_path / "sim", output_dir=tmp_path / "out")
+    run_dag(flight)
+    _check_figures(tmp_path / "out" / "report" / "index.html", FIGURES)
+    index = write_report(tmp_path / "out", truth_path=tmp_path / "sim" / "truth.h5")
+    _check_figures(index, FIGURES + TRUTH_FIGURES)
