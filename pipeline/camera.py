@@ -160,12 +160,6 @@ def laser_range(laser: Laser, reflector: Reflector, R_cam_tgt: Rotation, t_cam_t
     return rng - laser.range_offset, np.concatenate([d_dt, d_dth], -1)
 
 
-def beam_incidence_cos(laser: Laser, reflector: Reflector, R_cam_tgt: Rotation) -> np.ndarray:
-    """|n_cam . direction|: near 0 means the beam grazes the plate (range ill-defined)."""
-    n_cam = R_cam_tgt.apply(np.asarray(reflector.normal, float)).reshape(-1, 3)
-    return np.abs(n_cam @ np.asarray(laser.direction, float))
-
-
 def perturb(R_cam_tgt: Rotation, t_cam_tgt: np.ndarray, dx: np.ndarray):
     """Apply a pose increment dx (N, 6) in the module's parameterisation."""
     dx = np.atleast_2d(dx)

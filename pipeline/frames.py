@@ -68,13 +68,3 @@ def R_ned_body(roll_rad, pitch_rad, heading_rad) -> Rotation:
         "ZYX", np.stack([np.asarray(heading_rad, float), np.asarray(pitch_rad, float),
                          np.asarray(roll_rad, float)], -1)
     )
-
-
-def pose_from_dict(d: dict) -> tuple[Rotation, np.ndarray]:
-    """``{translation: [x,y,z], quaternion: [x,y,z,w]}`` -> (Rotation, t (3,))."""
-    return Rotation.from_quat(np.asarray(d["quaternion"], float)), np.asarray(d["translation"], float)
-
-
-def pose_to_dict(R: Rotation, t) -> dict:
-    """Inverse of :func:`pose_from_dict`, plain Python floats for YAML."""
-    return {"translation": [float(v) for v in np.asarray(t)], "quaternion": [float(v) for v in R.as_quat()]}

@@ -146,7 +146,7 @@ def build_sides(sc: dict, rng: np.random.Generator) -> dict:
             leds_tgt=np.asarray(tgt_c["leds"], float),
             reflector=Reflector(np.asarray(tgt_c["reflector"]["normal"], float), float(tgt_c["reflector"]["offset"])),
             R_tgt_ant=Rotation.from_rotvec(rng.normal(0, 0.02, 3)),
-            t_tgt_ant=np.asarray(tgt_c["t_tgt_ant"], float) * (1 if side == "ant2" else np.array([1, 1, 1])),
+            t_tgt_ant=np.asarray(tgt_c["t_tgt_ant"], float),
         )
         modes = []
         for m in sd["modes"]:

@@ -76,17 +76,6 @@ class Wing:
         return Rotation.from_rotvec(dr) * self.R_body_tgt0, self.t_body_tgt0 + dt
 
 
-def random_modes(rng: np.random.Generator, freqs_hz, amp_m, amp_rad) -> tuple:
-    """Vibration modes mostly vertical (wing bending) with torsion, random phases."""
-    modes = []
-    for f, a, r in zip(freqs_hz, amp_m, amp_rad):
-        direction = np.array([0.15, 0.1, 1.0]) * rng.uniform(0.7, 1.0, 3)
-        rot = np.array([1.0, 0.6, 0.2]) * rng.uniform(0.5, 1.0, 3)
-        modes.append(Mode(float(f), tuple(a * direction / np.linalg.norm(direction)),
-                          tuple(r * rot / np.linalg.norm(rot)), float(rng.uniform(0, 2 * np.pi))))
-    return tuple(modes)
-
-
 def R_ecef_body(lat, lon, roll, pitch, heading) -> Rotation:
     """Body attitude in ECEF from geodetic position and POS attitude."""
     return R_ecef_ned(lat, lon) * R_ned_body(roll, pitch, heading)
