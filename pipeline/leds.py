@@ -439,11 +439,16 @@ def _search_windows(image, cu, cv, hs, bg, noise, threshold_sigma, min_area_px, 
     res = _measure(image, pu, pv, h, bg[found], noise[found], sat_dn, method, threshold_sigma)
     res = Spots(**res)
     res.area_px = area[found]
-    if len(found) == M:
+    return _scatter(res, found, M)
+
+
+def _scatter(res: Spots, idx, n: int) -> Spots:
+    """``res`` (one row per index in ``idx``) as n rows, 'nothing found' in the others."""
+    if len(idx) == n:
         return res
-    out = Spots.invalid(M)
+    out = Spots.invalid(n)
     for name in _FIELDS:
-        getattr(out, name)[found] = getattr(res, name)
+        getattr(out, name)[idx] = getattr(res, name)
     return out
 
 
@@ -591,12 +596,7 @@ def detect_in_windows(image, centres_uv_px, half_size_px, *, threshold_sigma=5.0
     with np.errstate(invalid="ignore", divide="ignore"):
         res = _search_windows(image, cu, cv, hs, bg, noise, threshold_sigma, min_area_px, sat_dn,
                               method, gathered)
-    if len(idx) == K:
-        return res
-    out = Spots.invalid(K)
-    for name in _FIELDS:
-        getattr(out, name)[idx] = getattr(res, name)
-    return out
+    return _scatter(res, idx, K)
 
 
 _RINGS: dict = {}
