@@ -155,6 +155,11 @@ def baseline_at(t_gps_s, side1: AntennaTrack, side2: AntennaTrack, pos: PosInter
         out[f"/antenna{k}/position_ecef"] = p_ecef_body + R_ecef_body.apply(np.nan_to_num(s.p_body))
         out[f"/antenna{k}/attitude_body"] = s.q_body
         out[f"/antenna{k}/attitude_ned"] = (R_ned_body * R_body_ant).as_quat()
+        # our own datasets (not in the ICD): one-sigma of the body-frame position and of the
+        # small attitude-error rotation vector (left perturbation in body, docs/frames.md)
+        sd = np.sqrt(np.clip(np.diagonal(s.cov, axis1=1, axis2=2), 0.0, None))
+        out[f"/antenna{k}/position_body_sigma"] = sd[:, :3]
+        out[f"/antenna{k}/attitude_body_sigma"] = sd[:, 3:]
     B_body = s2.p_body - s1.p_body
     cov_B_body = s1.cov[:, :3, :3] + s2.cov[:, :3, :3]  # the two sides are measured independently
     M = R_ned_body.as_matrix()

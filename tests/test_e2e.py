@@ -155,3 +155,20 @@ def test_products_open_in_xarray_with_named_dimensions(small_flight):
     assert a["quaternions"].dims == ("time", "wxyz")
     # CF time decoding of the trajectory epochs works
     assert np.issubdtype(a["time"].dtype, np.datetime64)
+
+
+def test_antenna_sigmas_describe_the_errors(small_flight):
+    from scipy.spatial.transform import Rotation
+
+    sim, out = small_flight
+    b, t = read_h5(out / "baseline.h5"), read_h5(sim / "truth.h5")
+    v = b["/quality/valid"]
+    for k in (1, 2):
+        e_p = (b[f"/antenna{k}/position_body"] - t[f"/antenna{k}/position_body"])[v]
+        z_p = e_p / b[f"/antenna{k}/position_body_sigma"][v]
+        # attitude error as a left rotation vector in body: R_est = exp([e]x) R_true
+        e_r = (Rotation.from_quat(b[f"/antenna{k}/attitude_body"][v])
+               * Rotation.from_quat(t[f"/antenna{k}/attitude_body"][v]).inv()).as_rotvec()
+        z_r = e_r / b[f"/antenna{k}/attitude_body_sigma"][v]
+        for z in (z_p, z_r):
+            assert 0.7 <= np.sqrt(np.mean(z**2)) <= 1.4  # measured 0.87-1.01 per axis
