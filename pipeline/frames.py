@@ -41,11 +41,15 @@ def ecef2geodetic(p_ecef) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     lon = np.arctan2(y, x)
     rho = np.hypot(x, y)
     lat = np.arctan2(z, rho * (1.0 - WGS84_E2))
-    for _ in range(8):  # fixed-point iteration; converges quadratically-ish near the surface
+    for _ in range(8):  # fixed-point iteration: the error shrinks by ~e^2 alt / N per step
         s = np.sin(lat)
         n = WGS84_A_M / np.sqrt(1.0 - WGS84_E2 * s * s)
         alt = rho / np.cos(lat) - n
-        lat = np.arctan2(z, rho * (1.0 - WGS84_E2 * n / (n + alt)))
+        lat_new = np.arctan2(z, rho * (1.0 - WGS84_E2 * n / (n + alt)))
+        done = not np.any(np.abs(lat_new - lat) > 1e-14)  # (NaN rows do not keep it going)
+        lat = lat_new
+        if done:
+            break
     s = np.sin(lat)
     n = WGS84_A_M / np.sqrt(1.0 - WGS84_E2 * s * s)
     alt = rho / np.cos(lat) - n
@@ -68,3 +72,55 @@ def R_ned_body(roll_rad, pitch_rad, heading_rad) -> Rotation:
         "ZYX", np.stack([np.asarray(heading_rad, float), np.asarray(pitch_rad, float),
                          np.asarray(roll_rad, float)], -1)
     )
+
+
+# ---------------------------------------------------------------------------------------------
+# Quaternion arithmetic on (N, 4) arrays, scalar last (x, y, z, w) as scipy's Rotation.
+#
+# The per-pulse products compose millions of rotations. scipy 1.17's ``Rotation.__mul__`` costs
+# about 0.7 us per rotation here (0.35 s for 500,000; its array-API dispatch, not the
+# arithmetic), ``Rotation.from_matrix`` 1 us; the same Hamilton product in numpy is 20x faster.
+# These helpers are used only where the row count scales with the pulses or epochs.
+
+def quat_mul(a, b) -> np.ndarray:
+    """Hamilton product ``a * b`` of (..., 4) xyzw quaternions: ``R(a b) = R(a) @ R(b)``,
+    the same as ``Rotation.from_quat(a) * Rotation.from_quat(b)``."""
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    ax, ay, az, aw = a[..., 0], a[..., 1], a[..., 2], a[..., 3]
+    bx, by, bz, bw = b[..., 0], b[..., 1], b[..., 2], b[..., 3]
+    return np.stack([aw * bx + ax * bw + ay * bz - az * by,
+                     aw * by - ax * bz + ay * bw + az * bx,
+                     aw * bz + ax * by - ay * bx + az * bw,
+                     aw * bw - ax * bx - ay * by - az * bz], -1)
+
+
+def quat_conj(q) -> np.ndarray:
+    """Inverse of unit quaternions (..., 4) xyzw."""
+    q = np.asarray(q, float)
+    return np.concatenate([-q[..., :3], q[..., 3:]], -1)
+
+
+def quat_matrix(q) -> np.ndarray:
+    """Rotation matrices (..., 3, 3) of unit quaternions (..., 4) xyzw."""
+    q = np.asarray(q, float)
+    x, y, z, w = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    xx, yy, zz = x * x, y * y, z * z
+    xy, xz, yz, wx, wy, wz = x * y, x * z, y * z, w * x, w * y, w * z
+    return np.stack([np.stack([1 - 2 * (yy + zz), 2 * (xy - wz), 2 * (xz + wy)], -1),
+                     np.stack([2 * (xy + wz), 1 - 2 * (xx + zz), 2 * (yz - wx)], -1),
+                     np.stack([2 * (xz - wy), 2 * (yz + wx), 1 - 2 * (xx + yy)], -1)], -2)
+
+
+def quat_ecef_ned(lat_rad, lon_rad) -> np.ndarray:
+    """Quaternion (N, 4) xyzw of :func:`R_ecef_ned`: ``Rz(lon) @ Ry(-lat - pi/2)``."""
+    lat, lon = np.asarray(lat_rad, float), np.asarray(lon_rad, float)
+    hz, hy = 0.5 * lon, 0.5 * (-lat - 0.5 * np.pi)
+    sz, cz, sy, cy = np.sin(hz), np.cos(hz), np.sin(hy), np.cos(hy)
+    return np.stack([-sz * sy, cz * sy, sz * cy, cz * cy], -1)
+
+
+def quat_heading(q_ned_body) -> np.ndarray:
+    """True heading (rad) of ``R_ned_body`` quaternions: the Z angle of the ZYX Euler sequence."""
+    q = np.asarray(q_ned_body, float)
+    x, y, z, w = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    return np.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))

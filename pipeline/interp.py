@@ -20,9 +20,17 @@ import numpy as np
 from scipy.interpolate import CubicSpline
 from scipy.spatial.transform import Rotation, RotationSpline
 
+from pipeline.frames import quat_mul
+
 _K = 8
 _GRID = np.arange(-40, 41, dtype=float)
 _CARDINAL = CubicSpline(_GRID, (_GRID == 0).astype(float))
+# The cardinal spline on [frac - k] for the 2K offsets k = -K+1..K, as cubic polynomials in
+# frac in [0, 1): row k of _CARDINAL's PPoly on the unit interval starting at -k. Evaluating
+# them as one (M, 4) @ (4, 2K) product is the same numbers as calling _CARDINAL, without
+# its per-point interval search.
+_OFFSETS = np.arange(-_K + 1, _K + 1)
+_CARDINAL_POLY = _CARDINAL.c[:, np.searchsorted(_GRID, -_OFFSETS)]  # (4, 2K), highest power first
 
 
 def segment_bounds(t_s: np.ndarray, max_gap_s: float) -> tuple[np.ndarray, np.ndarray]:
@@ -60,11 +68,12 @@ class SegmentInterpolator:
         starts, stops = segment_bounds(t_s, max_gap_s)
         keep = stops - starts >= 2  # a lone sample spans no time: nothing to interpolate
         self.starts, self.stops = starts[keep], stops[keep]
-        self._pos, self._rot = [], []
+        self._pos, self._rot, self._knots = [], [], []
         for a, b in zip(self.starts, self.stops):
             tt = t_s[a:b] - t_s[a]  # local time keeps the spline well conditioned
             self._pos.append(None if self.values is None else CubicSpline(tt, self.values[a:b], axis=0))
             self._rot.append(None if rotations is None else RotationSpline(tt, rotations[a:b]))
+            self._knots.append(None if rotations is None else rotations[a:b].as_quat())
 
     def locate(self, t_query) -> tuple[np.ndarray, np.ndarray]:
         """Segment number of each query (-1 outside every segment) and the inside mask."""
@@ -91,23 +100,41 @@ class SegmentInterpolator:
             if vals is not None:
                 vals[m] = self._pos[s](tl, derivative)
             if quat is not None:
-                quat[m] = self._rot[s](tl).as_quat()
+                quat[m] = self._rotation_at(s, tl)
         return vals, quat, inside
+
+    def _rotation_at(self, s: int, tl) -> np.ndarray:
+        """Quaternions (M, 4) of segment s's RotationSpline at local times tl.
+
+        What ``RotationSpline.__call__`` does (knot rotation times the rotation of the cubic
+        rotation-vector increment), with the composition done by :func:`quat_mul`: scipy
+        1.17's ``Rotation.__mul__`` is 20x slower (see pipeline.frames).
+        """
+        sp = self._rot[s]
+        i = np.clip(np.searchsorted(sp.times, tl, side="right") - 1, 0, len(sp.times) - 2)
+        return quat_mul(self._knots[s][i], Rotation.from_rotvec(sp.interpolator(tl)).as_quat())
 
     def noise_weights(self, t_query):
         """Sample indices (M, 2K) and cardinal-spline weights (M, 2K) of each query (0 outside)."""
         tq = np.asarray(t_query, float)
         seg, inside = self.locate(tq)
-        i = np.clip(np.searchsorted(self.t_s, tq, side="right") - 1, 0, max(self.t_s.size - 2, 0))
-        dt = self.t_s[np.minimum(i + 1, self.t_s.size - 1)] - self.t_s[i]
+        n = self.t_s.size
+        i = np.clip(np.searchsorted(self.t_s, tq, side="right") - 1, 0, max(n - 2, 0))
+        dt = self.t_s[np.minimum(i + 1, n - 1)] - self.t_s[i]
         frac = np.where(dt > 0, (tq - self.t_s[i]) / np.where(dt > 0, dt, 1.0), 0.0)
-        k = np.arange(-_K + 1, _K + 1)
-        idx = i[:, None] + k[None, :]
-        w = _CARDINAL(frac[:, None] - k[None, :])
+        idx = i[:, None] + _OFFSETS[None, :]
+        f2 = frac * frac
+        w = np.stack([f2 * frac, f2, frac, np.ones_like(frac)], -1) @ _CARDINAL_POLY
+        # neighbours outside the query's segment weigh nothing; only rows within K samples of
+        # a segment end (or outside every segment) have any, so only those are masked
         a = np.where(inside, self.starts[np.clip(seg, 0, None)], 0)
         b = np.where(inside, self.stops[np.clip(seg, 0, None)], 0)
-        w = np.where((idx >= a[:, None]) & (idx < b[:, None]) & inside[:, None], w, 0.0)
-        return np.clip(idx, 0, max(self.t_s.size - 1, 0)), w
+        edge = np.flatnonzero(~inside | (i - _K + 1 < a) | (i + _K >= b))
+        if edge.size:
+            ie = idx[edge]
+            w[edge] = np.where((ie >= a[edge, None]) & (ie < b[edge, None]) & inside[edge, None], w[edge], 0.0)
+            idx[edge] = np.clip(ie, 0, max(n - 1, 0))
+        return idx, w
 
     def propagate_cov(self, t_query, cov, block: int = 65536) -> np.ndarray:
         """Covariance (M, d, d) of the interpolated value from sample covariances (N, d, d).

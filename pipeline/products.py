@@ -21,7 +21,8 @@ from scipy.spatial.transform import Rotation
 
 from pipeline.chain import height_error, length_and_roll
 from pipeline.flags import INVALIDATING, Flag
-from pipeline.frames import R_ecef_ned, ecef2geodetic, geodetic2ecef
+from pipeline.frames import (R_ecef_ned, ecef2geodetic, geodetic2ecef, quat_conj, quat_ecef_ned, quat_heading,
+                             quat_matrix, quat_mul)
 from pipeline.interp import SegmentInterpolator, segment_bounds
 
 
@@ -51,7 +52,8 @@ class Sampled:
 
     p_body: np.ndarray       # (M, 3)
     q_body: np.ndarray       # (M, 4) xyzw
-    cov: np.ndarray          # (M, 6, 6)
+    pos_cov: np.ndarray      # (M, 3, 3) covariance of p_body, m^2
+    att_var: np.ndarray      # (M, 3) variances of the attitude error (body axes), rad^2
     inside: np.ndarray       # (M,)
     near_range_not_used: np.ndarray
     near_ambiguous: np.ndarray
@@ -59,37 +61,56 @@ class Sampled:
     near_saturated: np.ndarray
 
 
+class TrackSampler:
+    """One side's interpolants, built once and evaluated at any query times (in blocks).
+
+    Only the parts of each frame's 6x6 covariance the products use are propagated: the 3x3
+    position block and the three attitude variances (12 numbers instead of 36).
+    """
+
+    def __init__(self, track: AntennaTrack, max_gap_s: float):
+        self.track = track
+        self.it = SegmentInterpolator(track.t_gps_s, track.p_body_ant, track.R_body_ant, max_gap_s=max_gap_s)
+        c = np.asarray(track.cov_body_ant, float).reshape(-1, 6, 6)
+        self.cov12 = np.concatenate([c[:, :3, :3].reshape(-1, 9),
+                                     np.diagonal(c[:, 3:, 3:], axis1=1, axis2=2)], axis=1)
+
+    def __call__(self, t_query) -> Sampled:
+        track = self.track
+        tq = np.asarray(t_query, float)
+        p, q, inside = self.it(tq)
+        if q is None:  # no frame of this side has a pose: every query is outside
+            q = np.full(tq.shape + (4,), np.nan)
+        c12 = (self.it.propagate_cov(tq, self.cov12) if track.t_gps_s.size
+               else np.full((tq.size, 12), np.nan))
+        n = track.t_gps_s.size
+        # the two frames bracketing each query (clipped at the ends)
+        j = np.searchsorted(track.t_gps_s, tq)
+        ja, jb = np.clip(j - 1, 0, max(n - 1, 0)), np.clip(j, 0, max(n - 1, 0))
+
+        def near(mask_t):
+            """True where a flagged frame is among the two frames bracketing the query."""
+            if mask_t.size == 0:
+                return np.zeros(tq.shape, bool)
+            return (mask_t[ja] | mask_t[jb]) & inside
+
+        dropped = np.zeros(tq.shape, bool)
+        if track.t_dropped_gps_s.size and n:
+            lo, hi = track.t_gps_s[ja], track.t_gps_s[jb]
+            k = np.searchsorted(track.t_dropped_gps_s, lo, side="right")
+            has = k < track.t_dropped_gps_s.size
+            # inside the measured span, also across a gap too long to interpolate (then the row
+            # is invalid for ANTk_NO_MEASUREMENT, and this bit says why: frames were dropped)
+            span = (tq >= track.t_gps_s[0]) & (tq <= track.t_gps_s[-1])
+            dropped = has & (track.t_dropped_gps_s[np.clip(k, 0, track.t_dropped_gps_s.size - 1)] < hi) & span
+        sat = track.saturated if track.saturated is not None else np.zeros(track.t_gps_s.shape, bool)
+        return Sampled(p, q, c12[:, :9].reshape(-1, 3, 3), c12[:, 9:], inside, near(track.range_not_used),
+                       near(track.ambiguous), dropped, near(sat))
+
+
 def sample_track(track: AntennaTrack, t_query, max_gap_s: float) -> Sampled:
     """Evaluate one side's interpolants at ``t_query`` (no extrapolation, gaps honoured)."""
-    tq = np.asarray(t_query, float)
-    it = SegmentInterpolator(track.t_gps_s, track.p_body_ant, track.R_body_ant, max_gap_s=max_gap_s)
-    p, q, inside = it(tq)
-    if q is None:  # no frame of this side has a pose: every query is outside
-        q = np.full(tq.shape + (4,), np.nan)
-    cov = it.propagate_cov(tq, track.cov_body_ant) if track.t_gps_s.size else np.full((tq.size, 6, 6), np.nan)
-
-    def near(mask_t):
-        """True where a flagged frame is among the two frames bracketing the query."""
-        if mask_t.size == 0:
-            return np.zeros(tq.shape, bool)
-        j = np.searchsorted(track.t_gps_s, tq)
-        a = mask_t[np.clip(j - 1, 0, mask_t.size - 1)]
-        b = mask_t[np.clip(j, 0, mask_t.size - 1)]
-        return (a | b) & inside
-
-    dropped = np.zeros(tq.shape, bool)
-    if track.t_dropped_gps_s.size and track.t_gps_s.size:
-        j = np.searchsorted(track.t_gps_s, tq)
-        lo = track.t_gps_s[np.clip(j - 1, 0, track.t_gps_s.size - 1)]
-        hi = track.t_gps_s[np.clip(j, 0, track.t_gps_s.size - 1)]
-        k = np.searchsorted(track.t_dropped_gps_s, lo, side="right")
-        has = k < track.t_dropped_gps_s.size
-        # inside the measured span, also across a gap too long to interpolate (then the row is
-        # invalid for ANTk_NO_MEASUREMENT, and this bit says why: frames were dropped)
-        span = (tq >= track.t_gps_s[0]) & (tq <= track.t_gps_s[-1])
-        dropped = has & (track.t_dropped_gps_s[np.clip(k, 0, track.t_dropped_gps_s.size - 1)] < hi) & span
-    sat = track.saturated if track.saturated is not None else np.zeros(track.t_gps_s.shape, bool)
-    return Sampled(p, q, cov, inside, near(track.range_not_used), near(track.ambiguous), dropped, near(sat))
+    return TrackSampler(track, max_gap_s)(t_query)
 
 
 class PosInterpolator:
@@ -108,35 +129,50 @@ class PosInterpolator:
         return p, q, inside, v
 
 
-def _rot(q):
-    """Rotation from quaternions with NaN rows replaced by identity (rows masked later)."""
-    q = np.where(np.isfinite(q).all(-1, keepdims=True), q, np.array([0.0, 0.0, 0.0, 1.0]))
-    return Rotation.from_quat(q)
+_IDENTITY = np.array([0.0, 0.0, 0.0, 1.0])
 
 
-def baseline_at(t_gps_s, side1: AntennaTrack, side2: AntennaTrack, pos: PosInterpolator,
-                radar: dict, max_gap_s: float) -> dict:
-    """All per-pulse quantities of ``baseline.h5`` (arrays keyed by dataset path)."""
+def _unit(q):
+    """Quaternions with NaN rows replaced by the identity (those rows are masked later)."""
+    return np.where(np.isfinite(q).all(-1, keepdims=True), q, _IDENTITY)
+
+
+def _apply(M, v):
+    """``M @ v`` row by row: (N, 3, 3) and (N, 3)."""
+    return np.matmul(M, v[:, :, None])[:, :, 0]
+
+
+#: pulses per block of :func:`baseline_blocks`: 2**16 rows keep every temporary (the largest
+#: are the (M, 16) interpolation weights) at a few MB, inside the CPU caches' reach
+BLOCK_PULSES = 1 << 16
+
+
+def baseline_at(t_gps_s, side1, side2, pos: PosInterpolator, radar: dict, max_gap_s: float) -> dict:
+    """All per-pulse quantities of ``baseline.h5`` (arrays keyed by dataset path).
+
+    ``side1``, ``side2``: :class:`AntennaTrack` or (to evaluate many blocks of pulses without
+    rebuilding the interpolants) :class:`TrackSampler`.
+    """
     t = np.asarray(t_gps_s, float)
-    s1 = sample_track(side1, t, max_gap_s)
-    s2 = sample_track(side2, t, max_gap_s)
+    samplers = [s if isinstance(s, TrackSampler) else TrackSampler(s, max_gap_s) for s in (side1, side2)]
+    s1, s2 = samplers[0](t), samplers[1](t)
+    tr1, tr2 = samplers[0].track, samplers[1].track
     p_ecef_body, q_ecef_body, pos_in, _ = pos(t)
-    R_ecef_body = _rot(q_ecef_body)
+    q_ecef_body = _unit(q_ecef_body)
     # rows without a POS value (masked below) get a point on the equator, not the Earth's
     # centre, where the geodetic latitude is undefined
     p_geo = np.where(pos_in[:, None] & np.isfinite(p_ecef_body).all(-1, keepdims=True), p_ecef_body,
                      np.array([6378137.0, 0.0, 0.0]))
     lat, lon, _ = ecef2geodetic(p_geo)
-    R_ned_ecef = R_ecef_ned(lat, lon).inv()
-    R_ned_body = R_ned_ecef * R_ecef_body
-    heading = R_ned_body.as_euler("ZYX")[:, 0]
+    q_ned_body = quat_mul(quat_conj(quat_ecef_ned(lat, lon)), q_ecef_body)
+    heading = quat_heading(q_ned_body)
 
     flags = np.zeros(t.shape, np.uint32)
     flags[~s1.inside] |= np.uint32(Flag.ANT1_NO_MEASUREMENT)
     flags[~s2.inside] |= np.uint32(Flag.ANT2_NO_MEASUREMENT)
     flags[~pos_in] |= np.uint32(Flag.POS_NO_DATA)
-    lo = max(side1.t_gps_s[:1].tolist() + side2.t_gps_s[:1].tolist() or [np.inf])
-    hi = min(side1.t_gps_s[-1:].tolist() + side2.t_gps_s[-1:].tolist() or [-np.inf])
+    lo = max(tr1.t_gps_s[:1].tolist() + tr2.t_gps_s[:1].tolist() or [np.inf])
+    hi = min(tr1.t_gps_s[-1:].tolist() + tr2.t_gps_s[-1:].tolist() or [-np.inf])
     flags[(t < lo) | (t > hi)] |= np.uint32(Flag.OUTSIDE_MEASURED_SPAN)
     for s, bits in ((s1, (Flag.ANT1_RANGE_NOT_USED, Flag.ANT1_AMBIGUOUS, Flag.ANT1_FRAMES_DROPPED,
                           Flag.ANT1_SATURATED)),
@@ -149,21 +185,20 @@ def baseline_at(t_gps_s, side1: AntennaTrack, side2: AntennaTrack, pos: PosInter
     valid = (flags & np.uint32(INVALIDATING)) == 0
 
     out = {}
+    M_ecef_body = quat_matrix(q_ecef_body)
     for k, s in ((1, s1), (2, s2)):
-        R_body_ant = _rot(s.q_body)
         out[f"/antenna{k}/position_body"] = s.p_body
-        out[f"/antenna{k}/position_ecef"] = p_ecef_body + R_ecef_body.apply(np.nan_to_num(s.p_body))
+        out[f"/antenna{k}/position_ecef"] = p_ecef_body + _apply(M_ecef_body, np.nan_to_num(s.p_body))
         out[f"/antenna{k}/attitude_body"] = s.q_body
-        out[f"/antenna{k}/attitude_ned"] = (R_ned_body * R_body_ant).as_quat()
+        out[f"/antenna{k}/attitude_ned"] = quat_mul(q_ned_body, _unit(s.q_body))
         # our own datasets (not in the ICD): one-sigma of the body-frame position and of the
         # small attitude-error rotation vector (left perturbation in body, docs/frames.md)
-        sd = np.sqrt(np.clip(np.diagonal(s.cov, axis1=1, axis2=2), 0.0, None))
-        out[f"/antenna{k}/position_body_sigma"] = sd[:, :3]
-        out[f"/antenna{k}/attitude_body_sigma"] = sd[:, 3:]
+        out[f"/antenna{k}/position_body_sigma"] = np.sqrt(np.clip(np.diagonal(s.pos_cov, axis1=1, axis2=2), 0.0, None))
+        out[f"/antenna{k}/attitude_body_sigma"] = np.sqrt(np.clip(s.att_var, 0.0, None))
     B_body = s2.p_body - s1.p_body
-    cov_B_body = s1.cov[:, :3, :3] + s2.cov[:, :3, :3]  # the two sides are measured independently
-    M = R_ned_body.as_matrix()
-    B_ned = np.einsum("nij,nj->ni", M, np.nan_to_num(B_body))
+    cov_B_body = s1.pos_cov + s2.pos_cov  # the two sides are measured independently
+    M = quat_matrix(q_ned_body)
+    B_ned = _apply(M, np.nan_to_num(B_body))
     cov_B_ned = M @ np.nan_to_num(cov_B_body) @ M.transpose(0, 2, 1)
     length, roll, s_len, s_roll = length_and_roll(np.where(valid[:, None], B_ned, 1.0), cov_B_ned, heading)
     out["/baseline/vector_body"] = B_body
@@ -181,6 +216,40 @@ def baseline_at(t_gps_s, side1: AntennaTrack, side2: AntennaTrack, pos: PosInter
     out["/quality/valid"] = valid
     out["/quality/flags"] = flags
     return out
+
+
+def baseline_blocks(t_gps_s, side1: AntennaTrack, side2: AntennaTrack, pos: PosInterpolator,
+                    radar: dict, max_gap_s: float, block: int = BLOCK_PULSES, n_threads: int = 1):
+    """:func:`baseline_at` over ``block`` pulses at a time: yields ``(start, arrays)`` in order.
+
+    The interpolants are built once; memory is bounded by a few blocks, not the flight (every
+    row depends only on its own time, so the blocks give the same numbers as one call).
+    ``n_threads > 1`` computes that many blocks at once in threads (numpy releases the GIL in
+    its array loops), at most ``n_threads + 1`` blocks ahead of the consumer.
+    """
+    t = np.asarray(t_gps_s, float)
+    s1, s2 = TrackSampler(side1, max_gap_s), TrackSampler(side2, max_gap_s)
+    starts = range(0, t.size, block)
+
+    def one(a):
+        return baseline_at(t[a:a + block], s1, s2, pos, radar, max_gap_s)
+
+    if n_threads <= 1:
+        for a in starts:
+            yield a, one(a)
+        return
+    from collections import deque
+    from concurrent.futures import ThreadPoolExecutor
+    with ThreadPoolExecutor(n_threads) as ex:
+        ahead: deque = deque()
+        for a in starts:
+            ahead.append((a, ex.submit(one, a)))
+            if len(ahead) > n_threads:
+                a0, fut = ahead.popleft()
+                yield a0, fut.result()
+        while ahead:
+            a0, fut = ahead.popleft()
+            yield a0, fut.result()
 
 
 def pos_epochs(sbet) -> np.ndarray:
@@ -201,12 +270,13 @@ def trajectories_at(t_gps_s, side1: AntennaTrack, side2: AntennaTrack, pos: PosI
     """Antenna ECEF positions, velocities and ``R_ecef_ant`` at the POS epochs."""
     t = np.asarray(t_gps_s, float)
     p_ecef_body, q_ecef_body, pos_in, _ = pos(t)
-    R_ecef_body = _rot(q_ecef_body)
+    q_ecef_body = _unit(q_ecef_body)
+    M_ecef_body = quat_matrix(q_ecef_body)
     out = {}
     for k, side in ((1, side1), (2, side2)):
         s = sample_track(side, t, max_gap_s)
         ok = s.inside & pos_in
-        p = p_ecef_body + R_ecef_body.apply(np.nan_to_num(s.p_body))
+        p = p_ecef_body + _apply(M_ecef_body, np.nan_to_num(s.p_body))
         p[~ok] = np.nan
         # velocity: derivative of a cubic spline through the antenna positions at the epochs,
         # within each run of valid epochs (runs shorter than 2 epochs have no velocity)
@@ -218,7 +288,7 @@ def trajectories_at(t_gps_s, side1: AntennaTrack, side2: AntennaTrack, pos: PosI
                 if i1 - i0 >= 2:
                     rows = idx[i0:i1]
                     v[rows] = CubicSpline(t[rows] - t[rows[0]], p[rows], axis=0)(t[rows] - t[rows[0]], 1)
-        q = (R_ecef_body * _rot(s.q_body)).as_quat()
+        q = quat_mul(q_ecef_body, _unit(s.q_body))
         q[~ok] = np.nan
         out[k] = {"position": p, "velocity": v, "quat_xyzw": q, "valid": ok}
     return out

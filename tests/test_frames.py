@@ -41,3 +41,17 @@ def test_attitude_convention():
     np.testing.assert_allclose(R_ned_body(roll, pitch, heading).as_matrix(), Rz(heading) @ Ry(pitch) @ Rx(roll), atol=1e-15)
     # heading 90 deg: body x (forward) points east
     np.testing.assert_allclose(R_ned_body(0, 0, np.pi / 2).apply([1, 0, 0]), [0, 1, 0], atol=1e-15)
+
+
+def test_quaternion_helpers_equal_scipy():
+    from scipy.spatial.transform import Rotation
+
+    from pipeline.frames import quat_conj, quat_ecef_ned, quat_heading, quat_matrix, quat_mul
+    a, b = Rotation.random(500, random_state=1), Rotation.random(500, random_state=2)
+    np.testing.assert_allclose(quat_matrix(quat_mul(a.as_quat(), b.as_quat())), (a * b).as_matrix(), atol=1e-14)
+    np.testing.assert_allclose(quat_matrix(a.as_quat()), a.as_matrix(), atol=1e-15)
+    np.testing.assert_allclose(quat_matrix(quat_conj(a.as_quat())), a.inv().as_matrix(), atol=1e-15)
+    np.testing.assert_allclose(quat_heading(a.as_quat()), a.as_euler("ZYX")[:, 0], atol=1e-13)
+    rng = np.random.default_rng(3)
+    lat, lon = rng.uniform(-1.5, 1.5, 500), rng.uniform(-3.1, 3.1, 500)
+    np.testing.assert_allclose(quat_matrix(quat_ecef_ned(lat, lon)), R_ecef_ned(lat, lon).as_matrix(), atol=1e-15)

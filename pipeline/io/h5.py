@@ -30,6 +30,120 @@ def _attrs(obj, attrs: dict) -> None:
 _PURE_DIM = "This is a netCDF dimension but not a netCDF variable."
 
 
+class H5Writer:
+    """An HDF5 file written atomically, its datasets created up front and filled in row blocks.
+
+    ::
+
+        with H5Writer(path, root_attrs, need_bytes=...) as w:
+            w.create("/a", (n, 3), np.float64, {"units": "m"})
+            for start, block in blocks:
+                w.write("/a", start, block)
+            w.set_dims({"/a": ("rows", "xyz")})
+
+    The file appears at ``path`` (``os.replace``) only when the ``with`` block ends without an
+    error; otherwise the temporary is removed. Datasets are contiguous and written in the same
+    order for the same content, so the bytes depend on the content only.
+    """
+
+    def __init__(self, path, root_attrs: dict | None = None, need_bytes: int = 0):
+        self.path = Path(path)
+        self.root_attrs = root_attrs or {}
+        self.need_bytes = int(need_bytes)
+        self.dims: dict = {}
+        self._tmp = None
+        self._f = None
+
+    def __enter__(self) -> "H5Writer":
+        path = self.path
+        path.parent.mkdir(parents=True, exist_ok=True)
+        # temporaries of this file left by a killed writer (kill -9, power loss): only one job
+        # writes a given output at a time (Snakemake), so they are nobody's
+        for stale in path.parent.glob(f".{path.name}.*.tmp"):
+            stale.unlink(missing_ok=True)
+        # HDF5 cannot always fail cleanly when the disk fills up while it writes (errors in its
+        # close path end the process without Python's cleanup), so the space is checked first
+        need = self.need_bytes + (1 << 16)
+        free = shutil.disk_usage(path.parent).free
+        if free < need:
+            raise OSError(errno.ENOSPC, f"cannot write {path}: No space left on device "
+                          f"({free} bytes free, about {need} needed)")
+        fd, self._tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+        os.close(fd)
+        try:
+            self._f = h5py.File(self._tmp, "w", libver=("earliest", "v110"), track_order=False)
+            _attrs(self._f, self.root_attrs)
+        except BaseException:
+            Path(self._tmp).unlink(missing_ok=True)
+            raise
+        return self
+
+    def create(self, name: str, shape, dtype, attrs: dict | None = None, data=None):
+        """A dataset of ``shape`` and ``dtype`` (or holding ``data``) with its attributes."""
+        if data is not None:
+            d = self._f.create_dataset(name, data=np.asarray(data), track_times=False)
+        else:
+            d = self._f.create_dataset(name, shape=tuple(shape), dtype=dtype, track_times=False)
+        _attrs(d, attrs or {})
+        return d
+
+    def write(self, name: str, start: int, block) -> None:
+        """Rows ``start .. start + len(block)`` of dataset ``name``."""
+        block = np.asarray(block)
+        if len(block):
+            self._f[name][start:start + len(block)] = block
+
+    def set_dims(self, dims: dict) -> None:
+        """Named dimensions for netCDF readers, attached at the end (see :func:`write_h5`)."""
+        self.dims.update(dims)
+
+    def _attach_dims(self) -> None:
+        f = self._f
+        for name, dimnames in self.dims.items():
+            d = f[name]
+            for axis, dn in enumerate(dimnames):
+                if dn.startswith("/"):
+                    scale = f[dn]
+                    if not scale.is_scale:
+                        scale.make_scale(Path(dn).name)
+                    if dn == name:
+                        continue
+                else:
+                    if dn not in f:
+                        n = d.shape[axis]
+                        scale = f.create_dataset(dn, data=np.zeros(n, np.float32), track_times=False)
+                        scale.make_scale(f"{_PURE_DIM}{n:10d}")
+                    scale = f[dn]
+                    if scale.shape[0] != d.shape[axis]:
+                        raise ValueError(f"{name}: axis {axis} has length {d.shape[axis]}, "
+                                         f"dimension {dn!r} has {scale.shape[0]}")
+                d.dims[axis].attach_scale(scale)
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        tmp, path = self._tmp, self.path
+        try:
+            if exc_type is None:
+                self._attach_dims()
+            self._f.close()
+            if exc_type is not None:
+                Path(tmp).unlink(missing_ok=True)
+                if isinstance(exc, OSError):  # disk full while writing: say which file
+                    raise OSError(exc.errno, f"cannot write {path}: {exc}") from exc
+                return
+            umask = os.umask(0)
+            os.umask(umask)
+            os.chmod(tmp, 0o666 & ~umask)  # mkstemp creates 0600; products are ordinary files
+            os.replace(tmp, path)
+        except OSError as err:  # disk full, quota, read-only: say which file, leave nothing behind
+            Path(tmp).unlink(missing_ok=True)
+            if str(err).startswith(f"cannot write {path}"):
+                raise
+            raise OSError(err.errno, f"cannot write {path}: {err}") from err
+        except BaseException:
+            Path(tmp).unlink(missing_ok=True)
+            raise
+
+
 def write_h5(path, datasets: dict, root_attrs: dict | None = None, dims: dict | None = None) -> None:
     """Write ``{"/group/name": (array, attrs)}`` atomically to ``path``.
 
@@ -43,56 +157,11 @@ def write_h5(path, datasets: dict, root_attrs: dict | None = None, dims: dict | 
         itself); any other name is a dimension without coordinate, created once at the root
         (visible from every group) with the axis length.
     """
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    # temporaries of this file left by a killed writer (kill -9, power loss): only one job
-    # writes a given output at a time (Snakemake), so they are nobody's
-    for stale in path.parent.glob(f".{path.name}.*.tmp"):
-        stale.unlink(missing_ok=True)
-    # HDF5 cannot always fail cleanly when the disk fills up while it writes (errors in its
-    # close path end the process without Python's cleanup), so the space is checked first
-    need = sum(np.asarray(a).nbytes for a, _ in datasets.values()) + 8192 * (len(datasets) + 1) + (1 << 16)
-    free = shutil.disk_usage(path.parent).free
-    if free < need:
-        raise OSError(errno.ENOSPC, f"cannot write {path}: No space left on device "
-                      f"({free} bytes free, about {need} needed)")
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    try:
-        with h5py.File(tmp, "w", libver=("earliest", "v110"), track_order=False) as f:
-            _attrs(f, root_attrs or {})
-            for name, (arr, attrs) in datasets.items():
-                d = f.create_dataset(name, data=np.asarray(arr), track_times=False)
-                _attrs(d, attrs)
-            for name, dimnames in (dims or {}).items():
-                d = f[name]
-                for axis, dn in enumerate(dimnames):
-                    if dn.startswith("/"):
-                        scale = f[dn]
-                        if not scale.is_scale:
-                            scale.make_scale(Path(dn).name)
-                        if dn == name:
-                            continue
-                    else:
-                        if dn not in f:
-                            n = d.shape[axis]
-                            scale = f.create_dataset(dn, data=np.zeros(n, np.float32), track_times=False)
-                            scale.make_scale(f"{_PURE_DIM}{n:10d}")
-                        scale = f[dn]
-                        if scale.shape[0] != d.shape[axis]:
-                            raise ValueError(f"{name}: axis {axis} has length {d.shape[axis]}, "
-                                             f"dimension {dn!r} has {scale.shape[0]}")
-                    d.dims[axis].attach_scale(scale)
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)  # mkstemp creates 0600; products are ordinary files
-        os.replace(tmp, path)
-    except OSError as err:  # disk full, quota, read-only: say which file, leave nothing behind
-        Path(tmp).unlink(missing_ok=True)
-        raise OSError(err.errno, f"cannot write {path}: {err}") from err
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    need = sum(np.asarray(a).nbytes for a, _ in datasets.values()) + 8192 * (len(datasets) + 1)
+    with H5Writer(path, root_attrs, need) as w:
+        for name, (arr, attrs) in datasets.items():
+            w.create(name, None, None, attrs, data=arr)
+        w.set_dims(dims or {})
 
 
 def read_h5(path) -> dict:

@@ -8,7 +8,7 @@ import numpy as np
 
 from pipeline import __version__
 from pipeline.flags import flag_attributes
-from pipeline.io.h5 import write_h5
+from pipeline.io.h5 import H5Writer, write_h5
 from pipeline.timebase import gps_week_start_iso, utc_epoch_for_week
 
 PRODUCT_VERSION = "1.0"
@@ -49,24 +49,60 @@ def root_attributes(flight_id: str, gps_week: int, provenance: dict) -> dict:
 
 
 def write_baseline(path, arrays: dict, t_gps_s, index, gps_week: int, root_attrs: dict) -> None:
-    """``baseline.h5``: ``arrays`` from :func:`pipeline.products.baseline_at`."""
-    ds = {
-        "/pulse/time": (np.asarray(t_gps_s, np.float64), {
+    """``baseline.h5``: ``arrays`` from :func:`pipeline.products.baseline_at` (one block)."""
+    t = np.asarray(t_gps_s, np.float64)
+    write_baseline_blocks(path, t.size, [(0, t, index, arrays)], gps_week, root_attrs)
+
+
+def _baseline_layout(n: int, gps_week: int) -> dict:
+    """Name -> (dtype, shape, attrs) of every dataset of ``baseline.h5`` with n pulses."""
+    cols = {"position_ecef": 3, "position_body": 3, "attitude_body": 4, "attitude_ned": 4,
+            "position_body_sigma": 3, "attitude_body_sigma": 3, "vector_body": 3, "vector_ned": 3}
+    out = {
+        "/pulse/time": (np.float64, (n,), {
             "units": f"seconds since {gps_week_start_iso(gps_week)}", "time_scale": "GPS",
             "description": "radar pulse transmit time, GPS seconds since the start of gps_week"}),
-        "/pulse/index": (np.asarray(index, np.int64), {"units": "1", "description": "pulse index from the pulses file"}),
+        "/pulse/index": (np.int64, (n,), {"units": "1", "description": "pulse index from the pulses file"}),
     }
     for name, (units, desc) in _BASELINE_META.items():
-        ds[name] = (np.asarray(arrays[name], np.float64), {"units": units, "description": desc})
-    ds["/quality/valid"] = (np.asarray(arrays["/quality/valid"], bool), {
+        c = cols.get(name.rsplit("/", 1)[1])
+        out[name] = (np.float64, (n,) if c is None else (n, c), {"units": units, "description": desc})
+    out["/quality/valid"] = (np.bool_, (n,), {
         "units": "1", "description": "false where any input needed for the pulse is missing or unusable; then every float in the row is NaN"})
-    ds["/quality/flags"] = (np.asarray(arrays["/quality/flags"], np.uint32), {
+    out["/quality/flags"] = (np.uint32, (n,), {
         "units": "1", "description": "bit mask of reasons, see the bit_* attributes", **flag_attributes()})
-    # named dimensions for netCDF readers: rows are pulses, columns xyz or quaternion xyzw
-    columns = {3: "xyz", 4: "xyzw"}
-    dims = {name: ("pulses",) if np.ndim(arr) == 1 else ("pulses", columns[np.shape(arr)[1]])
-            for name, (arr, _) in ds.items()}
-    write_h5(path, ds, {**root_attrs, "title": "dynamic interferometric baseline per radar pulse"}, dims)
+    return out
+
+
+def write_baseline_blocks(path, n: int, blocks, gps_week: int, root_attrs: dict) -> None:
+    """``baseline.h5`` with ``n`` pulses from ``blocks``: ``(start, t, index, arrays)`` with
+    ``arrays`` from :func:`pipeline.products.baseline_at` for those pulses, in any order,
+    together covering every row once. Memory is one block's; the file appears (atomically)
+    only once every block is written, and only if all n rows were."""
+    layout = _baseline_layout(n, gps_week)
+    need = sum(np.dtype(dt).itemsize * int(np.prod(shape)) for dt, shape, _ in layout.values())
+    with H5Writer(path, {**root_attrs, "title": "dynamic interferometric baseline per radar pulse"},
+                  need + 8192 * (len(layout) + 1)) as w:
+        for name, (dt, shape, attrs) in layout.items():
+            w.create(name, shape, dt, attrs)
+        done = 0
+        for start, t, index, arrays in blocks:
+            w.write("/pulse/time", start, np.asarray(t, np.float64))
+            w.write("/pulse/index", start, np.asarray(index, np.int64))
+            for name, (dt, shape, _) in layout.items():
+                if not name.startswith("/pulse/"):
+                    a = np.asarray(arrays[name], dt)
+                    if a.shape[1:] != shape[1:] or len(a) != len(t):
+                        raise ValueError(f"{name}: block at row {start} has shape {a.shape}, "
+                                         f"expected ({len(t)},) + {shape[1:]}")
+                    w.write(name, start, a)
+            done += len(t)
+        if done != n:
+            raise ValueError(f"{path}: {done} pulse rows written, expected {n}")
+        # named dimensions for netCDF readers: rows are pulses, columns xyz or quaternion xyzw
+        columns = {3: "xyz", 4: "xyzw"}
+        w.set_dims({name: ("pulses",) if len(shape) == 1 else ("pulses", columns[shape[1]])
+                    for name, (_, shape, _) in layout.items()})
 
 
 def write_trajectories(path, traj: dict, t_gps_s, gps_week: int, leap_seconds: int, root_attrs: dict) -> None:
