@@ -170,6 +170,25 @@ def test_bag_corrupt_chunk_is_error(base, tmp_path):
     assert_error(proc, out, str(bag), "cannot read the recording", "message after stamp", "reindex")
 
 
+def test_bag_damaged_pixels_fail_the_chunk_checksum(base, tmp_path):
+    """A flipped bit in image data: the zero-copy reader would not notice (it reads only the
+    LED windows), the chunk CRC check of hash_inputs does, and no product is written."""
+    import zlib
+    bag = write_records(base.records, tmp_path / "bag", "ros2-mcap")[0]
+    f = next(bag.glob("*.mcap"))
+    data = bytearray(f.read_bytes())
+    chunks = _mcap_chunks(bytes(data))
+    for k in chunks:  # CRCs as ros2 bag record writes them (rosbags' writer leaves 0)
+        n = struct.unpack_from("<Q", data, k + 9 + 16)[0]
+        data[k + 33:k + 37] = zlib.crc32(data[k + 49:k + 49 + n]).to_bytes(4, "little")
+    k = chunks[len(chunks) // 2]
+    data[k + 49 + struct.unpack_from("<Q", data, k + 9 + 16)[0] - 500] ^= 0x10
+    f.write_bytes(bytes(data))
+    out = tmp_path / "out"
+    proc = run(base.variant(tmp_path, out, bags=[bag]), out)
+    assert_error(proc, out, str(f), f"MCAP chunk at byte {k}", "checksum mismatch", "copy it again")
+
+
 # ----------------------------------------------------------------------------- topics, types, encodings
 
 @pytest.mark.parametrize("key, value, words", [

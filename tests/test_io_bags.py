@@ -243,3 +243,86 @@ def test_measure_chunk_falls_back_to_two_passes(tmp_path, monkeypatch):
     stages.measure_chunk(Plan, "ant1", 0, "r", "n", tmp_path / "out.h5")
     assert calls == [bags.REORDER_BUFFER, None]
     assert written["ds"]["/stamp_ns"][0].size == 0  # the first pass's frame was discarded
+
+
+@pytest.mark.parametrize("compressed", [False, True])
+def test_zero_copy_mcap_messages_equal_rosbags(tmp_path, compressed):
+    """The memory-mapped MCAP source yields what rosbags' own reader yields, message for
+    message and in the same order (out of order storage, duplicates, two topics, split parts,
+    a receive-time window); compressed chunks go through rosbags."""
+    from rosbags.rosbag2 import CompressionFormat, CompressionMode, Writer as Writer2
+
+    stamp_order = [0, 2, 1, 2, 4, 3, 5, 6, 5, 8, 7, 9]
+    p = bag_path(tmp_path, "ros2-mcap")
+    if compressed:
+        real_open = Writer2.open
+
+        def open_compressed(self):
+            self.set_compression(CompressionMode.STORAGE, CompressionFormat.ZSTD)
+            return real_open(self)
+        Writer2.open = open_compressed
+    try:
+        with BagWriter(p, "ros2-mcap") as w:
+            for j, k in enumerate(stamp_order):
+                if j == 6:
+                    w.new_part()
+                w.add_image("/c", T0 + k * DT, frame(k), receive_ns=T0 + j * DT + 10**6)
+                w.add_range("/r", T0 + k * DT, 1.0 + k, 0.1, 100.0, receive_ns=T0 + j * DT)
+    finally:
+        if compressed:
+            Writer2.open = real_open
+    with bags._open(w.paths) as reader:
+        assert bags._mcap_storages(reader) is not None
+        chunks = [c for _, files in bags._mcap_storages(reader) for st in files for c in st.chunks]
+        assert {c.compression for c in chunks} == ({"zstd"} if compressed else {""})
+        for topics, lo, hi in ((("/c", "/r"), None, None), (("/c",), T0 + 3 * DT, T0 + 8 * DT)):
+            conns = [c for c in reader.connections if c.topic in topics]
+            ours = [(c.topic, t, bytes(raw)) for c, t, raw in bags._messages(reader, conns, lo, hi)]
+            ref = [(c.topic, t, bytes(raw)) for c, t, raw in reader.messages(connections=conns, start=lo, stop=hi)]
+            assert ours == ref and len(ours) > 0
+    # images from the zero-copy path are views of the file, equal to what was written
+    got = list(iter_images(w.paths, "/c"))
+    for s, img in got:
+        np.testing.assert_array_equal(img, frame((s - T0) // DT))
+
+
+def _with_chunk_crcs(path):
+    """Write the CRC-32 of every uncompressed chunk into an MCAP file (rosbags' writer leaves
+    0, 'none'; ros2 bag record writes them); returns the chunk byte ranges."""
+    import zlib
+
+    from rosbags.rosbag2.storage_mcap import McapReader
+    st = McapReader(path)
+    st.open()
+    ranges = [(c.chunk_start_offset, c.chunk_start_offset + 49, c.uncompressed_size) for c in st.chunks]
+    st.close()
+    data = bytearray(path.read_bytes())
+    for c0, a, n in ranges:
+        data[c0 + 33:c0 + 37] = (zlib.crc32(data[a:a + n])).to_bytes(4, "little")
+    path.write_bytes(bytes(data))
+    return ranges
+
+
+def test_chunk_crc_check_passes_then_names_a_damaged_chunk(tmp_path):
+    p = bag_path(tmp_path, "ros2-mcap")
+    with BagWriter(p, "ros2-mcap") as w:
+        for k in range(6):
+            w.add_image("/c", T0 + k * DT, frame(k))
+    f = next(p.glob("*.mcap"))
+    ranges = _with_chunk_crcs(f)
+    data = f.read_bytes()
+
+    def feed(buf, step):
+        chk = bags.ChunkCrcCheck(f)
+        for a in range(0, len(buf), step):
+            chk.update(a, buf[a:a + step])
+        return chk
+    assert feed(data, 1000).checked == len(ranges) == len(feed(data, 7).chunks) > 0
+    bad = bytearray(data)
+    c0, a, n = ranges[0]
+    bad[a + n - 100] ^= 0x01  # one bit of a pixel of the last image in the chunk
+    with pytest.raises(InputError, match=f"MCAP chunk at byte {c0}.*checksum mismatch"):
+        feed(bytes(bad), 4096)
+    # the images themselves still read (the zero-copy reader does not check CRCs)
+    f.write_bytes(bytes(bad))
+    assert len(list(iter_images(w.paths, "/c"))) == 6

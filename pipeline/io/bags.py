@@ -31,7 +31,7 @@ from __future__ import annotations
 
 import heapq
 import struct
-from contextlib import contextmanager
+from contextlib import contextmanager, nullcontext
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterator, Sequence
@@ -49,7 +49,7 @@ from pipeline.errors import InputError
 __all__ = [
     "RECEIVE_MARGIN_NS", "IMAGE_TYPE", "COMPRESSED_IMAGE_TYPE", "RANGE_TYPE", "BAG_KINDS",
     "RangeSeries", "list_topics", "iter_images", "read_ranges", "BagWriter",
-    "decode_image", "REORDER_BUFFER", "ReorderOverflow",
+    "decode_image", "REORDER_BUFFER", "ReorderOverflow", "ChunkCrcCheck", "open_bags",
 ]
 
 #: Margin by which the receive-time prefilter is widened around [start_ns, stop_ns), ns.
@@ -114,6 +114,13 @@ def _open(paths: list[Path]) -> Iterator[AnyReader]:
         reader.close()
 
 
+@contextmanager
+def open_bags(paths) -> Iterator[AnyReader]:
+    """An open reader of a recording, for several ``iter_images(..., reader=)`` calls."""
+    with _open(_as_paths(paths)) as reader:
+        yield reader
+
+
 def list_topics(paths) -> dict[str, tuple[str | None, int]]:
     """Topics of a recording.
 
@@ -145,6 +152,185 @@ def _connections(reader: AnyReader, paths, topic: str, allowed: tuple[str, ...])
             raise InputError(_label(paths), f"topic {topic}", c.msgtype,
                              f"wrong message type, expected {' or '.join(allowed)}")
     return conns
+
+
+# ---------------------------------------------------------------------------------------------
+# zero-copy message source for uncompressed MCAP chunks
+#
+# rosbags' MCAP reader reads each chunk from the file and copies every message out of it (three
+# copies of each 1.9 MB frame). A tracking frame needs only the pixels of three small windows,
+# so for chunks stored without compression (what ros2 bag record writes by default) the
+# messages are handed out as memoryviews of the memory-mapped file instead: only the pages the
+# detector reads are ever touched. The index (chunk and message index records) is rosbags'
+# own; compressed chunks go through rosbags' ``msgsrc``. Messages come in exactly the order of
+# ``AnyReader.messages`` (per chunk by log time, chunks merged by log time, storage files one
+# after the other, bag parts merged by log time). The chunk CRC is not checked on this path
+# (that would read every byte; the provenance SHA-256 does read them).
+
+_U64 = struct.Struct("<Q")
+_MSG_HEAD = struct.Struct("<BQHIQQ")  # opcode 0x05, record length, channel, sequence, log, publish
+
+
+def _mcap_storages(reader):
+    """(bag directory reader, [MCAP files]) per part, or None when any part is not a ROS 2
+    directory of indexed MCAP files (then rosbags reads everything)."""
+    from rosbags.rosbag2.reader import DirectoryReader
+    from rosbags.rosbag2.storage_mcap import McapReader
+
+    if not reader.is2:
+        return None
+    out = []
+    for part in reader.readers:
+        d = getattr(part, "storage", None)
+        if not isinstance(d, DirectoryReader) or d.metadata.compression_mode == "message":
+            return None
+        files = list(d.storages)
+        if not files or not all(isinstance(st, McapReader) and st.chunks and st.bio is not None
+                                for st in files):
+            return None
+        out.append((d, files))
+    return out
+
+
+def _chunk_views(st, chunk, channel_map, start, stop):
+    """Messages of one uncompressed chunk as (log_time, chunk offset, conn, memoryview).
+
+    Each chunk is mapped on its own (and its message index with it), so the mapping, and the
+    pages of it the detector touched, go away with the last image of the chunk still in use:
+    a job's resident memory does not grow with the length of what it reads.
+    """
+    import mmap
+
+    yield (chunk.message_start_time, 0, None, None)  # lets heapq.merge start lazily, as rosbags
+    end = chunk.chunk_start_offset + chunk.chunk_length + chunk.message_index_length  # + its indexes
+    a0 = chunk.chunk_start_offset - chunk.chunk_start_offset % mmap.ALLOCATIONGRANULARITY
+    mm = mmap.mmap(st.bio.fileno(), end - a0, access=mmap.ACCESS_READ, offset=a0)
+    base = chunk.chunk_start_offset + 9 + 40 - a0  # opcode, length, 4 fields, empty compression
+    entries = []
+    for cid, conn in channel_map.items():
+        off = chunk.message_index_offsets.get(cid)
+        if off is None:
+            continue
+        off -= a0
+        if mm[off] != 0x07:
+            raise ValueError(f"MCAP message index at offset {off}: opcode {mm[off]}, expected 7")
+        (n_bytes,) = struct.unpack_from("<I", mm, off + 9 + 2)
+        pairs = np.frombuffer(mm, dtype="<u8", count=n_bytes // 8, offset=off + 15).reshape(-1, 2)
+        for log_time, rec in pairs.tolist():
+            if start <= log_time < stop:
+                entries.append((log_time, rec, cid, conn))
+    entries.sort(key=lambda e: (e[0], e[1]))  # time order, record order for equal times
+    for log_time, rec, cid, conn in entries:
+        at = base + rec
+        op, length, channel, _, lt, _ = _MSG_HEAD.unpack_from(mm, at)
+        if op != 0x05 or channel != cid or lt != log_time or at + 9 + length > len(mm):
+            raise ValueError(f"MCAP message record at offset {a0 + at} does not match its index "
+                             f"(opcode {op}, channel {channel}, log time {lt})")
+        yield (log_time, chunk.chunk_start_offset, conn, memoryview(mm)[at + 31:at + 9 + length])
+
+
+def _storage_messages(st, channel_map, start, stop):
+    from rosbags.rosbag2.storage_mcap import msgsrc
+
+    start = -(2**63) if start is None else start
+    stop = 2**63 - 1 if stop is None else stop
+    srcs = []
+    for chunk in st.chunks:
+        if not (start < chunk.message_end_time + 1 and chunk.message_start_time < stop
+                and any(chunk.channel_count.get(cid, 0) for cid in channel_map)):
+            continue
+        if chunk.compression == "":
+            srcs.append(_chunk_views(st, chunk, channel_map, start, stop))
+        else:
+            srcs.append(msgsrc(chunk, channel_map, start, stop, st.bio))
+    for log_time, offset, conn, data in heapq.merge(*srcs):
+        if offset:
+            yield conn, log_time, data
+
+
+def _messages(reader, conns, start=None, stop=None):
+    """``reader.messages(connections=conns, start=, stop=)``, zero-copy where possible."""
+    parts = _mcap_storages(reader)
+    if parts is None:
+        yield from reader.messages(connections=conns, start=start, stop=stop)
+        return
+    gens = []
+    for part, files in parts:
+        mine = [c for c in conns if c.owner is part]
+        if not mine:
+            continue
+
+        def part_messages(files=files, mine=mine):
+            for st in files:
+                cmap = {x.id: c for x in st.connections for c in mine
+                        if x.topic == c.topic and x.msgtype == c.msgtype}
+                if cmap:
+                    yield from _storage_messages(st, cmap, start, stop)
+        gens.append(part_messages())
+    yield from heapq.merge(*gens, key=lambda x: x[1])
+
+
+def mcap_chunk_crcs(path) -> list[tuple[int, int, int]]:
+    """``(start, stop, crc32)`` file byte ranges of the uncompressed chunks of an MCAP file
+    that carry a CRC (0 means none was written), for :class:`ChunkCrcCheck`."""
+    from rosbags.rosbag2.storage_mcap import McapReader
+
+    st = McapReader(Path(path))
+    st.open()
+    try:
+        out = []
+        for c in st.chunks:
+            if c.compression == "":
+                st.bio.seek(c.chunk_start_offset + 9 + 24)
+                (crc,) = struct.unpack("<I", st.bio.read(4))
+                if crc:
+                    start = c.chunk_start_offset + 9 + 40
+                    out.append((start, start + c.uncompressed_size, crc))
+        return sorted(out)
+    finally:
+        st.close()
+
+
+class ChunkCrcCheck:
+    """CRC-32 of the uncompressed MCAP chunks of a file fed in order, block by block.
+
+    The zero-copy reader (:func:`_messages`) does not check chunk CRCs (it does not read the
+    pixels it does not need); the job that hashes every input byte for the provenance feeds
+    the same blocks here, so a damaged chunk still fails the run before any product exists.
+    """
+
+    def __init__(self, path):
+        self.path = Path(path)
+        try:
+            self.chunks = mcap_chunk_crcs(path)
+        except Exception:  # an unreadable index: the reading jobs report the damage
+            self.chunks = []
+        self._k = 0
+        self._crc = 0
+        self.checked = 0
+
+    def update(self, offset: int, block) -> None:
+        """``block`` holds the file bytes from ``offset``; raises InputError on a mismatch."""
+        import zlib
+
+        end = offset + len(block)
+        mv = memoryview(block)
+        while self._k < len(self.chunks):
+            a, b, want = self.chunks[self._k]
+            if a >= end:
+                return
+            lo, hi = max(a, offset), min(b, end)
+            if hi > lo:
+                self._crc = zlib.crc32(mv[lo - offset:hi - offset], self._crc)
+            if b > end:
+                return
+            if self._crc != want:
+                raise InputError(str(self.path), f"MCAP chunk at byte {a - 49}", f"crc32 {self._crc:#010x}",
+                                 f"chunk checksum mismatch (stored {want:#010x}): the recording is damaged",
+                                 fix=DAMAGED_FIX)
+            self.checked += 1
+            self._k += 1
+            self._crc = 0
 
 
 def _raw_stamp_ns(raw, is2: bool) -> int:
@@ -237,7 +423,7 @@ def _index(reader, conns, is2, start_ns, stop_ns, stats, margin=(RECEIVE_MARGIN_
     stamps = []
     n_ooo = 0
     latest = None
-    for _, _, raw in reader.messages(connections=conns, start=lo, stop=hi):
+    for _, _, raw in _messages(reader, conns, lo, hi):
         s = _raw_stamp_ns(raw, is2)
         if latest is not None and s < latest:
             n_ooo += 1
@@ -264,7 +450,7 @@ def _index(reader, conns, is2, start_ns, stop_ns, stats, margin=(RECEIVE_MARGIN_
 def iter_images(paths, topic: str, start_ns: int | None = None, stop_ns: int | None = None,
                 stats: dict | None = None, reorder_buffer: int | None = REORDER_BUFFER,
                 receive_margin_ns: tuple[int, int] = (RECEIVE_MARGIN_NS, RECEIVE_MARGIN_NS),
-                ) -> Iterator[tuple[int, np.ndarray]]:
+                reader=None) -> Iterator[tuple[int, np.ndarray]]:
     """Images of one topic in stamp order, duplicates dropped.
 
     Parameters
@@ -305,6 +491,9 @@ def iter_images(paths, topic: str, start_ns: int | None = None, stop_ns: int | N
         names the last stamp read and the rosbags error).
     ReorderOverflow
         Single pass only: an image stored more than `reorder_buffer` messages late.
+
+    ``reader``: an open reader of these paths (:func:`open_bags`) to use instead of opening
+    them (opening reads the whole index: many short reads share one reader).
     """
     paths = _as_paths(paths)
     before, after = (int(m) for m in receive_margin_ns)
@@ -315,7 +504,7 @@ def iter_images(paths, topic: str, start_ns: int | None = None, stop_ns: int | N
     if k_max < 1:
         raise ValueError(f"reorder_buffer: expected an integer >= 1 or None, got {reorder_buffer!r}")
     label = _label(paths)
-    with _open(paths) as reader:
+    with (_open(paths) if reader is None else nullcontext(reader)) as reader:
         conns = _connections(reader, paths, topic, (IMAGE_TYPE, COMPRESSED_IMAGE_TYPE))
         is2 = reader.is2
         lo = None if start_ns is None else int(start_ns) - before
@@ -340,7 +529,8 @@ def iter_images(paths, topic: str, start_ns: int | None = None, stop_ns: int | N
             msg = reader.deserialize(memoryview(raw), conn.msgtype)
             return s, decode_image(msg, conn.msgtype, bag=label, topic=topic)
 
-        for pos, (conn, _, raw) in enumerate(reader.messages(connections=conns, start=lo, stop=hi)):
+        for pos, (conn, _, raw) in enumerate(_guarded(_messages(reader, conns, lo, hi), paths, topic,
+                                                      lambda: last)):
             s = _raw_stamp_ns(raw, is2)
             n_msg += 1
             if latest is not None and s < latest:
@@ -368,6 +558,21 @@ def iter_images(paths, topic: str, start_ns: int | None = None, stop_ns: int | N
                      kept=n_kept)
 
 
+def _guarded(messages, paths, topic, last_stamp):
+    """``messages``, with any error of the reader (truncated file, corrupt chunk or record)
+    turned into the InputError naming the last stamp yielded (``last_stamp()``)."""
+    while True:
+        try:
+            item = next(messages)
+        except StopIteration:
+            return
+        except InputError:
+            raise
+        except Exception as err:
+            raise _damaged(paths, topic, f"message after stamp {last_stamp()}", err) from None
+        yield item
+
+
 def _iter_two_pass(paths, topic, start_ns, stop_ns, stats, margin=(RECEIVE_MARGIN_NS, RECEIVE_MARGIN_NS)):
     """The exact two-pass path of `iter_images` (module docstring)."""
     label = _label(paths)
@@ -384,7 +589,7 @@ def _iter_two_pass(paths, topic, start_ns, stop_ns, stats, margin=(RECEIVE_MARGI
         rank = {int(p): r for r, p in enumerate(keep_pos)}
         pending: dict[int, tuple[int, np.ndarray]] = {}
         nxt = 0
-        messages = enumerate(reader.messages(connections=conns, start=lo, stop=hi))
+        messages = enumerate(_messages(reader, conns, lo, hi))
         last = None
         while True:
             try:
@@ -465,7 +670,7 @@ def read_ranges(paths, topic: str, stats: dict | None = None) -> RangeSeries:
         conns = _connections(reader, paths, topic, (RANGE_TYPE,))
         rows = []
         try:
-            for conn, _, raw in reader.messages(connections=conns):
+            for conn, _, raw in _messages(reader, conns):
                 m = reader.deserialize(raw, conn.msgtype)
                 rows.append((_stamp_ns(m), float(m.range), float(m.min_range), float(m.max_range)))
         except Exception as err:  # truncated file, corrupt chunk, bad CDR

@@ -20,15 +20,15 @@ from pipeline.calibration import check_beam_geometry
 from pipeline.chain import chain_to_body
 from pipeline.errors import InputError
 from pipeline.interp import SegmentInterpolator
-from pipeline.io.bags import RECEIVE_MARGIN_NS, REORDER_BUFFER, ReorderOverflow, iter_images, read_ranges
+from pipeline.io.bags import RECEIVE_MARGIN_NS, ChunkCrcCheck, open_bags, REORDER_BUFFER, ReorderOverflow, iter_images, read_ranges
 from pipeline.io.config import load_calibration
 from pipeline.io.h5 import read_h5, write_h5
-from pipeline.io.product import root_attributes, write_baseline, write_trajectories
+from pipeline.io.product import root_attributes, write_baseline_blocks, write_trajectories
 from pipeline.io.pulses import read_pulses
 from pipeline.io.sbet import read_sbet
 from pipeline.leds import detect_spots
 from pipeline.measure import FrameTable, measure_segment, nominal_pose, solve_segments, range_outliers
-from pipeline.products import AntennaTrack, PosInterpolator, baseline_at, pos_epochs, trajectories_at
+from pipeline.products import AntennaTrack, PosInterpolator, baseline_blocks, pos_epochs, trajectories_at
 from pipeline.resection import PoseStatus, UNUSABLE
 from pipeline.timebase import unix_ns_to_gps_s
 from pipeline.workflow.plan import Plan, bag_span_ns, from_params
@@ -91,13 +91,15 @@ def estimate_nominal(plan: Plan, side: str, ranges_path, out_path) -> None:
     ranges = read_h5(ranges_path)
     start, stop = bag_span_ns(fl.bags)
     frames = []
-    for s in np.linspace(start, stop, NOMINAL_SAMPLES, endpoint=False).astype(np.int64):
-        # the first image after s: read from just before s (not the full receive margin,
-        # which would read 2 s of the recording per sample) and hold back only a few
-        for frame in iter_images(fl.bags, fl.topics[side].image, int(s), int(s) + 200_000_000,
-                                 reorder_buffer=4, receive_margin_ns=(NOMINAL_LEAD_NS, RECEIVE_MARGIN_NS)):
-            frames.append(frame)
-            break
+    with open_bags(fl.bags) as reader:
+        for s in np.linspace(start, stop, NOMINAL_SAMPLES, endpoint=False).astype(np.int64):
+            # the first image after s: read from just before s (not the full receive margin,
+            # which would read 2 s of the recording per sample) and hold back only a few
+            for frame in iter_images(fl.bags, fl.topics[side].image, int(s), int(s) + 200_000_000,
+                                     reorder_buffer=4, receive_margin_ns=(NOMINAL_LEAD_NS, RECEIVE_MARGIN_NS),
+                                     reader=reader):
+                frames.append(frame)
+                break
     for stamp_ns, image in frames[:1]:  # the first job that reads images: fail early
         check_image_size(fl.bags, fl.topics[side].image, stamp_ns, image, cal, fl.calibration)
     st = np.array([f[0] for f in frames], np.int64)
@@ -296,23 +298,65 @@ def _sha256(path) -> str:
     return h.hexdigest()
 
 
-def provenance(plan: Plan) -> dict:
-    """Flight config, calibration and the SHA-256 of every input file (ICD section 5)."""
+def _input_paths(plan: Plan) -> list:
+    return [plan.input_files["config"], *plan.input_files["bags"], plan.input_files["sbet"],
+            plan.input_files["pulses"], plan.input_files["calibration"]]
+
+
+def _rel(plan: Plan, p) -> str:
+    base = Path(plan.flight.config_path).parent
+    try:
+        return str(Path(p).resolve().relative_to(base.resolve()))
+    except ValueError:
+        return str(p)
+
+
+def hash_inputs(plan: Plan, out_path) -> None:
+    """SHA-256 of every input file (ICD section 5 provenance), in a job of its own so that it
+    runs while the frames are measured, not after. Logs its progress on long recordings."""
+    files = _input_paths(plan)
+    total = sum(Path(p).stat().st_size for p in files)
+    out, done, t0, last = {}, 0, time.monotonic(), time.monotonic()
+    n_crc = 0
+    for p in files:
+        h = hashlib.sha256()
+        crc = ChunkCrcCheck(p) if Path(p).suffix == ".mcap" else None
+        buf = bytearray(1 << 22)
+        view, pos = memoryview(buf), 0
+        with open(p, "rb", buffering=0) as f:
+            while n := f.readinto(buf):  # one buffer, no copy per block
+                block = view[:n]
+                h.update(block)
+                if crc is not None:  # the chunk checksums the zero-copy reader skips
+                    crc.update(pos, block)
+                pos += n
+                done += n
+                if time.monotonic() - last > 30.0:
+                    last = time.monotonic()
+                    log.info("hashing inputs: %.1f of %.1f GB, %.0f MB/s", done / 1e9, total / 1e9,
+                             done / 1e6 / (last - t0))
+        out[_rel(plan, p)] = h.hexdigest()
+        if crc is not None:
+            n_crc += crc.checked
+    log.info("hashed %d files, %.2f GB in %.1f s; %d MCAP chunk checksums verified", len(files),
+             total / 1e9, time.monotonic() - t0, n_crc)
+    tmp = Path(out_path).with_suffix(".tmp")
+    tmp.write_text(json.dumps(out, sort_keys=True, indent=1))
+    tmp.replace(out_path)
+
+
+def provenance(plan: Plan, hashes: dict | None = None) -> dict:
+    """Flight config, calibration and the SHA-256 of every input file (ICD section 5);
+    ``hashes`` from :func:`hash_inputs` (computed here when None)."""
     fl = plan.flight
-    base = Path(fl.config_path).parent
-    files = [plan.input_files["config"], *plan.input_files["bags"], plan.input_files["sbet"],
-             plan.input_files["pulses"], plan.input_files["calibration"]]
     with open(fl.calibration, encoding="utf-8") as f:
         calib = yaml.safe_load(f)
-
-    def rel(p):
-        try:
-            return str(Path(p).resolve().relative_to(base.resolve()))
-        except ValueError:
-            return str(p)
-
-    return {"flight_config": fl.raw, "calibration": calib,
-            "sha256": {rel(p): _sha256(p) for p in files}}
+    if hashes is None:
+        hashes = {_rel(plan, p): _sha256(p) for p in _input_paths(plan)}
+    missing = sorted({_rel(plan, p) for p in _input_paths(plan)} - set(hashes))
+    if missing:
+        raise ValueError(f"provenance: no SHA-256 for {missing}")
+    return {"flight_config": fl.raw, "calibration": calib, "sha256": dict(sorted(hashes.items()))}
 
 
 def write_trajectories_stage(plan: Plan, tracks, pos, sbet, attrs: dict, out_path) -> None:
@@ -326,21 +370,41 @@ def write_trajectories_stage(plan: Plan, tracks, pos, sbet, attrs: dict, out_pat
 
 
 def write_baseline_stage(plan: Plan, tracks, pos, attrs: dict, out_path) -> None:
-    """``baseline.h5``: both antennas and the baseline at the pulse times."""
+    """``baseline.h5``: both antennas and the baseline at the pulse times, in blocks of
+    :data:`pipeline.products.BLOCK_PULSES` pulses (memory does not grow with the flight beyond
+    the pulse times themselves, 16 bytes a pulse)."""
     fl = plan.flight
     t, index = read_pulses(fl.pulses)
     radar = {"look_angle": fl.radar.look_angle_rad, "slant_range": fl.radar.slant_range_m}
-    arrays = baseline_at(t, tracks[0], tracks[1], pos, radar, fl.processing.max_gap_s)
-    v = arrays["/quality/valid"]
-    log.info("%d pulses, %d valid (%.2f %%)", t.size, int(v.sum()), 100.0 * v.mean() if v.size else 0.0)
-    if v.any():
+    stats = {"valid": 0, "length_sum": 0.0, "s_len": [], "s_roll": []}
+    t_start, last = time.monotonic(), time.monotonic()
+
+    def blocks():
+        nonlocal last
+        for a, arrays in baseline_blocks(t, tracks[0], tracks[1], pos, radar, fl.processing.max_gap_s):
+            v = arrays["/quality/valid"]
+            stats["valid"] += int(v.sum())
+            stats["length_sum"] += float(np.nansum(arrays["/baseline/length"]))
+            # every 16th pulse's sigmas for the logged medians (bounded memory)
+            stats["s_len"].append(arrays["/baseline/length_sigma"][::16])
+            stats["s_roll"].append(arrays["/baseline/roll_angle_sigma"][::16])
+            b = a + v.size
+            if time.monotonic() - last > 10.0:
+                last = time.monotonic()
+                log.info("baseline: %d of %d pulses, %.0f pulses/s", b, t.size, b / (last - t_start))
+            yield a, t[a:b], index[a:b], arrays
+
+    write_baseline_blocks(out_path, t.size, blocks(), fl.gps_week, attrs)
+    nv = stats["valid"]
+    log.info("%d pulses, %d valid (%.2f %%)", t.size, nv, 100.0 * nv / t.size if t.size else 0.0)
+    if nv:
+        s_len, s_roll = np.concatenate(stats["s_len"]), np.concatenate(stats["s_roll"])
         log.info("baseline length %.6f m (mean), sigma %.3f mm (median); roll sigma %.2f arcsec (median)",
-                 np.nanmean(arrays["/baseline/length"]), 1e3 * np.nanmedian(arrays["/baseline/length_sigma"]),
-                 np.rad2deg(np.nanmedian(arrays["/baseline/roll_angle_sigma"])) * 3600)
-    write_baseline(out_path, arrays, t, index, fl.gps_week, attrs)
+                 stats["length_sum"] / nv, 1e3 * np.nanmedian(s_len) if np.isfinite(s_len).any() else np.nan,
+                 np.rad2deg(np.nanmedian(s_roll)) * 3600 if np.isfinite(s_roll).any() else np.nan)
 
 
-def write_products_stage(plan: Plan, ant1, ant2, baseline_path, trajectories_path) -> None:
+def write_products_stage(plan: Plan, ant1, ant2, baseline_path, trajectories_path, hashes_path=None) -> None:
     """Both products in one job: if either cannot be written, the job fails and Snakemake
     removes both (each file is itself written atomically, :func:`pipeline.io.h5.write_h5`).
     The inputs are read, and hashed for the provenance, once for both."""
@@ -349,7 +413,8 @@ def write_products_stage(plan: Plan, ant1, ant2, baseline_path, trajectories_pat
         sbet = read_sbet(fl.sbet)
         pos = PosInterpolator(sbet, fl.processing.pos_max_gap_s)
         tracks = (load_track(ant1), load_track(ant2))
-        attrs = root_attributes(fl.flight_id, fl.gps_week, provenance(plan))
+        hashes = None if hashes_path is None else json.loads(Path(hashes_path).read_text())
+        attrs = root_attributes(fl.flight_id, fl.gps_week, provenance(plan, hashes))
         write_baseline_stage(plan, tracks, pos, attrs, baseline_path)
         write_trajectories_stage(plan, tracks, pos, sbet, attrs, trajectories_path)
     except BaseException:
@@ -380,7 +445,9 @@ def run(smk, stage: str) -> None:
             chain_frames(plan, smk.wildcards["side"], list(smk.input["chunks"]), smk.output[0])
         elif stage == "write_products":
             write_products_stage(plan, smk.input["ant1"], smk.input["ant2"], smk.output["baseline"],
-                                 smk.output["trajectories"])
+                                 smk.output["trajectories"], smk.input["hashes"])
+        elif stage == "hash_inputs":
+            hash_inputs(plan, smk.output[0])
         elif stage == "write_report":
             from pipeline.report import write_report
 

@@ -3,8 +3,27 @@
 # Snakemake removes every output of a failed job (docs/faults.md).
 
 
+rule hash_inputs:
+    # SHA-256 of every input file for the provenance (ICD section 5): reads every byte of the
+    # recording once, so it runs as its own job alongside the measurement
+    input:
+        files=[INPUTS["config"], *INPUTS["bags"], INPUTS["sbet"], INPUTS["pulses"], INPUTS["calibration"]],
+        inputs=WORK / "inputs.h5",
+    output:
+        WORK / "input_hashes.json",
+    params:
+        plan=PLAN.as_params(),
+    log:
+        OUT / "logs" / "hash_inputs.log",
+    benchmark:
+        OUT / "benchmarks" / "hash_inputs.tsv"
+    script:
+        "../scripts/hash_inputs.py"
+
+
 rule write_products:
     input:
+        hashes=WORK / "input_hashes.json",
         ant1=WORK / "ant1" / "frames.h5",
         ant2=WORK / "ant2" / "frames.h5",
         sbet=INPUTS["sbet"],
