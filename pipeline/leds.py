@@ -48,7 +48,8 @@ import cv2
 import numpy as np
 from scipy.special import ndtr
 
-__all__ = ["Spots", "detect_spots", "detect_in_windows", "estimate_background", "METHODS"]
+__all__ = ["Spots", "detect_spots", "detect_in_windows", "detect_in_windows_batch", "estimate_background",
+           "METHODS"]
 
 METHODS = ("windowed_centroid", "gauss_fit", "centroid")
 _NOISE_FLOOR_DN = 1.0 / math.sqrt(12.0)  # quantisation noise of a noiseless integer image
@@ -176,11 +177,31 @@ def estimate_background(image, step=8):
 # ---------------------------------------------------------------------------------------------
 # window gathering and the three centre estimators (all vectorised over spots)
 
+class _Frames:
+    """Several frames of one size and dtype, with the frame of each window (``which``).
+
+    Passed where one image is expected, it makes the window gathering read window m from
+    ``images[which[m]]``, so that the windows of many frames are measured in one vectorised
+    call (:func:`detect_in_windows_batch`). Only the window pixels of each frame are read.
+    """
+
+    def __init__(self, images, which):
+        self.images = images
+        self.which = np.asarray(which, np.int64)
+        self.shape = images[0].shape
+        self.dtype = images[0].dtype
+        self.size = images[0].size
+
+    def take(self, idx) -> "_Frames":
+        return _Frames(self.images, self.which[idx])
+
+
 def _gather(image, cu, cv, h):
     """(M, n, n) float windows centred on integer pixels (cu, cv), n = 2h+1.
 
     Returns (win, inside, x) with inside (M, n, n) bool (pixel within the image) and
-    x (n,) the offsets -h..h. Only the window pixels are read.
+    x (n,) the offsets -h..h. Only the window pixels are read. ``image`` may be a
+    :class:`_Frames` (window m from frame ``which[m]``).
     """
     H, W = image.shape
     x = np.arange(-h, h + 1)
@@ -190,13 +211,26 @@ def _gather(image, cu, cv, h):
     if cu.min() >= h and cv.min() >= h and cu.max() < W - h and cv.max() < H - h:
         # every window inside the image (the usual case): no clipping; `inside` is a
         # read-only broadcast of True (callers test ``inside.all()`` cheaply via _ALL_INSIDE)
-        win = image[vv[:, :, None], uu[:, None, :]]
+        if isinstance(image, _Frames):
+            win = np.empty((len(cu), n, n), image.dtype)
+            for f in np.unique(image.which):
+                m = np.flatnonzero(image.which == f)
+                win[m] = image.images[f][vv[m, :, None], uu[m, None, :]]
+        else:
+            win = image[vv[:, :, None], uu[:, None, :]]
         inside = _all_inside(len(cu), n)
     else:
         iu = (uu >= 0) & (uu < W)
         iv = (vv >= 0) & (vv < H)
-        win = image[np.minimum(np.maximum(vv, 0), H - 1)[:, :, None],
-                    np.minimum(np.maximum(uu, 0), W - 1)[:, None, :]]
+        rows = np.minimum(np.maximum(vv, 0), H - 1)[:, :, None]
+        cols = np.minimum(np.maximum(uu, 0), W - 1)[:, None, :]
+        if isinstance(image, _Frames):
+            win = np.empty((len(cu), n, n), image.dtype)
+            for f in np.unique(image.which):
+                m = np.flatnonzero(image.which == f)
+                win[m] = image.images[f][rows[m], cols[m]]
+        else:
+            win = image[rows, cols]
         inside = iv[:, :, None] & iu[:, None, :]
     return win.astype(np.float64), inside, x.astype(np.float64)
 
@@ -253,6 +287,7 @@ def _windowed_centroid(sig, w, x, du, dv, s, n_iter=12, tol_px=_XWIN_TOL_PX):
     xx = np.broadcast_to(x, (2, M, n))
     c = np.empty((2, M))
     rhs = np.empty((M, n, 2))
+    active = np.ones(M, bool)
     with np.errstate(invalid="ignore", divide="ignore"):
         for _ in range(n_iter):
             c[0], c[1] = du, dv
@@ -265,10 +300,13 @@ def _windowed_centroid(sig, w, x, du, dv, s, n_iter=12, tol_px=_XWIN_TOL_PX):
             tot = row[:, 0]
             ddu = 2.0 * row[:, 1] / tot
             ddv = 2.0 * np.einsum("mi,mi,mi->m", g[1], xr[1], col[:, :, 0]) / tot
-            ok = np.isfinite(ddu) & np.isfinite(ddv)
+            ok = np.isfinite(ddu) & np.isfinite(ddv) & active
             du = np.minimum(np.maximum(np.where(ok, du + ddu, du), -h), h)
             dv = np.minimum(np.maximum(np.where(ok, dv + ddv, dv), -h), h)
-            if not np.any(ok & ((np.abs(ddu) >= tol_px) | (np.abs(ddv) >= tol_px))):
+            # a window whose step fell below tol_px is done and no longer moves, so each
+            # window's result does not depend on which other windows share the call
+            active &= ok & ((np.abs(ddu) >= tol_px) | (np.abs(ddv) >= tol_px))
+            if not np.any(active):
                 break
     return du, dv
 
@@ -434,12 +472,29 @@ def _search_windows(image, cu, cv, hs, bg, noise, threshold_sigma, min_area_px, 
     n = 2 * hs + 1
     pu = cu[found] + k % n - hs
     pv = cv[found] + k // n - hs
-    # one centring half size per batch (the largest spot's) keeps it a single vectorised call
-    h = int(min(_half_size(area[found]).max(), max(hs, _H_MIN)))
-    res = _measure(image, pu, pv, h, bg[found], noise[found], sat_dn, method, threshold_sigma)
-    res = Spots(**res)
-    res.area_px = area[found]
-    return _scatter(res, found, M)
+    # one centring half size per frame (its largest spot's) keeps it one vectorised call per
+    # frame; the windows of several frames (_Frames) are measured in one call per half size
+    hmax = max(hs, _H_MIN)
+    if not isinstance(image, _Frames):
+        res = _measure(image, pu, pv, int(min(_half_size(area[found]).max(), hmax)), bg[found],
+                       noise[found], sat_dn, method, threshold_sigma)
+        res = Spots(**res)
+        res.area_px = area[found]
+        return _scatter(res, found, M)
+    sub = image.take(found)
+    hf = np.minimum(_half_size(area[found]), hmax)
+    per_frame = np.zeros(int(sub.which.max()) + 1, np.int64)
+    np.maximum.at(per_frame, sub.which, hf)
+    h_of = per_frame[sub.which]
+    out = Spots.invalid(M)
+    for h in np.unique(h_of):
+        m = np.flatnonzero(h_of == h)
+        res = Spots(**_measure(sub.take(m), pu[m], pv[m], int(h), bg[found[m]], noise[found[m]],
+                               sat_dn, method, threshold_sigma))
+        res.area_px = area[found[m]]
+        for name in _FIELDS:
+            getattr(out, name)[found[m]] = getattr(res, name)
+    return out
 
 
 def _scatter(res: Spots, idx, n: int) -> Spots:
@@ -563,6 +618,43 @@ def detect_in_windows(image, centres_uv_px, half_size_px, *, threshold_sigma=5.0
     of at least ``min_area_px`` pixels above threshold is in the window.
     """
     image = _check_image(image)
+    return _windows(image, centres_uv_px, half_size_px, threshold_sigma, min_area_px, method,
+                    saturation_dn)
+
+
+def detect_in_windows_batch(images, centres_uv_px, half_size_px, *, threshold_sigma=5.0,
+                            min_area_px=3, method="windowed_centroid", saturation_dn=None):
+    """:func:`detect_in_windows` on B frames at once, the same K windows in each.
+
+    The same measurement as B calls (window by window the same arithmetic), in one vectorised
+    pass: the per-call overhead of numpy, which dominates for a few small windows, is paid
+    once for the batch. Only the window pixels of each frame are read.
+
+    Parameters
+    ----------
+    images : sequence of B (H, W) uint8 or uint16 frames, one size and dtype.
+    centres_uv_px : (K, 2) predicted centres, the same for every frame.
+
+    Returns
+    -------
+    Spots with B * K rows, row ``b * K + k`` for window k of frame b.
+    """
+    images = [_check_image(im) for im in images]
+    if not images:
+        return Spots.invalid(0)
+    if any(im.shape != images[0].shape or im.dtype != images[0].dtype for im in images):
+        raise ValueError("images: expected frames of one shape and dtype")
+    c = np.asarray(centres_uv_px, dtype=np.float64)
+    if c.ndim != 2 or c.shape[1] != 2:
+        raise ValueError(f"centres_uv_px: expected shape (K, 2), got {c.shape}")
+    B, K = len(images), len(c)
+    frames = _Frames(images, np.repeat(np.arange(B), K))
+    return _windows(frames, np.tile(c, (B, 1)), half_size_px, threshold_sigma, min_area_px, method,
+                    saturation_dn)
+
+
+def _windows(image, centres_uv_px, half_size_px, threshold_sigma, min_area_px, method, saturation_dn):
+    """The body of :func:`detect_in_windows` (``image`` an array or :class:`_Frames`)."""
     if method not in METHODS:
         raise ValueError(f"method: expected one of {METHODS}, got {method!r}")
     c = np.asarray(centres_uv_px, dtype=np.float64)
@@ -579,6 +671,8 @@ def detect_in_windows(image, centres_uv_px, half_size_px, *, threshold_sigma=5.0
     idx = np.flatnonzero(fin)
     if len(idx) == 0 or image.size == 0:
         return Spots.invalid(K)
+    if isinstance(image, _Frames):
+        image = image.take(idx)
     cu = np.rint(c[idx, 0]).astype(np.int64)
     cv = np.rint(c[idx, 1]).astype(np.int64)
     gathered = _gather(image, cu, cv, hs)

@@ -23,7 +23,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from pipeline.correspond import assign_with_prior, assign_without_prior
-from pipeline.leds import Spots, detect_in_windows, detect_spots
+from pipeline.leds import Spots, detect_in_windows_batch, detect_spots
 from pipeline.resection import PoseStatus, solve_poses
 
 log = logging.getLogger(__name__)
@@ -104,7 +104,7 @@ def _take(spots: Spots, idx) -> tuple:
 
 def measure_segment(frames, t_gps_s, range_m, range_sigma_m, side, *, nominal=None,
                     window_half_px: int = 12, prior_gate_m: float = 0.06,
-                    nominal_gate_m: float = 0.15, solve: bool = True):
+                    nominal_gate_m: float = 0.15, solve: bool = True, track_batch: int = 8):
     """Measure one track segment.
 
     Parameters
@@ -119,6 +119,9 @@ def measure_segment(frames, t_gps_s, range_m, range_sigma_m, side, *, nominal=No
     prior_gate_m : how far (m, at the target) an LED may have moved since the pose used as the
         prior of a full search; sets the pixel gate of the assignment
     nominal_gate_m : the same for the nominal pose (wing flex away from the nominal)
+    track_batch : frames whose tracking windows are measured in one vectorised call; their
+        windows are centred on the centres of the frame before the batch (1: every frame's
+        around its previous frame's)
     solve : False: return the LED measurements unsolved (a `DetectedSegment`), to solve the
         segments of a whole chunk in one batched call with :func:`solve_segments` (the same
         poses: the solver treats every frame on its own)
@@ -140,14 +143,40 @@ def measure_segment(frames, t_gps_s, range_m, range_sigma_m, side, *, nominal=No
     full = np.zeros(n, bool)
     last_pose = None   # (Rotation, t) of the last frame matched by a full search
     prev_uv = None
-    for i, (_, image) in enumerate(frames):
+    i = 0
+    while i < n:
+        image = frames[i][1]
         if image.shape != (cam.height, cam.width):
             raise ValueError(f"image: expected shape {(cam.height, cam.width)}, got {image.shape}")
         got = None
         if prev_uv is not None:
-            sp = detect_in_windows(image, prev_uv, window_half_px)
-            if sp.valid.all():
-                got = (sp.uv_px, sp.peak_dn, sp.size_px, sp.saturated)  # row k is LED k
+            # the windows of up to track_batch frames around the centres of the frame before
+            # them, measured in one call; the leading frames whose three spots were found and
+            # moved by at most half a window are taken, the first other frame is measured
+            # again as the first of the next batch (windows around its own previous frame)
+            j1 = min(i + max(int(track_batch), 1), n)
+            imgs = [frames[j][1] for j in range(i, j1)]
+            for im in imgs:
+                if im.shape != (cam.height, cam.width):
+                    raise ValueError(f"image: expected shape {(cam.height, cam.width)}, got {im.shape}")
+            sp = detect_in_windows_batch(imgs, prev_uv, window_half_px)
+            b_uv = sp.uv_px.reshape(-1, 3, 2)
+            found = sp.valid.reshape(-1, 3).all(axis=1)
+            with np.errstate(invalid="ignore"):
+                near = (np.abs(b_uv - prev_uv[None]) <= 0.5 * window_half_px).all(axis=(1, 2))
+            take = found & near
+            lead = take.size if take.all() else int(np.argmin(take))
+            if lead:
+                r = slice(0, 3 * lead)
+                uv[i:i + lead] = b_uv[:lead]
+                peak[i:i + lead] = sp.peak_dn[r].reshape(lead, 3)
+                size[i:i + lead] = sp.size_px[r].reshape(lead, 3)
+                sat[i:i + lead] = sp.saturated[r].reshape(lead, 3)
+                i += lead
+                prev_uv = uv[i - 1]
+                continue
+            if found[0]:  # frame i, windows around frame i-1: the per-frame criterion
+                got = (b_uv[0], sp.peak_dn[:3], sp.size_px[:3], sp.saturated[:3])  # row k is LED k
         if got is None:
             sp = detect_spots(image)
             if last_pose is None and (nominal is None or np.isfinite(range_m[i])):
@@ -174,6 +203,7 @@ def measure_segment(frames, t_gps_s, range_m, range_sigma_m, side, *, nominal=No
                     last_pose = (one.R_cam_tgt[0], one.t_cam_tgt[0])
         uv[i], peak[i], size[i], sat[i] = got
         prev_uv = uv[i] if np.isfinite(uv[i]).all() else None
+        i += 1
     if last_pose is None:
         last_pose = nominal
     seg = DetectedSegment(

@@ -11,7 +11,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from pipeline.leds import METHODS, Spots, detect_in_windows, detect_spots
+from pipeline.leds import _FIELDS, METHODS, Spots, detect_in_windows, detect_in_windows_batch, detect_spots
 from pipeline.render import PAPER_LIKE, centroid_crb_px, render_spots
 
 CRB = centroid_crb_px()  # paper-like spots, px
@@ -115,6 +115,37 @@ def test_windows_missing_and_nan_rows():
     assert sp.valid.tolist() == [True, False, False, False, True]
     assert np.isnan(sp.uv_px[1:4]).all()
     assert np.all(np.abs(sp.uv_px[[0, 4]] - leds[[0, 2]]) <= 5 * 1.5 * CRB)
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_batch_of_frames_equals_one_call_per_frame(method):
+    """detect_in_windows_batch is B calls of detect_in_windows in one pass, bit for bit:
+    windows near the border and off the image, a NaN row, a lost spot, spots of different
+    sizes in different frames (different centring windows)."""
+    frames, preds = [], None
+    for k in range(6):
+        img, leds, _, _ = _full_frame(seed=40 + k)
+        if k == 3:
+            img[int(leds[1, 1]) - 8:int(leds[1, 1]) + 9, int(leds[1, 0]) - 8:int(leds[1, 0]) + 9] = 40
+        if k == 5:  # larger spots: a larger centring window in this frame only
+            img = render_spots(leds, (1200, 1600), rng=np.random.default_rng(9),
+                               **{**PAPER_LIKE, "psf_sigma_px": 2.6})
+        frames.append(img)
+        preds = leds if preds is None else preds
+    pred = np.vstack([preds, [[3.0, 4.0]], [[np.nan, 2.0]], [[-100.0, 5.0]]])
+    one = [detect_in_windows(im, pred, 10, method=method) for im in frames]
+    batch = detect_in_windows_batch(frames, pred, 10, method=method)
+    K = len(pred)
+    assert len(batch) == len(frames) * K
+    for b, sp in enumerate(one):
+        for name in _FIELDS:
+            np.testing.assert_array_equal(getattr(batch, name)[b * K:(b + 1) * K], getattr(sp, name),
+                                          err_msg=f"frame {b} field {name}")
+    assert not batch.valid[3 * K + 1]  # the erased spot
+    assert batch.size_px[5 * K] > 1.4 * batch.size_px[0]
+    assert len(detect_in_windows_batch([], pred, 10)) == 0
+    with pytest.raises(ValueError, match="one shape"):
+        detect_in_windows_batch([frames[0], frames[0][:-1]], pred, 10)
 
 
 def test_saturated_spot_flagged_and_still_centred():

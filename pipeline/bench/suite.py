@@ -18,8 +18,9 @@ Rows (ours vs baseline, ratio = ours / baseline throughput unless said otherwise
   ``cv2.solveP3P``, root
   chosen by the predicted laser range, ``cv2.solvePnPRefineLM``; same noisy inputs; the pose
   errors of both against the truth are reported;
-* interpolation + product writing: :func:`pipeline.products.baseline_at` +
-  :func:`pipeline.io.product.write_baseline` for 500,000 pulses, pulses/s;
+* interpolation + product writing: :func:`pipeline.products.baseline_blocks` streamed into
+  :func:`pipeline.io.product.write_baseline_blocks` (as the write_products rule does) for
+  500,000 pulses, pulses/s;
 * whole DAG (Snakemake, 2 cores, two 100 Hz raw cameras; each flight run twice, interleaved, the
   run with the least wall time kept): real-time factor = flight duration /
   wall time;
@@ -128,29 +129,50 @@ def _naive_centres(img):
     return cen[1:][keep]
 
 
-def _track(frames_iter, n, reset_ns=1_000_000_000, window_half_px=12):
-    """LED centres as measure_segment finds them (windows, full search at segment starts)."""
-    from pipeline.leds import detect_in_windows, detect_spots
-    prev = None
+def _track(frames_iter, n, reset_ns=1_000_000_000, window_half_px=12, batch=8):
+    """LED centres as measure_segment finds them: the windows of up to ``batch`` frames around
+    the centres of the frame before them in one call (leading frames found and moved by at most
+    half a window taken), full search at track segment starts or when a spot is lost."""
+    from pipeline.leds import detect_in_windows_batch, detect_spots
+    k = n_full = 0
+    seg_frames: list = []
     seg = None
-    k = 0
-    n_full = 0
+
+    def run(frames):
+        nonlocal n_full
+        prev, i = None, 0
+        while i < len(frames):
+            got = None
+            if prev is not None:
+                imgs = frames[i:i + batch]
+                sp = detect_in_windows_batch(imgs, prev, window_half_px)
+                b_uv = sp.uv_px.reshape(-1, 3, 2)
+                found = sp.valid.reshape(-1, 3).all(axis=1)
+                with np.errstate(invalid="ignore"):
+                    take = found & (np.abs(b_uv - prev[None]) <= 0.5 * window_half_px).all(axis=(1, 2))
+                lead = take.size if take.all() else int(np.argmin(take))
+                if lead:
+                    i += lead
+                    prev = b_uv[lead - 1]
+                    continue
+                if found[0]:
+                    got = b_uv[0]
+            if got is None:
+                sp = detect_spots(frames[i])
+                n_full += 1
+                got = sp.uv_px[:3] if len(sp) >= 3 else None
+            prev = got if got is not None and np.isfinite(got).all() else None
+            i += 1
+
     for stamp_ns, image in frames_iter:
-        if stamp_ns // reset_ns != seg:
-            seg, prev = stamp_ns // reset_ns, None
-        got = None
-        if prev is not None:
-            sp = detect_in_windows(image, prev, window_half_px)
-            if sp.valid.all():
-                got = sp.uv_px
-        if got is None:
-            sp = detect_spots(image)
-            n_full += 1
-            got = sp.uv_px[:3] if len(sp) >= 3 else None
-        prev = got if got is not None and np.isfinite(got).all() else None
+        if stamp_ns // reset_ns != seg:  # a new 1 s track segment (measure_chunk's grouping)
+            run(seg_frames)
+            seg, seg_frames = stamp_ns // reset_ns, []
+        seg_frames.append(image)
         k += 1
         if k == n:
             break
+    run(seg_frames)
     return k, n_full
 
 
@@ -342,11 +364,12 @@ def bench_pose(cfg: Path, reps: int, log=print) -> dict:
     return res
 
 
-def bench_products(dag_out: Path, cfg: Path, n_pulses: int, reps: int, tmp: Path, log=print) -> dict:
-    """Row 5: baseline_at + write_baseline for n_pulses pulses across the flight, pulses/s."""
-    from pipeline.io.product import root_attributes, write_baseline
+def bench_products(dag_out: Path, cfg: Path, n_pulses: int, reps: int, tmp: Path, log=print,
+                   n_threads: int = 2) -> dict:
+    """Row 5: baseline_blocks + write_baseline_blocks for n_pulses pulses across the flight."""
+    from pipeline.io.product import root_attributes, write_baseline_blocks
     from pipeline.io.sbet import read_sbet
-    from pipeline.products import PosInterpolator, baseline_at
+    from pipeline.products import PosInterpolator, baseline_blocks
     from pipeline.workflow.stages import load_track
     plan = _plan(cfg)
     fl = plan.flight
@@ -358,10 +381,17 @@ def bench_products(dag_out: Path, cfg: Path, n_pulses: int, reps: int, tmp: Path
     path = tmp / "baseline_bench.h5"
 
     def run():
-        arr = baseline_at(t, tr1, tr2, pos, radar, fl.processing.max_gap_s)
-        write_baseline(path, arr, t, np.arange(n_pulses), fl.gps_week,
-                       root_attributes(fl.flight_id, fl.gps_week, {}))
-        return float(arr["/quality/valid"].mean())
+        index = np.arange(n_pulses)
+        valid = []
+
+        def blocks():
+            for a, arr in baseline_blocks(t, tr1, tr2, pos, radar, fl.processing.max_gap_s,
+                                          n_threads=n_threads):
+                valid.append(int(arr["/quality/valid"].sum()))
+                yield a, t[a:a + arr["/quality/valid"].size], index[a:a + arr["/quality/valid"].size], arr
+        write_baseline_blocks(path, n_pulses, blocks(), fl.gps_week,
+                              root_attributes(fl.flight_id, fl.gps_week, {}))
+        return sum(valid) / n_pulses
 
     runs = _interleave({"products": run}, reps)
     res = {"pulses": n_pulses, "reps": reps, "pps": _med_rate(runs["products"], n_pulses),
