@@ -121,6 +121,31 @@ def open_bags(paths) -> Iterator[AnyReader]:
         yield reader
 
 
+def image_stamp_span_ns(paths, topics, receive_span_ns) -> tuple[int, int] | None:
+    """First and last ``header.stamp`` of the image topics, from the messages received in the
+    first and last ``2 RECEIVE_MARGIN_NS`` of the recording only, or None where that would mean
+    reading whole images (not indexed MCAP) or nothing was found there.
+
+    Every image the readers can find has its receive time within RECEIVE_MARGIN_NS of its
+    stamp, so none has a stamp outside this span (docs/processing.md): chunks can be planned on
+    it without a margin of empty chunks.
+    """
+    paths = _as_paths(paths)
+    start, stop = (int(x) for x in receive_span_ns)
+    w = 2 * RECEIVE_MARGIN_NS
+    with _open(paths) as reader:
+        if _mcap_storages(reader) is None:
+            return None
+        conns = [c for c in reader.connections if c.topic in set(topics)]
+        if not conns:
+            return None
+        lo = [_raw_stamp_ns(raw, True) for _, _, raw in _messages(reader, conns, start, start + w)]
+        hi = [_raw_stamp_ns(raw, True) for _, _, raw in _messages(reader, conns, max(stop - w, start), stop + 1)]
+    if not lo or not hi:
+        return None
+    return min(lo), max(hi)
+
+
 def list_topics(paths) -> dict[str, tuple[str | None, int]]:
     """Topics of a recording.
 

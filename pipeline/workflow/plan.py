@@ -77,6 +77,24 @@ def bag_span_ns(bags) -> tuple[int, int]:
                          "ros2 bag reindex)") from None
 
 
+def frame_span_ns(flight, receive_span_ns) -> tuple[int, int]:
+    """Span of header stamps the chunks must cover: the image stamps' own span where it can
+    be read cheaply (indexed MCAP: the first and last seconds' stamps), otherwise the receive
+    span widened by SPAN_MARGIN_NS on both sides (then chunks at the ends may hold no frame)."""
+    from pipeline.io.bags import image_stamp_span_ns
+
+    topics = [flight.topics[s].image for s in sorted(flight.topics)]
+    try:
+        span = image_stamp_span_ns(flight.bags, topics, receive_span_ns)
+    except InputError:
+        raise
+    except Exception:  # a damaged recording: the jobs that read it report it
+        span = None
+    if span is None:
+        return receive_span_ns[0] - SPAN_MARGIN_NS, receive_span_ns[1] + SPAN_MARGIN_NS
+    return span
+
+
 def check_output_dir(flight, config_path) -> None:
     """``output_dir`` must be (or be creatable as) a writable directory, checked before any job.
 
@@ -149,7 +167,7 @@ def make_plan(config: dict, config_path) -> Plan:
                          f"must be a multiple of processing.track_reset_s = {p.track_reset_s}")
     start, stop = bag_span_ns(flight.bags)
     check_topics(flight, config_path)
-    chunks = chunk_grid(start - SPAN_MARGIN_NS, stop + SPAN_MARGIN_NS, chunk_ns)
+    chunks = chunk_grid(*frame_span_ns(flight, (start, stop)), chunk_ns)
     files = {"bags": bag_files(flight.bags), "sbet": str(flight.sbet), "pulses": str(flight.pulses),
              "calibration": str(flight.calibration), "config": str(config_path)}
     return Plan(flight, chunks, files)
