@@ -139,8 +139,9 @@ def image_stamp_span_ns(paths, topics, receive_span_ns) -> tuple[int, int] | Non
         conns = [c for c in reader.connections if c.topic in set(topics)]
         if not conns:
             return None
-        lo = [_raw_stamp_ns(raw, True) for _, _, raw in _messages(reader, conns, start, start + w)]
-        hi = [_raw_stamp_ns(raw, True) for _, _, raw in _messages(reader, conns, max(stop - w, start), stop + 1)]
+        lo = [_raw_stamp_ns(raw, True) for _, _, raw in _messages(reader, conns, start, start + w, True)]
+        hi = [_raw_stamp_ns(raw, True) for _, _, raw in _messages(reader, conns, max(stop - w, start), stop + 1,
+                                                                  True)]
     if not lo or not hi:
         return None
     return min(lo), max(hi)
@@ -217,7 +218,7 @@ def _mcap_storages(reader):
     return out
 
 
-def _chunk_views(st, chunk, channel_map, start, stop):
+def _chunk_views(st, chunk, channel_map, start, stop, small=False):
     """Messages of one uncompressed chunk as (log_time, chunk offset, conn, memoryview).
 
     Each chunk is mapped on its own (and its message index with it), so the mapping, and the
@@ -230,6 +231,8 @@ def _chunk_views(st, chunk, channel_map, start, stop):
     end = chunk.chunk_start_offset + chunk.chunk_length + chunk.message_index_length  # + its indexes
     a0 = chunk.chunk_start_offset - chunk.chunk_start_offset % mmap.ALLOCATIONGRANULARITY
     mm = mmap.mmap(st.bio.fileno(), end - a0, access=mmap.ACCESS_READ, offset=a0)
+    if small:  # a few bytes per message (ranges, stamps): no read-ahead of the images around them
+        mm.madvise(mmap.MADV_RANDOM)
     base = chunk.chunk_start_offset + 9 + 40 - a0  # opcode, length, 4 fields, empty compression
     entries = []
     for cid, conn in channel_map.items():
@@ -254,7 +257,7 @@ def _chunk_views(st, chunk, channel_map, start, stop):
         yield (log_time, chunk.chunk_start_offset, conn, memoryview(mm)[at + 31:at + 9 + length])
 
 
-def _storage_messages(st, channel_map, start, stop):
+def _storage_messages(st, channel_map, start, stop, small=False):
     from rosbags.rosbag2.storage_mcap import msgsrc
 
     start = -(2**63) if start is None else start
@@ -265,7 +268,7 @@ def _storage_messages(st, channel_map, start, stop):
                 and any(chunk.channel_count.get(cid, 0) for cid in channel_map)):
             continue
         if chunk.compression == "":
-            srcs.append(_chunk_views(st, chunk, channel_map, start, stop))
+            srcs.append(_chunk_views(st, chunk, channel_map, start, stop, small))
         else:
             srcs.append(msgsrc(chunk, channel_map, start, stop, st.bio))
     for log_time, offset, conn, data in heapq.merge(*srcs):
@@ -273,8 +276,13 @@ def _storage_messages(st, channel_map, start, stop):
             yield conn, log_time, data
 
 
-def _messages(reader, conns, start=None, stop=None):
-    """``reader.messages(connections=conns, start=, stop=)``, zero-copy where possible."""
+def _messages(reader, conns, start=None, stop=None, small=False):
+    """``reader.messages(connections=conns, start=, stop=)``, zero-copy where possible.
+
+    ``small``: only a few bytes of each message will be read (ranges; the stamps of images):
+    the kernel is told not to read ahead around them, which on a recording larger than the
+    page cache would otherwise read most of the file from disk to get the ranges.
+    """
     parts = _mcap_storages(reader)
     if parts is None:
         yield from reader.messages(connections=conns, start=start, stop=stop)
@@ -290,7 +298,7 @@ def _messages(reader, conns, start=None, stop=None):
                 cmap = {x.id: c for x in st.connections for c in mine
                         if x.topic == c.topic and x.msgtype == c.msgtype}
                 if cmap:
-                    yield from _storage_messages(st, cmap, start, stop)
+                    yield from _storage_messages(st, cmap, start, stop, small)
         gens.append(part_messages())
     yield from heapq.merge(*gens, key=lambda x: x[1])
 
@@ -695,7 +703,7 @@ def read_ranges(paths, topic: str, stats: dict | None = None) -> RangeSeries:
         conns = _connections(reader, paths, topic, (RANGE_TYPE,))
         rows = []
         try:
-            for conn, _, raw in _messages(reader, conns):
+            for conn, _, raw in _messages(reader, conns, small=True):
                 m = reader.deserialize(raw, conn.msgtype)
                 rows.append((_stamp_ns(m), float(m.range), float(m.min_range), float(m.max_range)))
         except Exception as err:  # truncated file, corrupt chunk, bad CDR
