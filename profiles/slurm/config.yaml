@@ -56,10 +56,10 @@ set-resources:
   chain_frames:
     mem_mb: 2000
     runtime: 30
-  write_trajectories:
-    mem_mb: 4000
-    runtime: 60
-  write_baseline:
+  hash_inputs:                # SHA-256 of every input byte (and MCAP chunk CRCs): ~1 GB/s
+    mem_mb: 1000
+    runtime: 240
+  write_products:
     mem_mb: 4000
     runtime: 60
   write_report:
