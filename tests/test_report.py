@@ -126,3 +126,148 @@ def test_report_of_the_demo_flight(tmp_path):
     _check_figures(tmp_path / "out" / "report" / "index.html", FIGURES)
     index = write_report(tmp_path / "out", truth_path=tmp_path / "sim" / "truth.h5")
     _check_figures(index, FIGURES + TRUTH_FIGURES)
+
+
+# ----------------------------------------------------------------------------- bounded memory
+
+def _stream(m, x, bs):
+    for a in range(0, x.size, bs):
+        m.add(x[a:a + bs])
+    if m.needs_refine:
+        m.begin_refine()
+    while m.needs_refine:
+        for a in range(0, x.size, bs):
+            m.refine(x[a:a + bs])
+        m.end_pass()
+    return m.value()
+
+
+def test_streamed_median_is_exact(monkeypatch):
+    """The median of a stream longer than the sample (second pass) is np.median's, whatever
+    the block size: noise, ties (DN), periodic (sigmas repeat every camera frame), repeated."""
+    import pipeline.report as R
+
+    monkeypatch.setattr(R, "SAMPLE_CAP", 1 << 10)
+    monkeypatch.setattr(R, "REFINE_CAP", 1 << 7)  # and narrow by the histogram
+    rng = np.random.default_rng(3)
+    cases = [rng.normal(size=50_001), rng.integers(150, 230, 60_000).astype(float),
+             np.tile(np.sin(np.arange(80) * 2 * np.pi / 80), 1000) + 1e-9 * np.arange(80_000),
+             np.tile(rng.normal(size=900), 60), np.full(5000, 2.5),
+             np.where(rng.random(20_000) < 0.3, np.nan, rng.normal(size=20_000)), rng.normal(size=700)]
+    for x in cases:
+        ref = float(np.median(x[np.isfinite(x)]))
+        assert _stream(R._Median(keep=False), x, 1000) == ref
+        assert _stream(R._Median(), x, 777) == ref
+    assert np.isnan(R._Median().value())
+
+
+def test_series_bins_match_brute_force(monkeypatch):
+    """Per time bin min/max of the finite values (and their first/last times), time-ordered
+    blocks (runs) or not (ufunc.at); raw samples for short tables."""
+    import pipeline.report as R
+
+    rng = np.random.default_rng(5)
+    n = 10_000
+    t = np.sort(rng.uniform(0, 100, n))
+    y = rng.normal(size=n)
+    y[rng.random(n) < 0.1] = np.nan
+    y[(t > 40) & (t < 45)] = np.nan  # a gap
+    b1, b2 = R._Bins(n, t[0], t[-1]), R._Bins(n, t[0], t[-1])
+    s1, s2 = R._Series(b1), R._Series(b2)
+    perm = rng.permutation(n)
+    for a in range(0, n, 999):
+        s1.add(t[a:a + 999], y[a:a + 999], b1.block(t[a:a + 999]))
+        p = perm[a:a + 999]
+        s2.add(t[p], y[p], b2.block(t[p]))
+    tt1, yy1 = s1.xy(0.0)
+    tt2, yy2 = s2.xy(0.0)
+    np.testing.assert_array_equal(tt1, tt2)
+    np.testing.assert_array_equal(yy1, yy2)
+    k = np.clip(np.searchsorted(b1.edges, t, side="right") - 1, 0, b1.nb - 1)
+    for j in rng.choice(b1.nb, 50):
+        sel = (k == j) & np.isfinite(y)
+        if sel.any():
+            assert yy1[2 * j] == y[sel].min() and yy1[2 * j + 1] == y[sel].max()
+            assert tt1[2 * j] == t[sel].min() and tt1[2 * j + 1] == t[sel].max()
+        else:
+            assert np.isnan(yy1[2 * j]) and np.isnan(yy1[2 * j + 1])
+    short = R._Bins(100)
+    s = R._Series(short)
+    s.add(t[:100][::-1], y[:100][::-1], short.block(t[:100]))
+    tt, yy = s.xy(1.0, 2.0)
+    np.testing.assert_array_equal(tt, t[:100] - 1.0)
+    np.testing.assert_array_equal(yy, 2.0 * y[:100])
+
+
+def test_report_in_small_blocks_is_the_same(small_flight, report_copy, tmp_path, monkeypatch):
+    """Tiny blocks, samples and the envelope threshold (every long-flight code path on the
+    small flight): the same summary, counts and medians exact, sums to rounding."""
+    import pipeline.report as R
+
+    sim, _ = small_flight
+    ref = summary(report_copy, truth_path=sim / "truth.h5")
+    monkeypatch.setattr(R, "_block_rows", lambda datasets: 64)
+    monkeypatch.setattr(R, "SAMPLE_CAP", 50)
+    monkeypatch.setattr(R, "HIST_CAP", 50)
+    monkeypatch.setattr(R, "REFINE_CAP", 8)
+    monkeypatch.setattr(R, "MAX_POINTS", 100)
+    out = tmp_path / "out"
+    shutil.copytree(report_copy, out, ignore=shutil.ignore_patterns("report"))
+    index = write_report(out, truth_path=sim / "truth.h5")
+    _check_figures(index, FIGURES + TRUTH_FIGURES)
+    got = summary(out, truth_path=sim / "truth.h5")
+
+    def same(a, b, path=""):
+        if isinstance(a, dict):
+            assert a.keys() == b.keys(), path
+            for k in a:
+                same(a[k], b[k], f"{path}/{k}")
+        elif isinstance(a, float):
+            exact = "median" in path or path.endswith(("_hz", "_gps_s"))
+            assert b == (a if exact else pytest.approx(a, rel=1e-12, nan_ok=True)) or (np.isnan(a) and np.isnan(b)), path
+        else:
+            assert a == b, path
+
+    same(ref, got)
+    # a per-frame table not in time order (not written by chain_frames): the same numbers
+    with h5py.File(out / "work" / "ant1" / "frames.h5", "r+") as f:
+        perm = np.random.default_rng(1).permutation(f["t_gps_s"].shape[0])
+        for k in f:
+            if isinstance(f[k], h5py.Dataset) and f[k].shape[:1] == perm.shape:
+                f[k][...] = f[k][()][perm]
+    _check_figures(write_report(out, truth_path=sim / "truth.h5"), FIGURES + TRUTH_FIGURES)
+    same(ref, summary(out, truth_path=sim / "truth.h5"))
+
+
+def test_report_memory_does_not_grow_with_the_flight(tmp_path, monkeypatch):
+    """Peak traced allocation of the summary of a synthetic product 8x longer stays flat: no
+    per-pulse dataset is read whole (small caps and blocks, so that a small file shows it)."""
+    import tracemalloc
+
+    import pipeline.report as R
+
+    monkeypatch.setattr(R, "BLOCK_BYTES", 1 << 18)
+    monkeypatch.setattr(R, "SAMPLE_CAP", 1 << 12)
+    monkeypatch.setattr(R, "REFINE_CAP", 1 << 12)
+    peaks = []
+    for n in (50_000, 400_000):
+        out = tmp_path / f"n{n}"
+        out.mkdir()
+        rng = np.random.default_rng(0)
+        with h5py.File(out / "baseline.h5", "w") as f:
+            f["pulse/time"] = 1e5 + np.arange(n) / 2000.0
+            f["quality/valid"] = rng.random(n) > 0.01
+            f["quality/flags"] = np.where(f["quality/valid"][()], 0, 1).astype(np.uint32)
+            f["quality/flags"].attrs["bit_0_ANT1_NO_MEASUREMENT"] = "no antenna 1 pose"
+            for k in ("length", "length_sigma", "roll_angle", "roll_angle_sigma", "height_error"):
+                f[f"baseline/{k}"] = 1.0 + 0.01 * np.sin(np.arange(n) * 2 * np.pi / 80) + 1e-3 * rng.normal(size=n)
+        tracemalloc.start()
+        s = summary(out)
+        peaks.append(tracemalloc.get_traced_memory()[1])
+        tracemalloc.stop()
+        with h5py.File(out / "baseline.h5") as f:
+            v = f["quality/valid"][()]
+            assert s["valid"] == v.sum()
+            assert s["length_sigma_median_mm"] == 1e3 * np.median(f["baseline/length_sigma"][()][v])
+    # one whole float64 column of the long product alone would be 3.2 MB
+    assert peaks[1] < 1.1 * peaks[0], peaks
