@@ -142,9 +142,9 @@ def _apply(M, v):
     return np.matmul(M, v[:, :, None])[:, :, 0]
 
 
-#: pulses per block of :func:`baseline_blocks`: 2**16 rows keep every temporary (the largest
+#: pulses per block of :func:`baseline_blocks`: 2**13 rows keep every temporary (the largest
 #: are the (M, 16) interpolation weights) at a few MB, inside the CPU caches' reach
-BLOCK_PULSES = 1 << 16
+BLOCK_PULSES = 1 << 13
 
 
 def baseline_at(t_gps_s, side1, side2, pos: PosInterpolator, radar: dict, max_gap_s: float) -> dict:

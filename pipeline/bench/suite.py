@@ -365,7 +365,7 @@ def bench_pose(cfg: Path, reps: int, log=print) -> dict:
 
 
 def bench_products(dag_out: Path, cfg: Path, n_pulses: int, reps: int, tmp: Path, log=print,
-                   n_threads: int = 2) -> dict:
+                   n_threads: int = 1) -> dict:
     """Row 5: baseline_blocks + write_baseline_blocks for n_pulses pulses across the flight."""
     from pipeline.io.product import root_attributes, write_baseline_blocks
     from pipeline.io.sbet import read_sbet

@@ -51,6 +51,7 @@ class H5Writer:
         self.root_attrs = root_attrs or {}
         self.need_bytes = int(need_bytes)
         self.dims: dict = {}
+        self._ds: dict = {}
         self._tmp = None
         self._f = None
 
@@ -85,13 +86,15 @@ class H5Writer:
         else:
             d = self._f.create_dataset(name, shape=tuple(shape), dtype=dtype, track_times=False)
         _attrs(d, attrs or {})
+        self._ds[name] = d
         return d
 
     def write(self, name: str, start: int, block) -> None:
-        """Rows ``start .. start + len(block)`` of dataset ``name``."""
-        block = np.asarray(block)
+        """Rows ``start .. start + len(block)`` of dataset ``name`` (created by :meth:`create`)."""
+        d = self._ds[name]  # h5py's path lookup costs more than writing a block of 8192 rows
+        block = np.ascontiguousarray(block, dtype=d.dtype)
         if len(block):
-            self._f[name][start:start + len(block)] = block
+            d.write_direct(block, dest_sel=np.s_[start:start + len(block)])
 
     def set_dims(self, dims: dict) -> None:
         """Named dimensions for netCDF readers, attached at the end (see :func:`write_h5`)."""

@@ -86,9 +86,7 @@ def frame_span_ns(flight, receive_span_ns) -> tuple[int, int]:
     topics = [flight.topics[s].image for s in sorted(flight.topics)]
     try:
         span = image_stamp_span_ns(flight.bags, topics, receive_span_ns)
-    except InputError:
-        raise
-    except Exception:  # a damaged recording: the jobs that read it report it
+    except Exception:  # a damaged recording: the job that reads it reports where, with the stamp
         span = None
     if span is None:
         return receive_span_ns[0] - SPAN_MARGIN_NS, receive_span_ns[1] + SPAN_MARGIN_NS
