@@ -39,15 +39,15 @@ __all__ = ["write_report", "summary", "format_summary", "FIGURES", "TRUTH_FIGURE
 
 ARCSEC = np.pi / 180 / 3600
 #: Above this many samples a series is drawn as a per-bin min/max envelope.
-MAX_POINTS = 4000
+MAX_POINTS = 1000
 #: Bytes of the datasets read per block of rows (rows per block: this over the bytes per row).
 BLOCK_BYTES = 2 << 20
 #: Values a median keeps in its first pass (exact up to this many values, see `_Median`).
-SAMPLE_CAP = 1 << 16
+SAMPLE_CAP = 1 << 12
 #: Values kept of a distribution only drawn as a histogram (or a plot level).
-HIST_CAP = 1 << 15
+HIST_CAP = 1 << 12
 #: Values a median keeps around its rank in a further pass (more: a histogram narrows it).
-REFINE_CAP = 1 << 16
+REFINE_CAP = 1 << 12
 #: Bins of that histogram.
 REFINE_BINS = 1 << 10
 FIGURES = ("baseline.png", "height_error.png", "flags_timeline.png", "pose_chi2.png",
