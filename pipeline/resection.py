@@ -147,39 +147,38 @@ def _model_soa(camera, laser, reflector, leds_tgt, R, t):
     has_dist = bool(np.any(np.asarray(camera.distortion) != 0))
     h = np.empty((7, n))
     J = np.empty((7, 6, n))
-    for k in range(3):
-        L = leds_tgt[k]
-        Rp = R[:, 0] * L[0] + R[:, 1] * L[1] + R[:, 2] * L[2]  # (3, n) = R_cam_tgt @ p_tgt
-        X, Y, Z = Rp[0] + t[0], Rp[1] + t[1], Rp[2] + t[2]
-        iz = 1.0 / Z
-        x, y = X * iz, Y * iz
-        if has_dist:
-            r2 = x * x + y * y
-            radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
-            dradial = k1 + r2 * (2 * k2 + 3 * k3 * r2)
-            xd = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
-            yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
-            dxd_dx = radial + 2 * x * x * dradial + 2 * p1 * y + 6 * p2 * x
-            dxd_dy = 2 * x * y * dradial + 2 * p1 * x + 2 * p2 * y
-            dyd_dx = dxd_dy
-            dyd_dy = radial + 2 * y * y * dradial + 6 * p1 * y + 2 * p2 * x
-            fu = (camera.fx * dxd_dx, camera.fx * dxd_dy)
-            fv = (camera.fy * dyd_dx, camera.fy * dyd_dy)
-        else:
-            xd, yd = x, y
-            fu = (camera.fx, 0.0)
-            fv = (0.0, camera.fy)
-        h[2 * k] = camera.fx * xd + camera.cx
-        h[2 * k + 1] = camera.fy * yd + camera.cy
-        for row, (du_dx, du_dy) in ((2 * k, fu), (2 * k + 1, fv)):
-            ax = du_dx * iz
-            ay = du_dy * iz
-            az = -(ax * x + ay * y)
-            J[row, 0], J[row, 1], J[row, 2] = ax, ay, az
-            # d p_cam / d theta = -[Rp]x  =>  row a^T (-[Rp]x) = (Rp x a)^T
-            J[row, 3] = Rp[1] * az - Rp[2] * ay
-            J[row, 4] = Rp[2] * ax - Rp[0] * az
-            J[row, 5] = Rp[0] * ay - Rp[1] * ax
+    # the three LEDs at once: every array below is (3 LEDs, n)
+    Rp = np.einsum("ijn,kj->ikn", R, leds_tgt)  # (3 xyz, 3 LEDs, n) = R_cam_tgt @ p_tgt
+    X, Y, Z = Rp[0] + t[0], Rp[1] + t[1], Rp[2] + t[2]
+    iz = 1.0 / Z
+    x, y = X * iz, Y * iz
+    if has_dist:
+        r2 = x * x + y * y
+        radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+        dradial = k1 + r2 * (2 * k2 + 3 * k3 * r2)
+        xd = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
+        yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
+        dxd_dx = radial + 2 * x * x * dradial + 2 * p1 * y + 6 * p2 * x
+        dxd_dy = 2 * x * y * dradial + 2 * p1 * x + 2 * p2 * y
+        dyd_dx = dxd_dy
+        dyd_dy = radial + 2 * y * y * dradial + 6 * p1 * y + 2 * p2 * x
+        fu = (camera.fx * dxd_dx, camera.fx * dxd_dy)
+        fv = (camera.fy * dyd_dx, camera.fy * dyd_dy)
+    else:
+        xd, yd = x, y
+        fu = (camera.fx, 0.0)
+        fv = (0.0, camera.fy)
+    h[0:6:2] = camera.fx * xd + camera.cx
+    h[1:6:2] = camera.fy * yd + camera.cy
+    for rows, (du_dx, du_dy) in ((slice(0, 6, 2), fu), (slice(1, 6, 2), fv)):
+        ax = du_dx * iz
+        ay = du_dy * iz
+        az = -(ax * x + ay * y)
+        J[rows, 0], J[rows, 1], J[rows, 2] = ax, ay, az
+        # d p_cam / d theta = -[Rp]x  =>  row a^T (-[Rp]x) = (Rp x a)^T
+        J[rows, 3] = Rp[1] * az - Rp[2] * ay
+        J[rows, 4] = Rp[2] * ax - Rp[0] * az
+        J[rows, 5] = Rp[0] * ay - Rp[1] * ax
     nr = np.asarray(reflector.normal, float)
     d = np.asarray(laser.direction, float)
     o = np.asarray(laser.origin, float)
@@ -491,7 +490,8 @@ def solve_poses(
     out["chi2"][nopose] = np.nan
     out["cov"][nopose] = np.nan
     return PoseSolution(
-        R_cam_tgt=Rotation.from_matrix(out["R"]), t_cam_tgt=out["t"], cov=out["cov"],
+        # every R is a product of Rodrigues rotations (orthonormal to rounding): no re-orthogonalisation
+        R_cam_tgt=Rotation.from_matrix(out["R"], assume_valid=True), t_cam_tgt=out["t"], cov=out["cov"],
         chi2=out["chi2"], dof=dof, n_iter=out["n_iter"], status=status, n_roots=out["n_roots"],
     )
 
