@@ -196,6 +196,18 @@ class _Frames:
         return _Frames(self.images, self.which[idx])
 
 
+def _read(image, rows, cols):
+    """``image[rows, cols]`` (broadcast (M, n, 1) x (M, 1, n) index arrays); for a
+    :class:`_Frames`, window m from frame ``which[m]``."""
+    if not isinstance(image, _Frames):
+        return image[rows, cols]
+    win = np.empty((rows.shape[0], rows.shape[1], cols.shape[2]), image.dtype)
+    for f in np.unique(image.which):
+        m = np.flatnonzero(image.which == f)
+        win[m] = image.images[f][rows[m], cols[m]]
+    return win
+
+
 def _gather(image, cu, cv, h):
     """(M, n, n) float windows centred on integer pixels (cu, cv), n = 2h+1.
 
@@ -211,26 +223,13 @@ def _gather(image, cu, cv, h):
     if cu.min() >= h and cv.min() >= h and cu.max() < W - h and cv.max() < H - h:
         # every window inside the image (the usual case): no clipping; `inside` is a
         # read-only broadcast of True (callers test ``inside.all()`` cheaply via _ALL_INSIDE)
-        if isinstance(image, _Frames):
-            win = np.empty((len(cu), n, n), image.dtype)
-            for f in np.unique(image.which):
-                m = np.flatnonzero(image.which == f)
-                win[m] = image.images[f][vv[m, :, None], uu[m, None, :]]
-        else:
-            win = image[vv[:, :, None], uu[:, None, :]]
+        win = _read(image, vv[:, :, None], uu[:, None, :])
         inside = _all_inside(len(cu), n)
     else:
         iu = (uu >= 0) & (uu < W)
         iv = (vv >= 0) & (vv < H)
-        rows = np.minimum(np.maximum(vv, 0), H - 1)[:, :, None]
-        cols = np.minimum(np.maximum(uu, 0), W - 1)[:, None, :]
-        if isinstance(image, _Frames):
-            win = np.empty((len(cu), n, n), image.dtype)
-            for f in np.unique(image.which):
-                m = np.flatnonzero(image.which == f)
-                win[m] = image.images[f][rows[m], cols[m]]
-        else:
-            win = image[rows, cols]
+        win = _read(image, np.minimum(np.maximum(vv, 0), H - 1)[:, :, None],
+                    np.minimum(np.maximum(uu, 0), W - 1)[:, None, :])
         inside = iv[:, :, None] & iu[:, None, :]
     return win.astype(np.float64), inside, x.astype(np.float64)
 
@@ -475,10 +474,9 @@ def _search_windows(image, cu, cv, hs, bg, noise, threshold_sigma, min_area_px, 
     # one centring half size per frame (its largest spot's) keeps it one vectorised call per
     # frame; the windows of several frames (_Frames) are measured in one call per half size
     hmax = max(hs, _H_MIN)
-    if not isinstance(image, _Frames):
-        res = _measure(image, pu, pv, int(min(_half_size(area[found]).max(), hmax)), bg[found],
-                       noise[found], sat_dn, method, threshold_sigma)
-        res = Spots(**res)
+    if not isinstance(image, _Frames):  # one frame: the same, without the per-frame grouping
+        res = Spots(**_measure(image, pu, pv, int(min(_half_size(area[found]).max(), hmax)), bg[found],
+                               noise[found], sat_dn, method, threshold_sigma))
         res.area_px = area[found]
         return _scatter(res, found, M)
     sub = image.take(found)
