@@ -290,11 +290,17 @@ def check_inputs(plan: Plan, out_path) -> None:
 
 # ---------------------------------------------------------------------------------- products
 
-def _sha256(path) -> str:
+def _sha256(path, on_block=None) -> str:
+    """SHA-256 of a file, read with one 4 MB buffer; ``on_block(offset, block)`` sees every block."""
     h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 22), b""):
-            h.update(block)
+    buf = bytearray(1 << 22)
+    view, pos = memoryview(buf), 0
+    with open(path, "rb", buffering=0) as f:
+        while n := f.readinto(buf):  # no copy per block
+            h.update(view[:n])
+            if on_block is not None:
+                on_block(pos, view[:n])
+            pos += n
     return h.hexdigest()
 
 
@@ -319,23 +325,18 @@ def hash_inputs(plan: Plan, out_path) -> None:
     out, done, t0, last = {}, 0, time.monotonic(), time.monotonic()
     n_crc = 0
     for p in files:
-        h = hashlib.sha256()
         crc = ChunkCrcCheck(p) if Path(p).suffix == ".mcap" else None
-        buf = bytearray(1 << 22)
-        view, pos = memoryview(buf), 0
-        with open(p, "rb", buffering=0) as f:
-            while n := f.readinto(buf):  # one buffer, no copy per block
-                block = view[:n]
-                h.update(block)
-                if crc is not None:  # the chunk checksums the zero-copy reader skips
-                    crc.update(pos, block)
-                pos += n
-                done += n
-                if time.monotonic() - last > 30.0:
-                    last = time.monotonic()
-                    log.info("hashing inputs: %.1f of %.1f GB, %.0f MB/s", done / 1e9, total / 1e9,
-                             done / 1e6 / (last - t0))
-        out[_rel(plan, p)] = h.hexdigest()
+
+        def on_block(pos, block, crc=crc):
+            nonlocal done, last
+            if crc is not None:  # the chunk checksums the zero-copy reader skips
+                crc.update(pos, block)
+            done += len(block)
+            if time.monotonic() - last > 30.0:
+                last = time.monotonic()
+                log.info("hashing inputs: %.1f of %.1f GB, %.0f MB/s", done / 1e9, total / 1e9,
+                         done / 1e6 / (last - t0))
+        out[_rel(plan, p)] = _sha256(p, on_block)
         if crc is not None:
             n_crc += crc.checked
     log.info("hashed %d files, %.2f GB in %.1f s; %d MCAP chunk checksums verified", len(files),
