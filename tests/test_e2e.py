@@ -172,3 +172,52 @@ def test_antenna_sigmas_describe_the_errors(small_flight):
         z_r = e_r / b[f"/antenna{k}/attitude_body_sigma"][v]
         for z in (z_p, z_r):
             assert 0.7 <= np.sqrt(np.mean(z**2)) <= 1.4  # measured 0.87-1.01 per axis
+
+
+def test_batched_tracking_equals_per_frame_tracking_in_accuracy(small_flight):
+    """measure_segment with windows of 8 frames per call (windows around the frame before the
+    batch) against one frame per call (windows around the previous frame): the same full
+    searches, centres within a small fraction of their noise, poses as close to the truth."""
+    from pipeline.io.bags import iter_images
+    from pipeline.io.config import load_calibration
+    from pipeline.measure import measure_segment
+    from pipeline.workflow.plan import make_plan
+    from pipeline.workflow.stages import load_nominal, range_at
+    from pipeline.timebase import unix_ns_to_gps_s
+
+    sim, out = small_flight
+    flight_yaml = next(sim.glob("*.yaml"))
+    plan = make_plan(yaml.safe_load(flight_yaml.read_text()), flight_yaml)
+    fl = plan.flight
+    cal = load_calibration(fl.calibration)["ant1"]
+    ranges = read_h5(out / "work/ant1/ranges.h5")
+    nominal = load_nominal(out / "work/ant1/nominal.h5")
+    frames = list(iter_images(fl.bags, fl.topics["ant1"].image))
+    segs = {}
+    for f in frames:
+        segs.setdefault(f[0] // 1_000_000_000, []).append(f)
+    truth = read_h5(sim / "truth.h5")
+    res = {}
+    for batch in (1, 8):
+        uv, err, sig, full = [], [], [], 0
+        for seg in segs.values():
+            st = np.array([s for s, _ in seg])
+            t = unix_ns_to_gps_s(st, fl.gps_week, fl.leap_seconds) + cal.camera_time_offset_s
+            r, rs = range_at(ranges, t, cal.laser.sigma, fl.processing.range_max_gap_s)
+            tab = measure_segment(seg, t, r, rs, cal, nominal=nominal, track_batch=batch)
+            uv.append(tab.uv_px)
+            full += int(tab.full_search.sum())
+            tt = truth["/frames/ant1/t_gps_s"]
+            k = np.clip(np.searchsorted(tt, t), 1, tt.size - 1)
+            k = np.where(np.abs(tt[k - 1] - t) < np.abs(tt[k] - t), k - 1, k)  # the nearest
+            assert np.all(np.abs(tt[k] - t) < 1e-3)
+            e = tab.t_cam_tgt - truth["/frames/ant1/t_cam_tgt"][k]
+            err.append(e)
+            sig.append(np.sqrt(np.diagonal(tab.cov_cam_tgt, axis1=1, axis2=2)[:, :3]))
+        res[batch] = (np.concatenate(uv), np.concatenate(err), np.concatenate(sig), full)
+    (uv1, e1, s1, f1), (uv8, e8, s8, f8) = res[1], res[8]
+    assert f1 == f8 == len(segs)  # one full search per 1 s segment, none lost
+    assert np.all(np.isfinite(uv1)) and np.all(np.isfinite(uv8))
+    assert np.max(np.abs(uv8 - uv1)) < 0.3 * cal.centroid_sigma_px
+    z1, z8 = np.sqrt(np.mean((e1 / s1) ** 2)), np.sqrt(np.mean((e8 / s8) ** 2))
+    assert 0.7 < z1 < 1.4 and 0.7 < z8 < 1.4 and abs(z8 - z1) < 0.05
