@@ -102,6 +102,24 @@ def _take(spots: Spots, idx) -> tuple:
     return uv, peak, size, sat
 
 
+def track_windows(images, prev_uv, window_half_px: int):
+    """One tracking step of :func:`measure_segment` over a batch of frames.
+
+    The three LED windows of every frame, centred on ``prev_uv`` (3, 2), measured in one call.
+    Returns ``(lead, spots, uv, found)``: the number of leading frames whose three spots were
+    found and moved by at most half a window (to be taken as they are), the Spots (3 rows a
+    frame), their centres (B, 3, 2) and whether all three were found in each frame.
+    """
+    sp = detect_in_windows_batch(images, prev_uv, window_half_px)
+    b_uv = sp.uv_px.reshape(-1, 3, 2)
+    found = sp.valid.reshape(-1, 3).all(axis=1)
+    with np.errstate(invalid="ignore"):
+        near = (np.abs(b_uv - prev_uv[None]) <= 0.5 * window_half_px).all(axis=(1, 2))
+    take = found & near
+    lead = take.size if take.all() else int(np.argmin(take))
+    return lead, sp, b_uv, found
+
+
 def measure_segment(frames, t_gps_s, range_m, range_sigma_m, side, *, nominal=None,
                     window_half_px: int = 12, prior_gate_m: float = 0.06,
                     nominal_gate_m: float = 0.15, solve: bool = True, track_batch: int = 8):
@@ -159,13 +177,7 @@ def measure_segment(frames, t_gps_s, range_m, range_sigma_m, side, *, nominal=No
             for im in imgs:
                 if im.shape != (cam.height, cam.width):
                     raise ValueError(f"image: expected shape {(cam.height, cam.width)}, got {im.shape}")
-            sp = detect_in_windows_batch(imgs, prev_uv, window_half_px)
-            b_uv = sp.uv_px.reshape(-1, 3, 2)
-            found = sp.valid.reshape(-1, 3).all(axis=1)
-            with np.errstate(invalid="ignore"):
-                near = (np.abs(b_uv - prev_uv[None]) <= 0.5 * window_half_px).all(axis=(1, 2))
-            take = found & near
-            lead = take.size if take.all() else int(np.argmin(take))
+            lead, sp, b_uv, found = track_windows(imgs, prev_uv, window_half_px)
             if lead:
                 r = slice(0, 3 * lead)
                 uv[i:i + lead] = b_uv[:lead]

@@ -219,37 +219,17 @@ def baseline_at(t_gps_s, side1, side2, pos: PosInterpolator, radar: dict, max_ga
 
 
 def baseline_blocks(t_gps_s, side1: AntennaTrack, side2: AntennaTrack, pos: PosInterpolator,
-                    radar: dict, max_gap_s: float, block: int = BLOCK_PULSES, n_threads: int = 1):
+                    radar: dict, max_gap_s: float, block: int = BLOCK_PULSES):
     """:func:`baseline_at` over ``block`` pulses at a time: yields ``(start, arrays)`` in order.
 
-    The interpolants are built once; memory is bounded by a few blocks, not the flight (every
+    The interpolants are built once; memory is bounded by one block, not the flight (every
     row depends only on its own time, so the blocks give the same numbers as one call).
-    ``n_threads > 1`` computes that many blocks at once in threads (numpy releases the GIL in
-    its array loops), at most ``n_threads + 1`` blocks ahead of the consumer.
+    Threads do not pay here (the GIL: measured slower with small blocks, docs/performance.md).
     """
     t = np.asarray(t_gps_s, float)
     s1, s2 = TrackSampler(side1, max_gap_s), TrackSampler(side2, max_gap_s)
-    starts = range(0, t.size, block)
-
-    def one(a):
-        return baseline_at(t[a:a + block], s1, s2, pos, radar, max_gap_s)
-
-    if n_threads <= 1:
-        for a in starts:
-            yield a, one(a)
-        return
-    from collections import deque
-    from concurrent.futures import ThreadPoolExecutor
-    with ThreadPoolExecutor(n_threads) as ex:
-        ahead: deque = deque()
-        for a in starts:
-            ahead.append((a, ex.submit(one, a)))
-            if len(ahead) > n_threads:
-                a0, fut = ahead.popleft()
-                yield a0, fut.result()
-        while ahead:
-            a0, fut = ahead.popleft()
-            yield a0, fut.result()
+    for a in range(0, t.size, block):
+        yield a, baseline_at(t[a:a + block], s1, s2, pos, radar, max_gap_s)
 
 
 def pos_epochs(sbet) -> np.ndarray:

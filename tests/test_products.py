@@ -68,14 +68,13 @@ def test_baseline_at_equals_scipy_rotation_arithmetic():
     assert np.all(np.isnan(out["/baseline/length"][~v]))
 
 
-@pytest.mark.parametrize("n_threads", [1, 2])
-def test_blocks_equal_one_call_and_the_file(tmp_path, n_threads):
+def test_blocks_equal_one_call_and_the_file(tmp_path):
     rng = np.random.default_rng(4)
     s1, s2 = _track(rng, -6.0), _track(rng, 6.0, gap=150)
     pos = PosInterpolator(_pos(), 0.05)
     t = np.linspace(99.5, 105.0, 5003)
     one = baseline_at(t, s1, s2, pos, RADAR, 0.05)
-    blocks = list(baseline_blocks(t, s1, s2, pos, RADAR, 0.05, block=700, n_threads=n_threads))
+    blocks = list(baseline_blocks(t, s1, s2, pos, RADAR, 0.05, block=700))
     assert [a for a, _ in blocks] == list(range(0, t.size, 700))
     for name, arr in one.items():
         np.testing.assert_array_equal(np.concatenate([b[name] for _, b in blocks]), arr, err_msg=name)

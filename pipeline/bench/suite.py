@@ -136,7 +136,8 @@ def _track(frames_iter, n, reset_ns=1_000_000_000, window_half_px=12, batch=8):
     """LED centres as measure_segment finds them: the windows of up to ``batch`` frames around
     the centres of the frame before them in one call (leading frames found and moved by at most
     half a window taken), full search at track segment starts or when a spot is lost."""
-    from pipeline.leds import detect_in_windows_batch, detect_spots
+    from pipeline.leds import detect_spots
+    from pipeline.measure import track_windows
     k = n_full = 0
     seg_frames: list = []
     seg = None
@@ -147,13 +148,7 @@ def _track(frames_iter, n, reset_ns=1_000_000_000, window_half_px=12, batch=8):
         while i < len(frames):
             got = None
             if prev is not None:
-                imgs = frames[i:i + batch]
-                sp = detect_in_windows_batch(imgs, prev, window_half_px)
-                b_uv = sp.uv_px.reshape(-1, 3, 2)
-                found = sp.valid.reshape(-1, 3).all(axis=1)
-                with np.errstate(invalid="ignore"):
-                    take = found & (np.abs(b_uv - prev[None]) <= 0.5 * window_half_px).all(axis=(1, 2))
-                lead = take.size if take.all() else int(np.argmin(take))
+                lead, _, b_uv, found = track_windows(frames[i:i + batch], prev, window_half_px)
                 if lead:
                     i += lead
                     prev = b_uv[lead - 1]
@@ -367,8 +362,7 @@ def bench_pose(cfg: Path, reps: int, log=print) -> dict:
     return res
 
 
-def bench_products(dag_out: Path, cfg: Path, n_pulses: int, reps: int, tmp: Path, log=print,
-                   n_threads: int = 1) -> dict:
+def bench_products(dag_out: Path, cfg: Path, n_pulses: int, reps: int, tmp: Path, log=print) -> dict:
     """Row 5: baseline_blocks + write_baseline_blocks for n_pulses pulses across the flight."""
     from pipeline.io.product import root_attributes, write_baseline_blocks
     from pipeline.io.sbet import read_sbet
@@ -388,8 +382,7 @@ def bench_products(dag_out: Path, cfg: Path, n_pulses: int, reps: int, tmp: Path
         valid = []
 
         def blocks():
-            for a, arr in baseline_blocks(t, tr1, tr2, pos, radar, fl.processing.max_gap_s,
-                                          n_threads=n_threads):
+            for a, arr in baseline_blocks(t, tr1, tr2, pos, radar, fl.processing.max_gap_s):
                 valid.append(int(arr["/quality/valid"].sum()))
                 yield a, t[a:a + arr["/quality/valid"].size], index[a:a + arr["/quality/valid"].size], arr
         write_baseline_blocks(path, n_pulses, blocks(), fl.gps_week,
