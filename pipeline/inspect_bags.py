@@ -30,7 +30,8 @@ import datetime as _dt
 
 import numpy as np
 
-from pipeline.io.bags import RECEIVE_MARGIN_NS, _as_paths, _open, _raw_stamp_ns
+from pipeline.io.bags import (RECEIVE_MARGIN_NS, _as_paths, _open, _raw_stamp_ns, mcap_storage,
+                               read_messages)
 from pipeline.timebase import (GPS_EPOCH_UNIX_S, SECONDS_PER_WEEK, leap_seconds_for,
                                unix_ns_to_gps_s)
 
@@ -125,7 +126,7 @@ def inspect(paths, gps_week: int | None = None, leap_seconds: int | None = None)
         per: dict[str, tuple[list, list]] = {t: ([], []) for t in topics}
         by_conn = {c.id: c.topic for c in reader.connections}
         src = {t: "header.stamp" for t in topics}
-        for conn, recv, raw in reader.messages():
+        for conn, recv, raw in read_messages(reader, reader.connections, small=True):
             t = by_conn[conn.id]
             if header[conn.id]:
                 try:
@@ -154,7 +155,16 @@ def inspect(paths, gps_week: int | None = None, leap_seconds: int | None = None)
         d = {"msgtype": topics[t], "time_source": src[t]}
         d.update(_topic_stats(st, rv, gps_week, leap_seconds))
         out_topics[t] = d
+    storage = {}
+    for p in paths:
+        for f in ([p] if p.is_file() else sorted(p.glob("*.mcap"))):
+            if f.suffix == ".mcap":
+                try:
+                    storage[str(f)] = mcap_storage(f)
+                except Exception:  # noqa: BLE001 - reading above already reported a damaged file
+                    pass
     return {"bags": [str(p) for p in paths], "format": "ROS 2" if is2 else "ROS 1",
+            "mcap_storage": storage,
             "gps_week": int(gps_week), "leap_seconds": int(leap_seconds),
             "messages": int(sum(len(v[0]) for v in per.values())), "topics": out_topics}
 
@@ -164,6 +174,17 @@ def format_inspection(info: dict) -> str:
     lines = [f"recording: {', '.join(info['bags'])} ({info['format']}), "
              f"{info['messages']} messages, {len(info['topics'])} topics",
              f"GPS seconds of week {info['gps_week']}, leap seconds {info['leap_seconds']}"]
+    for f, m in info.get("mcap_storage", {}).items():
+        comp = ", ".join(c or "none" for c in m["compression"]) or "none"
+        notes = []
+        if not m["chunks"]:
+            notes.append("not chunked: no chunk checksums")
+        elif m["without_crc"]:
+            notes.append(f"{m['without_crc']} without CRC: damage there cannot be detected")
+        if not m["message_index"]:
+            notes.append("no message index records: read from the chunk records")
+        lines.append(f"MCAP {f}: {m['chunks']} chunks (compression {comp})"
+                     + ("; " + "; ".join(notes) if notes else ""))
     for t, d in info["topics"].items():
         lines.append("")
         lines.append(f"{t}  [{d['msgtype']}]")

@@ -50,6 +50,7 @@ __all__ = [
     "RECEIVE_MARGIN_NS", "IMAGE_TYPE", "COMPRESSED_IMAGE_TYPE", "RANGE_TYPE", "BAG_KINDS",
     "RangeSeries", "list_topics", "iter_images", "read_ranges", "BagWriter",
     "decode_image", "REORDER_BUFFER", "ReorderOverflow", "ChunkCrcCheck", "open_bags",
+    "read_messages", "mcap_chunk_crcs", "mcap_storage",
 ]
 
 #: Margin by which the receive-time prefilter is widened around [start_ns, stop_ns), ns.
@@ -234,6 +235,9 @@ def _chunk_views(st, chunk, channel_map, start, stop, small=False):
     if small:  # a few bytes per message (ranges, stamps): no read-ahead of the images around them
         mm.madvise(mmap.MADV_RANDOM)
     base = chunk.chunk_start_offset + 9 + 40 - a0  # opcode, length, 4 fields, empty compression
+    if not chunk.message_index_offsets:  # written without message index records
+        yield from _scan_chunk_views(mm, base, chunk, channel_map, start, stop)
+        return
     entries = []
     for cid, conn in channel_map.items():
         off = chunk.message_index_offsets.get(cid)
@@ -257,6 +261,27 @@ def _chunk_views(st, chunk, channel_map, start, stop, small=False):
         yield (log_time, chunk.chunk_start_offset, conn, memoryview(mm)[at + 31:at + 9 + length])
 
 
+def _scan_chunk_views(mm, base, chunk, channel_map, start, stop):
+    """`_chunk_views` of a chunk without message index records (rosbag2's ``noMessageIndex``
+    storage option): its records are walked instead, in the same order (log time, then
+    record order). rosbags' reader skips such chunks altogether: they have no channel counts."""
+    entries = []
+    pos, end = base, base + chunk.uncompressed_size
+    while pos < end:
+        op, length = mm[pos], _U64.unpack_from(mm, pos + 1)[0]
+        if pos + 9 + length > end:
+            raise ValueError(f"MCAP record at offset {pos} runs past the end of its chunk")
+        if op == 0x05:
+            _, _, channel, _, log_time, _ = _MSG_HEAD.unpack_from(mm, pos)
+            conn = channel_map.get(channel)
+            if conn is not None and start <= log_time < stop:
+                entries.append((log_time, pos, conn, pos + 9 + length))
+        pos += 9 + length
+    entries.sort(key=lambda e: (e[0], e[1]))
+    for log_time, at, conn, stop_at in entries:
+        yield (log_time, chunk.chunk_start_offset, conn, memoryview(mm)[at + 31:stop_at])
+
+
 def _storage_messages(st, channel_map, start, stop, small=False):
     from rosbags.rosbag2.storage_mcap import msgsrc
 
@@ -264,8 +289,10 @@ def _storage_messages(st, channel_map, start, stop, small=False):
     stop = 2**63 - 1 if stop is None else stop
     srcs = []
     for chunk in st.chunks:
+        # a chunk without message index records has no channel counts: it may hold anything
         if not (start < chunk.message_end_time + 1 and chunk.message_start_time < stop
-                and any(chunk.channel_count.get(cid, 0) for cid in channel_map)):
+                and (not chunk.message_index_offsets
+                     or any(chunk.channel_count.get(cid, 0) for cid in channel_map))):
             continue
         if chunk.compression == "":
             srcs.append(_chunk_views(st, chunk, channel_map, start, stop, small))
@@ -303,9 +330,17 @@ def _messages(reader, conns, start=None, stop=None, small=False):
     yield from heapq.merge(*gens, key=lambda x: x[1])
 
 
-def mcap_chunk_crcs(path) -> list[tuple[int, int, int]]:
-    """``(start, stop, crc32)`` file byte ranges of the uncompressed chunks of an MCAP file
-    that carry a CRC (0 means none was written), for :class:`ChunkCrcCheck`."""
+def read_messages(reader, conns, start=None, stop=None, small=False):
+    """``(connection, receive time ns, raw bytes)`` of ``conns`` in rosbags' order: the
+    reader every stage uses (zero-copy for uncompressed MCAP chunks, chunks without message
+    index records included; see `_messages`)."""
+    return _messages(reader, conns, start, stop, small)
+
+
+def mcap_chunk_crcs(path) -> list[tuple[int, int, int, str]]:
+    """``(start, stop, crc32, compression)`` of every chunk of an MCAP file: the file byte
+    range of an uncompressed chunk's records, or of a compressed chunk's data; crc32 is that
+    of the uncompressed records, 0 when the writer wrote none (``noChunkCRC``)."""
     from rosbags.rosbag2.storage_mcap import McapReader
 
     st = McapReader(Path(path))
@@ -313,15 +348,32 @@ def mcap_chunk_crcs(path) -> list[tuple[int, int, int]]:
     try:
         out = []
         for c in st.chunks:
-            if c.compression == "":
-                st.bio.seek(c.chunk_start_offset + 9 + 24)
-                (crc,) = struct.unpack("<I", st.bio.read(4))
-                if crc:
-                    start = c.chunk_start_offset + 9 + 40
-                    out.append((start, start + c.uncompressed_size, crc))
+            st.bio.seek(c.chunk_start_offset + 9 + 24)
+            (crc,) = struct.unpack("<I", st.bio.read(4))
+            start = c.chunk_start_offset + 9 + 40 + len(c.compression)
+            out.append((start, start + (c.compressed_size if c.compression else c.uncompressed_size),
+                        crc, c.compression))
         return sorted(out)
     finally:
         st.close()
+
+
+def mcap_storage(path) -> dict:
+    """How an MCAP file was written, for `inspect` and the logs: ``chunks`` (count),
+    ``compression`` (sorted names, ``""`` for none), ``without_crc`` (chunks written without a
+    CRC: damage there cannot be detected) and ``message_index`` (False when written with
+    rosbag2's ``noMessageIndex``: read from the chunk records themselves)."""
+    from rosbags.rosbag2.storage_mcap import McapReader
+
+    chunks = mcap_chunk_crcs(path)
+    st = McapReader(Path(path))
+    st.open()
+    try:
+        indexed = all(c.message_index_offsets for c in st.chunks)
+    finally:
+        st.close()
+    return {"chunks": len(chunks), "compression": sorted({c[3] for c in chunks}),
+            "without_crc": sum(1 for c in chunks if not c[2]), "message_index": indexed}
 
 
 class ChunkCrcCheck:
@@ -335,9 +387,15 @@ class ChunkCrcCheck:
     def __init__(self, path):
         self.path = Path(path)
         try:
-            self.chunks = mcap_chunk_crcs(path)
+            chunks = mcap_chunk_crcs(path)
         except Exception:  # an unreadable index: the reading jobs report the damage
-            self.chunks = []
+            chunks = []
+        #: the uncompressed chunks with a CRC, checked here; compressed ones with a CRC are
+        #: checked by rosbags when they are decompressed
+        self.chunks = [(a, b, crc) for a, b, crc, comp in chunks if crc and not comp]
+        #: chunks written without a CRC (``noChunkCRC``, the zstd_fast and fastwrite presets):
+        #: damage in their pixels cannot be detected (docs/faults.md)
+        self.unchecked = sum(1 for c in chunks if not c[2])
         self._k = 0
         self._crc = 0
         self.checked = 0

@@ -339,6 +339,13 @@ def hash_inputs(plan: Plan, out_path) -> None:
         out[_rel(plan, p)] = _sha256(p, on_block)
         if crc is not None:
             n_crc += crc.checked
+            if not crc.chunks and not crc.unchecked:
+                log.warning("%s: MCAP file without chunks (noChunking, the fastwrite preset): no "
+                            "checksums, damage to its pixels cannot be detected (docs/faults.md)", p)
+            elif crc.unchecked:
+                log.warning("%s: %d MCAP chunks carry no CRC (written with noChunkCRC, as the zstd_fast "
+                            "and fastwrite presets do): damage to their pixels cannot be detected "
+                            "(docs/faults.md)", p, crc.unchecked)
     log.info("hashed %d files, %.2f GB in %.1f s; %d MCAP chunk checksums verified", len(files),
              total / 1e9, time.monotonic() - t0, n_crc)
     tmp = Path(out_path).with_suffix(".tmp")
