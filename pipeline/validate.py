@@ -81,10 +81,10 @@ def _lenient_paths(path: Path) -> dict:
 
 def _stamps_and_first(reader, conns, is2):
     """Header stamps (storage order) and receive times of some connections; the first raw."""
-    from pipeline.io.bags import _raw_stamp_ns
+    from pipeline.io.bags import _raw_stamp_ns, read_messages
 
     st, rv, first = [], [], None
-    for conn, recv, raw in reader.messages(connections=conns):
+    for conn, recv, raw in read_messages(reader, conns, small=True):
         if first is None:
             first = (conn, raw)
         st.append(_raw_stamp_ns(raw, is2))
