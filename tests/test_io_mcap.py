@@ -149,3 +149,27 @@ def test_inspect_counts_every_message_and_says_how_the_file_was_written(tmp_path
         assert m["without_crc"] == 0 and m["message_index"] and ";" not in line
     else:
         assert note in line
+
+
+def test_flight_recorded_without_message_index_gives_the_same_product(small_flight, tmp_path):
+    """The small flight rewritten as rosbag2 writes it with ``noMessageIndex: true`` and zstd
+    chunks: through the DAG, every dataset of both products equals the original's."""
+    from conftest import run_dag
+    from mutate import Flight, load_records, write_records
+
+    from pipeline.io.h5 import read_h5
+
+    sim, out = small_flight
+    fl = Flight(sim)
+    mcap_bag = write_records(load_records([sim / b for b in fl.config["bags"]]), tmp_path / "mcap",
+                             "ros2-mcap")[0]
+    bag = rewrite(mcap_bag, tmp_path / "nomsgindex", compression=CT.ZSTD, index_types=NO_MESSAGE_INDEX,
+                  chunk_size=4 * 2**20)
+    (f,) = bag.glob("*.mcap")
+    assert not bags.mcap_storage(f)["message_index"]
+    run_dag(fl.variant(tmp_path / "cfg", tmp_path / "out", bags=[bag]))
+    for name in ("baseline.h5", "trajectories.h5"):
+        a, b = read_h5(out / name), read_h5(tmp_path / "out" / name)
+        assert a.keys() == b.keys()
+        for k in a:
+            np.testing.assert_array_equal(a[k], b[k], err_msg=f"{name}:{k}")
