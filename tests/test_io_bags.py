@@ -342,3 +342,46 @@ def test_image_stamp_span_from_the_ends_of_an_mcap(tmp_path):
             span = (int(r.start_time), int(r.end_time))
         got = bags.image_stamp_span_ns(w.paths, ["/c"], span)
         assert got == ((T0, T0 + 201 * DT) if kind == "ros2-mcap" else None)
+
+
+@pytest.mark.parametrize("compression", ["none", "bz2", "lz4"])
+def test_ros1_messages_equal_rosbags(tmp_path, compression):
+    """The ROS 1 index-driven source (uncompressed chunks zero-copy) yields what rosbags' own
+    reader yields, message for message and in the same order: out of order storage,
+    duplicates, two topics, split parts, small chunks, a receive-time window."""
+    from rosbags.rosbag1 import Writer as Writer1
+
+    stamp_order = [0, 2, 1, 2, 4, 3, 5, 6, 5, 8, 7, 9]
+    p = tmp_path / "rec.bag"
+    real_open = Writer1.open
+
+    def open_small_chunks(self):
+        if compression != "none":
+            self.set_compression(getattr(Writer1.CompressionFormat, compression.upper()))
+        self.chunk_threshold = 5000  # a few messages per chunk
+        return real_open(self)
+    Writer1.open = open_small_chunks
+    try:
+        with BagWriter(p, "ros1") as w:
+            for j, k in enumerate(stamp_order):
+                if j == 6:
+                    w.new_part()
+                w.add_image("/c", T0 + k * DT, frame(k), receive_ns=T0 + j * DT + 10**6)
+                w.add_range("/r", T0 + k * DT, 1.0 + k, 0.1, 100.0, receive_ns=T0 + j * DT)
+    finally:
+        Writer1.open = real_open
+    assert len(w.paths) == 2
+    with bags._open(w.paths) as reader:
+        from rosbags.rosbag1.reader import decompressors
+        assert {c.decompressor for rd in reader.readers for c in rd.chunks.values()} == {decompressors[compression]}
+        assert sum(len(rd.chunks) for rd in reader.readers) > 4
+        for topics, lo, hi in ((("/c", "/r"), None, None), (("/r",), None, None),
+                               (("/c",), T0 + 3 * DT, T0 + 8 * DT)):
+            conns = [c for c in reader.connections if c.topic in topics]
+            ours = [(c.topic, t, bytes(raw)) for c, t, raw in bags._messages(reader, conns, lo, hi)]
+            ref = [(c.topic, t, bytes(raw)) for c, t, raw in reader.messages(connections=conns, start=lo, stop=hi)]
+            assert ours == ref and len(ours) > 0
+    got = list(iter_images(w.paths, "/c"))
+    assert [s for s, _ in got] == [T0 + k * DT for k in sorted(set(stamp_order))]
+    for s, img in got:
+        np.testing.assert_array_equal(img, frame((s - T0) // DT))

@@ -303,6 +303,81 @@ def _storage_messages(st, channel_map, start, stop, small=False):
             yield conn, log_time, data
 
 
+# ---------------------------------------------------------------------------------------------
+# zero-copy message source for ROS 1 bags
+#
+# rosbags' ROS 1 reader reads (and decompresses) the whole chunk of every message it yields:
+# reading the ranges of a bag reads every image chunk. The bag's index records give each
+# message's chunk and offset, so uncompressed chunks (``rosbag record``'s default) are mapped
+# and the messages handed out as views; a compressed chunk is decompressed once per pass, as
+# rosbags does. The order is rosbags': per part the connections' index entries merged by
+# (time, chunk position, offset), the parts merged by time.
+
+_ROS1_OP_MSGDATA, _ROS1_OP_CONNECTION = 2, 7
+
+
+def _ros1_header(buf, at: int) -> tuple[dict, int]:
+    """The fields of the ROS 1 record header at ``at`` and the position after it."""
+    (n,) = struct.unpack_from("<I", buf, at)
+    head = bytes(buf[at + 4:at + 4 + n])
+    if len(head) != n:
+        raise ValueError(f"ROS 1 record header at chunk offset {at} runs past the chunk")
+    fields, i = {}, 0
+    while i < n:
+        (k,) = struct.unpack_from("<I", head, i)
+        name, sep, value = head[i + 4:i + 4 + k].partition(b"=")
+        if not sep or i + 4 + k > n:
+            raise ValueError(f"ROS 1 record header at chunk offset {at} is damaged")
+        fields[name] = value
+        i += 4 + k
+    return fields, at + 4 + n
+
+
+def _ros1_messages(rd, conns, start, stop, small=False):
+    """``rd.messages(connections=conns, start=, stop=)`` of one rosbags ROS 1 part reader,
+    with uncompressed chunks read zero-copy (see above)."""
+    import mmap
+
+    from rosbags.rosbag1.reader import decompressors
+
+    none = decompressors["none"]
+    by_id = {c.id: c for c in rd.connections}
+    cur, buf, base = None, None, 0
+    for entry in heapq.merge(*[rd.indexes[c.id] for c in conns]):
+        if start is not None and entry.time < start:
+            continue
+        if stop is not None and entry.time >= stop:
+            return
+        if entry.chunk_pos != cur:
+            ch = rd.chunks[entry.chunk_pos]
+            if ch.decompressor is none:
+                a0 = ch.datapos - ch.datapos % mmap.ALLOCATIONGRANULARITY
+                mm = mmap.mmap(rd.bio.fileno(), ch.datapos + ch.datasize - a0, access=mmap.ACCESS_READ,
+                               offset=a0)
+                if small:
+                    mm.madvise(mmap.MADV_RANDOM)
+                buf, base = memoryview(mm), ch.datapos - a0
+            else:
+                rd.bio.seek(ch.datapos)
+                buf, base = memoryview(ch.decompressor(rd.bio.read(ch.datasize))), 0
+            cur = entry.chunk_pos
+        at = base + entry.offset
+        while True:
+            fields, at = _ros1_header(buf, at)
+            (n,) = struct.unpack_from("<I", buf, at)
+            if fields.get(b"op") != bytes([_ROS1_OP_CONNECTION]):
+                break
+            at += 4 + n
+        if fields.get(b"op") != bytes([_ROS1_OP_MSGDATA]) or len(fields.get(b"time", b"")) != 8:
+            raise ValueError(f"ROS 1 chunk at byte {entry.chunk_pos}: no message data at offset "
+                             f"{entry.offset}")
+        sec, nsec = struct.unpack("<II", fields[b"time"])
+        if sec * _NS + nsec != entry.time or at + 4 + n > len(buf):
+            raise ValueError(f"ROS 1 chunk at byte {entry.chunk_pos}: the message at offset "
+                             f"{entry.offset} does not match its index")
+        yield by_id[struct.unpack("<I", fields[b"conn"])[0]], entry.time, buf[at + 4:at + 4 + n]
+
+
 def _messages(reader, conns, start=None, stop=None, small=False):
     """``reader.messages(connections=conns, start=, stop=)``, zero-copy where possible.
 
@@ -310,6 +385,14 @@ def _messages(reader, conns, start=None, stop=None, small=False):
     the kernel is told not to read ahead around them, which on a recording larger than the
     page cache would otherwise read most of the file from disk to get the ranges.
     """
+    if not reader.is2:
+        gens = []
+        for rd in reader.readers:
+            mine = [c for c in conns if c.owner is rd]
+            if mine:
+                gens.append(_ros1_messages(rd, mine, start, stop, small))
+        yield from heapq.merge(*gens, key=lambda x: x[1])
+        return
     parts = _mcap_storages(reader)
     if parts is None:
         yield from reader.messages(connections=conns, start=start, stop=stop)
