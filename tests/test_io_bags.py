@@ -331,7 +331,7 @@ def test_chunk_crc_check_passes_then_names_a_damaged_chunk(tmp_path):
 def test_image_stamp_span_from_the_ends_of_an_mcap(tmp_path):
     """The stamp span comes from the first and last seconds only and covers every stamp (images
     received up to 1.5 s after their stamp, stored out of order); sqlite3 gives None."""
-    for kind in ("ros2-mcap", "ros2-sqlite3"):
+    for kind in ("ros2-mcap", "ros1", "ros2-sqlite3"):
         p = bag_path(tmp_path, kind)
         order = [1, 0, 2, 4, 3] + list(range(5, 200)) + [201, 200]
         with BagWriter(p, kind) as w:
@@ -341,7 +341,7 @@ def test_image_stamp_span_from_the_ends_of_an_mcap(tmp_path):
         with bags._open(w.paths) as r:
             span = (int(r.start_time), int(r.end_time))
         got = bags.image_stamp_span_ns(w.paths, ["/c"], span)
-        assert got == ((T0, T0 + 201 * DT) if kind == "ros2-mcap" else None)
+        assert got == ((T0, T0 + 201 * DT) if kind != "ros2-sqlite3" else None)
 
 
 @pytest.mark.parametrize("compression", ["none", "bz2", "lz4"])

@@ -125,7 +125,9 @@ def open_bags(paths) -> Iterator[AnyReader]:
 def image_stamp_span_ns(paths, topics, receive_span_ns) -> tuple[int, int] | None:
     """First and last ``header.stamp`` of the image topics, from the messages received in the
     first and last ``2 RECEIVE_MARGIN_NS`` of the recording only, or None where that would mean
-    reading whole images (not indexed MCAP) or nothing was found there.
+    reading whole images (sqlite3, unchunked MCAP, bz2 ROS 1 chunks: 8 s of images to
+    decompress at parse time) or nothing was found there. ROS 1 bags and chunked MCAP are read
+    from their index: only the first bytes of each uncompressed message are touched.
 
     Every image the readers can find has its receive time within RECEIVE_MARGIN_NS of its
     stamp, so none has a stamp outside this span (docs/processing.md): chunks can be planned on
@@ -135,14 +137,19 @@ def image_stamp_span_ns(paths, topics, receive_span_ns) -> tuple[int, int] | Non
     start, stop = (int(x) for x in receive_span_ns)
     w = 2 * RECEIVE_MARGIN_NS
     with _open(paths) as reader:
-        if _mcap_storages(reader) is None:
+        if reader.is2 and _mcap_storages(reader) is None:
             return None
+        if not reader.is2:
+            from rosbags.rosbag1.reader import decompressors
+            if any(c.decompressor is decompressors["bz2"] for rd in reader.readers for c in rd.chunks.values()):
+                return None
         conns = [c for c in reader.connections if c.topic in set(topics)]
         if not conns:
             return None
-        lo = [_raw_stamp_ns(raw, True) for _, _, raw in _messages(reader, conns, start, start + w, True)]
-        hi = [_raw_stamp_ns(raw, True) for _, _, raw in _messages(reader, conns, max(stop - w, start), stop + 1,
-                                                                  True)]
+        is2 = reader.is2
+        lo = [_raw_stamp_ns(raw, is2) for _, _, raw in _messages(reader, conns, start, start + w, True)]
+        hi = [_raw_stamp_ns(raw, is2) for _, _, raw in _messages(reader, conns, max(stop - w, start), stop + 1,
+                                                                 True)]
     if not lo or not hi:
         return None
     return min(lo), max(hi)
