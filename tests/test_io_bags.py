@@ -385,3 +385,16 @@ def test_ros1_messages_equal_rosbags(tmp_path, compression):
     assert [s for s, _ in got] == [T0 + k * DT for k in sorted(set(stamp_order))]
     for s, img in got:
         np.testing.assert_array_equal(img, frame((s - T0) // DT))
+    # the uncompressed copies (decompress once per run) read as the original, part for part
+    assert bags.compressed_ros1_parts(w.paths) == ([] if compression == "none" else [0, 1])
+    copies = [tmp_path / f"copy{k}.bag" for k in range(2)]
+    for p, c in zip(w.paths, copies):
+        bags.unpack_ros1(p, c)
+    assert bags.compressed_ros1_parts(copies) == []
+    with bags._open(w.paths) as ref_reader, bags._open(copies) as copy_reader:
+        for topics in (("/c", "/r"), ("/r",)):
+            ref = [(c.topic, t, bytes(raw)) for c, t, raw in
+                   ref_reader.messages(connections=[c for c in ref_reader.connections if c.topic in topics])]
+            got = [(c.topic, t, bytes(raw)) for c, t, raw in
+                   bags.read_messages(copy_reader, [c for c in copy_reader.connections if c.topic in topics])]
+            assert got == ref

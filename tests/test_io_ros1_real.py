@@ -92,3 +92,48 @@ def test_bags_of_the_real_ros1_library_read_as_the_original(original, tmp_path, 
         np.testing.assert_array_equal(img, frame((s - T0) // DT))
     r = read_ranges([dst], "/r")
     np.testing.assert_array_equal(r.range_m, [1.0 + k for k in sorted(set(ORDER))])
+
+
+@pytest.mark.parametrize("compression", ["bz2", "lz4"])
+def test_flight_compressed_by_the_real_ros1_library_gives_the_same_product(small_flight, tmp_path,
+                                                                           compression):
+    """The small flight as ``rosbag compress`` writes it (bz2, its default, or lz4), split in two
+    parts: each part is hashed and decompressed once (``unpack_bag``), every reading job reads
+    the uncompressed copies (deleted after the run), and both products equal the original's
+    dataset for dataset; the provenance names the original parts."""
+    import json
+
+    import h5py
+
+    from conftest import run_dag
+    from mutate import Flight, load_records, write_records
+
+    from pipeline.io.h5 import read_h5
+
+    sim, out = small_flight
+    fl = Flight(sim)
+    recs = load_records([sim / b for b in fl.config["bags"]])
+    half = len(recs) // 2
+    parts = []
+    for k, rr in enumerate((recs[:half], recs[half:])):
+        plain = write_records(rr, tmp_path / f"plain{k}.bag", "ros1")[0]
+        dst = tmp_path / f"part{k}.bag"
+        subprocess.run([SYSTEM_PY, "-c", REWRITE, str(plain), str(dst), compression, str(768 * 1024)],
+                       check=True, capture_output=True)
+        plain.unlink()
+        parts.append(dst)
+    assert bags.compressed_ros1_parts(parts) == [0, 1]
+    o = tmp_path / "out"
+    run_dag(fl.variant(tmp_path / "cfg", o, bags=parts))
+    for name in ("baseline.h5", "trajectories.h5"):
+        a, b = read_h5(out / name), read_h5(o / name)
+        assert a.keys() == b.keys()
+        for key in a:
+            np.testing.assert_array_equal(a[key], b[key], err_msg=f"{name}:{key}")
+    for k in (0, 1):
+        text = (o / "logs" / f"unpack_bag_{k}.log").read_text()
+        assert "chunks decompressed once" in text
+    assert not list((o / "work" / "unpacked").glob("*.bag"))  # temporary: removed after use
+    with h5py.File(o / "baseline.h5", "r") as f:
+        sha = json.loads(f.attrs["provenance"])["sha256"]
+    assert {"part0.bag", "part1.bag"} <= {Path(p).name for p in sha}

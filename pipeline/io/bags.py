@@ -50,7 +50,7 @@ __all__ = [
     "RECEIVE_MARGIN_NS", "IMAGE_TYPE", "COMPRESSED_IMAGE_TYPE", "RANGE_TYPE", "BAG_KINDS",
     "RangeSeries", "list_topics", "iter_images", "read_ranges", "BagWriter",
     "decode_image", "REORDER_BUFFER", "ReorderOverflow", "ChunkCrcCheck", "open_bags",
-    "read_messages", "mcap_chunk_crcs", "mcap_storage",
+    "read_messages", "mcap_chunk_crcs", "mcap_storage", "compressed_ros1_parts", "unpack_ros1",
 ]
 
 #: Margin by which the receive-time prefilter is widened around [start_ns, stop_ns), ns.
@@ -418,6 +418,61 @@ def _messages(reader, conns, start=None, stop=None, small=False):
                     yield from _storage_messages(st, cmap, start, stop, small)
         gens.append(part_messages())
     yield from heapq.merge(*gens, key=lambda x: x[1])
+
+
+def compressed_ros1_parts(paths) -> list[int]:
+    """Indices of the ROS 1 parts of a recording that hold bz2 or lz4 chunks (index only)."""
+    from rosbags.rosbag1 import Reader as Reader1
+    from rosbags.rosbag1.reader import decompressors
+
+    out = []
+    for k, p in enumerate(_as_paths(paths)):
+        if p.suffix != ".bag":
+            continue
+        with Reader1(p) as rd:
+            if any(c.decompressor is not decompressors["none"] for c in rd.chunks.values()):
+                out.append(k)
+    return out
+
+
+def unpack_ros1(src, dst) -> dict:
+    """Write the ROS 1 bag ``src`` uncompressed to ``dst`` (atomically), every message and
+    connection as stored, in the order the readers give them, so that every later pass reads
+    it zero-copy: each compressed chunk of the recording is decompressed once per run.
+
+    A copy read by `_ros1_messages` gives the messages of ``src`` in the same order: within a
+    part the readers merge the connections' index entries by (time, chunk, offset), and the
+    copy stores them in exactly that merged order. Returns counts for the log.
+    """
+    from rosbags.rosbag1 import Reader as Reader1
+
+    src, dst = Path(src), Path(dst)
+    tmp = dst.with_name(f".{dst.name}.tmp")
+    tmp.unlink(missing_ok=True)
+    n_msg = 0
+    with Reader1(src) as rd:
+        n_chunks = len(rd.chunks)
+        w = Writer1(tmp)
+        w.open()
+        try:
+            conn_map, made = {}, {}
+            for c in rd.connections:
+                key = (c.topic, c.msgtype, c.msgdef.data, c.digest, c.ext.callerid, c.ext.latching)
+                if key not in made:  # rosbags refuses the same connection twice: share it
+                    made[key] = w.add_connection(c.topic, c.msgtype, msgdef=c.msgdef.data, md5sum=c.digest,
+                                                 callerid=c.ext.callerid, latching=c.ext.latching)
+                conn_map[c.id] = made[key]
+            for conn, t, raw in _ros1_messages(rd, rd.connections, None, None):
+                w.write(conn_map[conn.id], t, raw)
+                n_msg += 1
+        except BaseException:
+            w.close()
+            tmp.unlink(missing_ok=True)
+            raise
+        w.close()
+    tmp.replace(dst)
+    return {"messages": n_msg, "chunks": n_chunks, "bytes_in": src.stat().st_size,
+            "bytes_out": dst.stat().st_size}
 
 
 def read_messages(reader, conns, start=None, stop=None, small=False):

@@ -18,6 +18,8 @@ from pipeline.errors import InputError
 from pipeline.io.config import flight_from_dict, load_calibration
 
 NS = 1_000_000_000
+#: Suffixes of the files that hold a recording's messages (each hashed in a job of its own).
+BAG_DATA_SUFFIXES = (".bag", ".mcap", ".db3")
 #: Margin around the bags' receive-time span when planning chunks (receive time lags stamps).
 SPAN_MARGIN_NS = 2 * NS
 
@@ -27,6 +29,33 @@ class Plan:
     flight: object            # FlightConfig
     chunks: tuple             # ((start_ns, stop_ns), ...)
     input_files: dict         # {"bags": [...files...], "sbet": path, ...} for Snakemake inputs
+    unpack: tuple = ()        # indices into flight.bags of ROS 1 parts with compressed chunks
+
+    def unpacked_path(self, k: int) -> Path:
+        """The uncompressed copy of bag part ``k`` (rule ``unpack_bag``, deleted after use)."""
+        return Path(self.flight.output_dir) / "work" / "unpacked" / f"part_{k}.bag"
+
+    @property
+    def bag_data_files(self) -> list:
+        """The recording's data files (.bag, .mcap, .db3) hashed by a job each (``hash_bag_file``):
+        every file of the bags but the compressed ROS 1 parts, which ``unpack_bag`` hashes."""
+        packed = {str(self.flight.bags[k]) for k in self.unpack}
+        return [f for f in self.input_files["bags"] if Path(f).suffix in BAG_DATA_SUFFIXES and f not in packed]
+
+    @property
+    def small_input_files(self) -> list:
+        """The other input files, hashed together by ``hash_inputs``: the flight config, the
+        calibration, the SBET, the pulses and the bag folders' metadata."""
+        bags = [f for f in self.input_files["bags"] if Path(f).suffix not in BAG_DATA_SUFFIXES]
+        return [self.input_files["config"], *bags, self.input_files["sbet"], self.input_files["pulses"],
+                self.input_files["calibration"]]
+
+    @property
+    def read_bags(self) -> list:
+        """The bag parts every reading job reads: the recording, with each compressed ROS 1
+        part replaced by its uncompressed copy (decompressed once per run, docs/processing.md)."""
+        return [self.unpacked_path(k) if k in self.unpack else Path(b)
+                for k, b in enumerate(self.flight.bags)]
 
     def as_params(self) -> dict:
         """Plain data for Snakemake ``params`` (picklable, stable).
@@ -36,7 +65,8 @@ class Plan:
         never left from older code.
         """
         return {"config_path": str(self.flight.config_path), "config": self.flight.raw,
-                "chunks": [list(c) for c in self.chunks], "code": code_hash()}
+                "chunks": [list(c) for c in self.chunks], "unpack": list(self.unpack),
+                "code": code_hash()}
 
 
 def code_hash() -> str:
@@ -168,7 +198,9 @@ def make_plan(config: dict, config_path) -> Plan:
     chunks = chunk_grid(*frame_span_ns(flight, (start, stop)), chunk_ns)
     files = {"bags": bag_files(flight.bags), "sbet": str(flight.sbet), "pulses": str(flight.pulses),
              "calibration": str(flight.calibration), "config": str(config_path)}
-    return Plan(flight, chunks, files)
+    from pipeline.io.bags import compressed_ros1_parts
+
+    return Plan(flight, chunks, files, tuple(compressed_ros1_parts(flight.bags)))
 
 
 def from_params(params: dict) -> Plan:
@@ -177,4 +209,4 @@ def from_params(params: dict) -> Plan:
     flight = flight_from_dict(params["config"], file=path, base_dir=path.parent)
     files = {"bags": bag_files(flight.bags), "sbet": str(flight.sbet), "pulses": str(flight.pulses),
              "calibration": str(flight.calibration), "config": str(path)}
-    return Plan(flight, tuple(tuple(c) for c in params["chunks"]), files)
+    return Plan(flight, tuple(tuple(c) for c in params["chunks"]), files, tuple(params.get("unpack", ())))

@@ -20,7 +20,8 @@ from pipeline.calibration import check_beam_geometry
 from pipeline.chain import chain_to_body
 from pipeline.errors import InputError
 from pipeline.interp import SegmentInterpolator
-from pipeline.io.bags import RECEIVE_MARGIN_NS, ChunkCrcCheck, open_bags, REORDER_BUFFER, ReorderOverflow, iter_images, read_ranges
+from pipeline.io.bags import (RECEIVE_MARGIN_NS, REORDER_BUFFER, ChunkCrcCheck, ReorderOverflow, iter_images,
+                               open_bags, read_ranges, unpack_ros1)
 from pipeline.io.config import load_calibration
 from pipeline.io.h5 import read_h5, write_h5
 from pipeline.io.product import root_attributes, write_baseline_blocks, write_trajectories
@@ -43,7 +44,7 @@ def decode_ranges(plan: Plan, side: str, out_path) -> None:
     fl = plan.flight
     cal = load_calibration(fl.calibration)[side]
     stats = {}
-    rs = read_ranges(fl.bags, fl.topics[side].range, stats=stats)
+    rs = read_ranges(plan.read_bags, fl.topics[side].range, stats=stats)
     t = unix_ns_to_gps_s(rs.stamp_ns, fl.gps_week, fl.leap_seconds) + cal.laser_time_offset_s
     log.info("%s %s: %s", side, fl.topics[side].range, json.dumps(stats, sort_keys=True))
     if stats.get("out_of_order") or stats.get("duplicates"):
@@ -89,13 +90,13 @@ def estimate_nominal(plan: Plan, side: str, ranges_path, out_path) -> None:
     fl = plan.flight
     cal = load_calibration(fl.calibration)[side]
     ranges = read_h5(ranges_path)
-    start, stop = bag_span_ns(fl.bags)
+    start, stop = bag_span_ns(plan.read_bags)
     frames = []
-    with open_bags(fl.bags) as reader:
+    with open_bags(plan.read_bags) as reader:
         for s in np.linspace(start, stop, NOMINAL_SAMPLES, endpoint=False).astype(np.int64):
             # the first image after s: read from just before s (not the full receive margin,
             # which would read 2 s of the recording per sample) and hold back only a few
-            for frame in iter_images(fl.bags, fl.topics[side].image, int(s), int(s) + 200_000_000,
+            for frame in iter_images(plan.read_bags, fl.topics[side].image, int(s), int(s) + 200_000_000,
                                      reorder_buffer=4, receive_margin_ns=(NOMINAL_LEAD_NS, RECEIVE_MARGIN_NS),
                                      reader=reader):
                 frames.append(frame)
@@ -179,7 +180,7 @@ def measure_chunk(plan: Plan, side: str, chunk: int, ranges_path, nominal_path, 
         nonlocal tables, seg_frames, seg_key, n_done
         stats.clear()
         tables, seg_frames, seg_key, n_done = [], [], None, 0
-        for stamp_ns, image in iter_images(fl.bags, topic, start_ns, stop_ns, stats=stats,
+        for stamp_ns, image in iter_images(plan.read_bags, topic, start_ns, stop_ns, stats=stats,
                                            reorder_buffer=reorder_buffer):
             if image.shape != (cal.camera.height, cal.camera.width):
                 raise InputError(", ".join(map(str, fl.bags)), f"{topic} image size", image.shape[::-1],
@@ -318,9 +319,34 @@ def _rel(plan: Plan, p) -> str:
 
 
 def hash_inputs(plan: Plan, out_path) -> None:
-    """SHA-256 of every input file (ICD section 5 provenance), in a job of its own so that it
-    runs while the frames are measured, not after. Logs its progress on long recordings."""
-    files = _input_paths(plan)
+    """SHA-256 of the small input files (config, calibration, SBET, pulses, bag metadata)."""
+    hash_files(plan, plan.small_input_files, out_path)
+
+
+def hash_bag_file(plan: Plan, i: int, out_path) -> None:
+    """SHA-256 of one data file of the recording (a job per file, so that on a cluster the
+    hashing of a recording split in parts runs on as many nodes)."""
+    hash_files(plan, [plan.bag_data_files[i]], out_path)
+
+
+def unpack_bag(plan: Plan, k: int, copy_path, hash_path) -> None:
+    """A ROS 1 part with compressed chunks: its SHA-256, then its uncompressed copy for every
+    reading job (each chunk decompressed once per run; the hash read puts the file in the page
+    cache, so the disk reads it once)."""
+    src = plan.flight.bags[k]
+    hash_files(plan, [src], hash_path)
+    t0 = time.monotonic()
+    Path(copy_path).parent.mkdir(parents=True, exist_ok=True)
+    st = unpack_ros1(src, copy_path)
+    log.info("%s: %d chunks decompressed once into %s: %d messages, %.2f -> %.2f GB in %.1f s", src,
+             st["chunks"], copy_path, st["messages"], st["bytes_in"] / 1e9, st["bytes_out"] / 1e9,
+             time.monotonic() - t0)
+
+
+def hash_files(plan: Plan, files, out_path) -> None:
+    """SHA-256 of input files (ICD section 5 provenance) as JSON ``{path: hex}``, in jobs of
+    their own so that they run while the frames are measured, not after; MCAP chunk CRCs are
+    checked on the way. Logs its progress on long recordings."""
     total = sum(Path(p).stat().st_size for p in files)
     out, done, t0, last = {}, 0, time.monotonic(), time.monotonic()
     n_crc = 0
@@ -355,7 +381,7 @@ def hash_inputs(plan: Plan, out_path) -> None:
 
 def provenance(plan: Plan, hashes: dict | None = None) -> dict:
     """Flight config, calibration and the SHA-256 of every input file (ICD section 5);
-    ``hashes`` from :func:`hash_inputs` (computed here when None)."""
+    ``hashes`` from the hashing jobs (computed here when None)."""
     fl = plan.flight
     with open(fl.calibration, encoding="utf-8") as f:
         calib = yaml.safe_load(f)
@@ -412,7 +438,7 @@ def write_baseline_stage(plan: Plan, tracks, pos, attrs: dict, out_path) -> None
                  np.rad2deg(np.nanmedian(s_roll)) * 3600 if np.isfinite(s_roll).any() else np.nan)
 
 
-def write_products_stage(plan: Plan, ant1, ant2, baseline_path, trajectories_path, hashes_path=None) -> None:
+def write_products_stage(plan: Plan, ant1, ant2, baseline_path, trajectories_path, hashes_paths=()) -> None:
     """Both products in one job: if either cannot be written, the job fails and Snakemake
     removes both (each file is itself written atomically, :func:`pipeline.io.h5.write_h5`).
     The inputs are read, and hashed for the provenance, once for both."""
@@ -421,7 +447,9 @@ def write_products_stage(plan: Plan, ant1, ant2, baseline_path, trajectories_pat
         sbet = read_sbet(fl.sbet)
         pos = PosInterpolator(sbet, fl.processing.pos_max_gap_s)
         tracks = (load_track(ant1), load_track(ant2))
-        hashes = None if hashes_path is None else json.loads(Path(hashes_path).read_text())
+        hashes = None
+        for p in hashes_paths:  # the hashing jobs' results, one JSON each
+            hashes = {**(hashes or {}), **json.loads(Path(p).read_text())}
         attrs = root_attributes(fl.flight_id, fl.gps_week, provenance(plan, hashes))
         write_baseline_stage(plan, tracks, pos, attrs, baseline_path)
         write_trajectories_stage(plan, tracks, pos, sbet, attrs, trajectories_path)
@@ -453,9 +481,13 @@ def run(smk, stage: str) -> None:
             chain_frames(plan, smk.wildcards["side"], list(smk.input["chunks"]), smk.output[0])
         elif stage == "write_products":
             write_products_stage(plan, smk.input["ant1"], smk.input["ant2"], smk.output["baseline"],
-                                 smk.output["trajectories"], smk.input["hashes"])
+                                 smk.output["trajectories"], list(smk.input["hashes"]))
         elif stage == "hash_inputs":
             hash_inputs(plan, smk.output[0])
+        elif stage == "hash_bag_file":
+            hash_bag_file(plan, int(smk.wildcards["i"]), smk.output[0])
+        elif stage == "unpack_bag":
+            unpack_bag(plan, int(smk.wildcards["part"]), smk.output["unpacked"], smk.output["hash"])
         elif stage == "write_report":
             from pipeline.report import write_report
 

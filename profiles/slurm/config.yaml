@@ -56,9 +56,15 @@ set-resources:
   chain_frames:
     mem_mb: 2000
     runtime: 30
-  hash_inputs:                # SHA-256 of every input byte (and MCAP chunk CRCs): ~1 GB/s
+  hash_inputs:                # SHA-256 of the small inputs (config, calibration, SBET, pulses)
+    mem_mb: 1000
+    runtime: 30
+  hash_bag_file:              # SHA-256 of one bag file (and MCAP chunk CRCs): ~1 GB/s
     mem_mb: 1000
     runtime: 240
+  unpack_bag:                 # SHA-256 + decompressing copy of one compressed ROS 1 part
+    mem_mb: 2000
+    runtime: 480
   write_products:
     mem_mb: 4000
     runtime: 60

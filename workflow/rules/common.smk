@@ -26,3 +26,12 @@ WORK = OUT / "work"
 SIDES = ["ant1", "ant2"]
 CHUNKS = list(range(len(PLAN.chunks)))
 INPUTS = PLAN.input_files
+# what the reading jobs read: the recording, with compressed ROS 1 parts replaced by their
+# uncompressed copies (rule unpack_bag)
+READ_BAG_FILES = plan.bag_files(PLAN.read_bags)
+# the provenance hashes, one JSON per hashing job
+HASHES = [
+    WORK / "hashes" / "inputs.json",
+    *[WORK / "hashes" / f"bag_{i}.json" for i in range(len(PLAN.bag_data_files))],
+    *[WORK / "hashes" / f"part_{k}.json" for k in PLAN.unpack],
+]

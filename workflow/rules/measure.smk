@@ -19,9 +19,30 @@ rule check_inputs:
         "../scripts/check_inputs.py"
 
 
+rule unpack_bag:
+    # a ROS 1 part with bz2/lz4 chunks (rosbag compress): hashed, then decompressed once into an
+    # uncompressed copy that every reading job maps zero-copy; deleted when they are done
+    input:
+        bag=lambda wc: FLIGHT.bags[int(wc.part)],
+        inputs=WORK / "inputs.h5",
+    output:
+        unpacked=temp(WORK / "unpacked" / "part_{part}.bag"),
+        hash=WORK / "hashes" / "part_{part}.json",
+    params:
+        plan=PLAN.as_params(),
+    log:
+        OUT / "logs" / "unpack_bag_{part}.log",
+    benchmark:
+        OUT / "benchmarks" / "unpack_bag_{part}.tsv"
+    wildcard_constraints:
+        part=r"\d+",
+    script:
+        "../scripts/unpack_bag.py"
+
+
 rule decode_ranges:
     input:
-        bags=INPUTS["bags"],
+        bags=READ_BAG_FILES,
         calibration=INPUTS["calibration"],
         inputs=WORK / "inputs.h5",
     output:
@@ -40,7 +61,7 @@ rule decode_ranges:
 
 rule estimate_nominal:
     input:
-        bags=INPUTS["bags"],
+        bags=READ_BAG_FILES,
         calibration=INPUTS["calibration"],
         ranges=WORK / "{side}" / "ranges.h5",
     output:
@@ -59,7 +80,7 @@ rule estimate_nominal:
 
 rule measure_frames:
     input:
-        bags=INPUTS["bags"],
+        bags=READ_BAG_FILES,
         calibration=INPUTS["calibration"],
         ranges=WORK / "{side}" / "ranges.h5",
         nominal=WORK / "{side}" / "nominal.h5",

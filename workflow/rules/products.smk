@@ -4,13 +4,13 @@
 
 
 rule hash_inputs:
-    # SHA-256 of every input file for the provenance (ICD section 5): reads every byte of the
-    # recording once, so it runs as its own job alongside the measurement
+    # SHA-256 of the small input files (config, calibration, SBET, pulses, bag metadata) for the
+    # provenance (ICD section 5); the recording's data files are hashed by a job each
     input:
-        files=[INPUTS["config"], *INPUTS["bags"], INPUTS["sbet"], INPUTS["pulses"], INPUTS["calibration"]],
+        files=PLAN.small_input_files,
         inputs=WORK / "inputs.h5",
     output:
-        WORK / "input_hashes.json",
+        WORK / "hashes" / "inputs.json",
     params:
         plan=PLAN.as_params(),
     log:
@@ -21,9 +21,29 @@ rule hash_inputs:
         "../scripts/hash_inputs.py"
 
 
+rule hash_bag_file:
+    # SHA-256 (and the MCAP chunk CRCs) of one data file of the recording: reads every byte of
+    # it once, alongside the measurement; one job per file, so split recordings hash in parallel
+    input:
+        file=lambda wc: PLAN.bag_data_files[int(wc.i)],
+        inputs=WORK / "inputs.h5",
+    output:
+        WORK / "hashes" / "bag_{i}.json",
+    params:
+        plan=PLAN.as_params(),
+    log:
+        OUT / "logs" / "hash_bag_file_{i}.log",
+    benchmark:
+        OUT / "benchmarks" / "hash_bag_file_{i}.tsv"
+    wildcard_constraints:
+        i=r"\d+",
+    script:
+        "../scripts/hash_bag_file.py"
+
+
 rule write_products:
     input:
-        hashes=WORK / "input_hashes.json",
+        hashes=HASHES,
         ant1=WORK / "ant1" / "frames.h5",
         ant2=WORK / "ant2" / "frames.h5",
         sbet=INPUTS["sbet"],
