@@ -43,6 +43,10 @@ test-slurm: venv
 	bash scripts/slurm/setup-single-node.sh
 	INSAR_SLURM_TEST=1 $(PY) -m pytest -q -p no:cacheprovider --basetemp=/tmp/insar-slurm-test tests/slurm
 
-# Benchmark suite of issue 4 (not part of make test): outputs/bench/bench.{json,md}, ~15 min on 2 cores.
+# Benchmark suites (not part of make test): issue 4's, outputs/bench/bench.{json,md}, ~15 min on 2
+# cores; reading the recording (issue 14), outputs/bench/reading.{json,md}, ~30 min the first time
+# (it simulates 30 s flights of two raw 100 Hz cameras, 23 GB) and the PNG decoders.
 bench: venv
 	$(PY) -m pipeline.bench --out outputs/bench
+	$(PY) -m pipeline.bench.reading --out outputs/bench
+	$(PY) -m pipeline.bench.png_decoders --out outputs/bench
