@@ -31,6 +31,8 @@ __all__ = [
     "unix_ns_to_gps_s",
     "gps_s_to_unix_ns",
     "gps_week_start_iso",
+    "gps_week_dates",
+    "LEAP_SECONDS_KNOWN_UNTIL",
     "utc_epoch_for_week",
 ]
 
@@ -65,6 +67,13 @@ LEAP_SECONDS_TABLE: tuple[tuple[_dt.date, int], ...] = (
     (_dt.date(2015, 7, 1), 17),
     (_dt.date(2017, 1, 1), 18),
 )
+
+#: The table is known complete before this date: IERS Bulletin C 70 (July 2025) announced no
+#: leap second at the end of December 2025, so the next possible step is 2026-07-01. A
+#: configured ``leap_seconds`` that differs from the table is an error for flights before it
+#: (``pipeline.io.config``); after it the table may be out of date and the config's value is
+#: taken. Update together with the table.
+LEAP_SECONDS_KNOWN_UNTIL = _dt.date(2026, 7, 1)
 
 # The same table as Unix seconds (UTC) of each step, for integer look-ups.
 _STEP_UNIX_S = np.array(
@@ -208,6 +217,12 @@ def _week_start(gps_week: int) -> _dt.datetime:
     if int(gps_week) != gps_week or gps_week < 0:
         raise ValueError(f"gps_week: expected a non-negative integer, got {gps_week!r}")
     return _GPS_EPOCH_DATE + _dt.timedelta(weeks=int(gps_week))
+
+
+def gps_week_dates(gps_week: int) -> tuple[_dt.date, _dt.date]:
+    """First and last calendar day (GPS time scale) of a GPS week."""
+    start = _week_start(gps_week).date()
+    return start, start + _dt.timedelta(days=6)
 
 
 def gps_week_start_iso(gps_week: int) -> str:

@@ -26,7 +26,7 @@ from typing import Any
 
 import numpy as np
 import yaml
-from jsonschema import Draft202012Validator
+from jsonschema import Draft202012Validator, ValidationError, validators
 from scipy.spatial.transform import Rotation
 
 from pipeline.calibration import Camera, Laser, Reflector, SideCalibration
@@ -35,7 +35,7 @@ from pipeline.timebase import gps_week_start_iso, leap_seconds_for
 
 __all__ = [
     "FlightConfig", "SideTopics", "RadarConfig", "ProcessingConfig",
-    "load_flight", "check_flight", "flight_from_dict",
+    "load_flight", "check_flight", "flight_from_dict", "config_dir", "read_yaml", "check_flight_id",
     "load_calibration", "check_calibration", "calibration_from_dict", "dump_calibration",
     "SCHEMA_DIR", "UNIT_TOL",
 ]
@@ -45,6 +45,9 @@ SCHEMA_DIR = Path(__file__).resolve().parent.parent / "schemas"
 UNIT_TOL = 1e-6
 #: LEDs count as collinear when twice the triangle area / (longest side)^2 is below this.
 COLLINEAR_TOL = 1e-3
+
+#: Largest integer magnitude in a config: exactly representable as a float64 (2**53).
+MAX_INT = 2**53
 
 Problem = tuple[str, Any, str]  # (key path, value, message)
 
@@ -81,6 +84,46 @@ def _construct_mapping(loader, node, deep=False):
 _Loader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG, _construct_mapping)
 
 
+#: Largest number of YAML nodes a config may expand to, aliases counted at every use. A flight
+#: config has about 50, a calibration about 150; an "alias bomb" (anchors of anchors) of 1 kB
+#: expands to billions, which every walk of the tree (schema, checks, Snakemake) would visit.
+MAX_YAML_NODES = 10_000
+
+
+def _check_expanded_size(path: Path, root) -> None:
+    """Refuse a YAML graph that expands to more than MAX_YAML_NODES nodes, or is recursive.
+
+    Counted on the composed node graph (each node once, memoised), before anything is built.
+    """
+    size: dict[int, int] = {}
+    active: set[int] = set()
+
+    def count(node) -> int:
+        k = id(node)
+        if k in size:
+            return size[k]
+        if k in active:
+            m = node.start_mark
+            raise InputError(path, f"line {m.line + 1} column {m.column + 1}", None,
+                             "recursive YAML alias (a node that contains itself)")
+        active.add(k)
+        n = 1
+        if isinstance(node, yaml.SequenceNode):
+            n += sum(count(c) for c in node.value)
+        elif isinstance(node, yaml.MappingNode):
+            n += sum(count(a) + count(b) for a, b in node.value)
+        active.discard(k)
+        size[k] = n
+        if n > MAX_YAML_NODES:
+            m = node.start_mark
+            raise InputError(path, f"line {m.line + 1} column {m.column + 1}", f"{n} nodes",
+                             f"the YAML expands to more than {MAX_YAML_NODES} nodes through "
+                             "aliases (an alias bomb?)", "write the values out, without nested aliases")
+        return n
+
+    count(root)
+
+
 def _read_yaml(path: Path, what: str) -> tuple[Any, list[Problem]]:
     if not path.is_file():
         raise InputError(path, "file", str(path), f"{what} file does not exist")
@@ -91,15 +134,29 @@ def _read_yaml(path: Path, what: str) -> tuple[Any, list[Problem]]:
     loader = _Loader(text)
     loader.duplicates = []
     try:
-        data = loader.get_single_data()
+        node = loader.get_single_node()
+        if node is not None:
+            _check_expanded_size(path, node)
+        data = loader.construct_document(node) if node is not None else None
     except yaml.YAMLError as err:
         mark = getattr(err, "problem_mark", None)
         where = f"line {mark.line + 1} column {mark.column + 1}" if mark else "file"
         raise InputError(path, where, None, f"YAML syntax error: {err}") from None
+    except RecursionError:
+        raise InputError(path, "file", None, "YAML nested too deeply") from None
     finally:
         loader.dispose()
     problems = [(str(k), k, f"duplicate key (line {line})") for k, line in loader.duplicates]
     return data, problems
+
+
+def read_yaml(path, what: str = "YAML") -> Any:
+    """A YAML file read with the project's loader (YAML 1.2 floats, duplicate keys and
+    alias bombs refused); raises `InputError`."""
+    d, probs = _read_yaml(Path(path), what)
+    if probs:
+        _raise(path, probs)
+    return d
 
 
 # --------------------------------------------------------------------------- schema
@@ -129,9 +186,21 @@ def _fmt_path(parts) -> str:
     return out or "<root>"
 
 
+def _full_pattern(validator, pattern, instance, schema):
+    """``pattern`` matching the whole string: JSON Schema's ``^...$`` under Python's `re`
+    lets ``$`` match before a trailing newline (``"short\\n"``)."""
+    if isinstance(instance, str) and not re.fullmatch(pattern.removeprefix("^").removesuffix("$"),
+                                                       instance):
+        yield ValidationError(f"{instance!r} does not match {pattern!r}")
+
+
+#: Draft 2020-12 with whole-string patterns (every ``pattern`` of both schemas).
+_Validator = validators.extend(Draft202012Validator, {"pattern": _full_pattern})
+
+
 def _schema_problems(data: Any, schema: dict) -> list[Problem]:
     probs: list[Problem] = []
-    for err in Draft202012Validator(schema).iter_errors(data):
+    for err in _Validator(schema).iter_errors(data):
         parts = list(err.absolute_path)
         if err.validator == "required" and isinstance(err.instance, dict):
             for key in err.validator_value:
@@ -158,6 +227,8 @@ def _finite_problems(data: Any, parts=()) -> list[Problem]:
             probs += _finite_problems(v, parts + (i,))
     elif isinstance(data, float) and not math.isfinite(data):
         probs.append((_fmt_path(parts), data, "number is not finite"))
+    elif isinstance(data, int) and not isinstance(data, bool) and abs(data) > MAX_INT:
+        probs.append((_fmt_path(parts), data, f"integer larger than {MAX_INT} in magnitude"))
     return probs
 
 
@@ -237,6 +308,7 @@ class ProcessingConfig:
     track_reset_s: float
     pos_max_gap_s: float
     range_max_gap_s: float
+    leap_seconds_override: bool = False
 
 
 @dataclass(frozen=True)
@@ -289,10 +361,74 @@ def _abs(base: Path, p: str) -> Path:
     return Path(os.path.abspath(base / p))
 
 
-def _flight_problems(d: Any, base_dir: Path) -> list[Problem]:
+def _leap_problems(d: dict) -> list[Problem]:
+    """``leap_seconds`` against the table for the GPS week (issue 13: one off is a silent
+    error of a whole second between the cameras and the POS).
+
+    Accepted: a value the table gives somewhere in the week (or the day after it: flights
+    may cross the week's end); any value when the week reaches past
+    `pipeline.timebase.LEAP_SECONDS_KNOWN_UNTIL` (the table may not know a newer leap
+    second yet); any value with ``processing.leap_seconds_override: true``.
+    """
+    import datetime as dt
+
+    from pipeline.timebase import LEAP_SECONDS_KNOWN_UNTIL, gps_week_dates, leap_seconds_for
+
+    leap, week = d.get("leap_seconds"), d.get("gps_week")
+    if not all(isinstance(v, int) and not isinstance(v, bool) for v in (leap, week)):
+        return []
+    if not 0 <= week <= 9999 or _get(d, "processing", "leap_seconds_override") is True:
+        return []
+    first, last = gps_week_dates(week)
+    last += dt.timedelta(days=1)
+    if last >= LEAP_SECONDS_KNOWN_UNTIL:
+        return []
+    table = sorted({leap_seconds_for(first), leap_seconds_for(last)})
+    if leap in table:
+        return []
+    return [("leap_seconds", leap,
+             f"GPS-UTC in GPS week {week} ({first} to {last}) is "
+             f"{' or '.join(map(str, table))} s by the table in pipeline/timebase.py "
+             "(fix: remove leap_seconds to use the table, or, if the table is wrong, set "
+             "processing.leap_seconds_override: true)")]
+
+
+def _output_problems(d: dict, base_dir: Path, repo_root: Path) -> list[Problem]:
+    """``output_dir`` must not lie inside an input folder (a ROS 2 bag: its files are the
+    inputs, so the run's own files would become inputs of the run), and no input may lie
+    where the run writes (``work/``, ``logs/``, ``benchmarks/``, ``report/``, the products)."""
+    out = d.get("output_dir")
+    if not (isinstance(out, str) and out):
+        return []
+    out_real = Path(os.path.realpath(repo_root / out))
+    inputs = [("bags", b) for b in d.get("bags", []) if isinstance(b, str) and b] \
+        if isinstance(d.get("bags"), list) else []
+    inputs += [(k, d[k]) for k in ("sbet", "pulses", "calibration") if isinstance(d.get(k), str) and d[k]]
+    written = [out_real / n for n in OUTPUT_NAMES]
+    probs = []
+    for key, v in inputs:
+        p = Path(os.path.realpath(base_dir / v))
+        if p.is_dir() and (out_real == p or p in out_real.parents):
+            probs.append(("output_dir", out, f"is inside the input folder {p} ({key} = {v!r}): "
+                          "the run's own files would become its inputs (fix: choose an output_dir "
+                          "outside every bag folder)"))
+        for w in written:
+            if p == w or w in p.parents:
+                probs.append(("output_dir", out, f"the run writes {w}, where the input {key} = {v!r} "
+                              "is (fix: move the input or choose another output_dir)"))
+    return probs
+
+
+#: What a run writes directly inside output_dir (folders and files).
+OUTPUT_NAMES = ("work", "logs", "benchmarks", "report", "baseline.h5", "trajectories.h5")
+
+
+def _flight_problems(d: Any, base_dir: Path, repo_root=None) -> list[Problem]:
     probs = _schema_problems(d, _schema("flight.schema.json")) + _finite_problems(d)
     if not isinstance(d, dict):
         return probs
+    probs += _leap_problems(d)
+    probs += _output_problems(d, base_dir, Path.cwd() if repo_root is None else Path(repo_root))
     for key, kind in (("sbet", "file"), ("pulses", "file"), ("calibration", "file")):
         v = d.get(key)
         if isinstance(v, str) and v:
@@ -325,13 +461,31 @@ def _flight_problems(d: Any, base_dir: Path) -> list[Problem]:
     return _sort_unique(probs)
 
 
-def check_flight(path) -> list[str]:
+def config_dir(path) -> Path:
+    """The directory relative input paths are relative to: that of the flight config file,
+    of its target when the config is reached through a symbolic link (the same folder for
+    `validate`, `run` and Snakemake, which is given the resolved path)."""
+    return Path(os.path.realpath(path)).parent
+
+
+def check_flight_id(value, file) -> None:
+    """Raise `InputError` unless ``value`` is a flight_id of the schema (it names folders:
+    ``outputs/<flight_id>`` of the demo and the simulator)."""
+    probs = _schema_problems(value, _schema("flight.schema.json")["properties"]["flight_id"])
+    if probs:
+        raise InputError(file, "flight_id", value, probs[0][2],
+                         "use letters, digits, '.', '_' and '-' only (a single folder name)")
+
+
+def check_flight(path, repo_root=None) -> list[str]:
     """All problems of a flight config file, as messages; empty when it is valid.
 
     Parameters
     ----------
     path : str or path-like
         Flight config YAML.
+    repo_root : path-like, optional
+        Directory a relative ``output_dir`` is relative to; default the current directory.
 
     Returns
     -------
@@ -343,7 +497,7 @@ def check_flight(path) -> list[str]:
         d, probs = _read_yaml(path, "flight config")
     except InputError as err:
         return [str(err)]
-    return _format(path, probs + _flight_problems(d, path.parent))
+    return _format(path, probs + _flight_problems(d, config_dir(path), repo_root))
 
 
 def flight_from_dict(d: dict, *, file="<flight config>", base_dir=".",
@@ -368,12 +522,12 @@ def flight_from_dict(d: dict, *, file="<flight config>", base_dir=".",
         Listing every problem (see module docstring).
     """
     base_dir = Path(base_dir)
-    probs = _flight_problems(d, base_dir)
+    probs = _flight_problems(d, base_dir, repo_root)
     if probs:
         _raise(file, probs)
     schema = _schema("flight.schema.json")
     proc_schema = schema["properties"]["processing"]["properties"]
-    proc = {k: s["default"] for k, s in proc_schema.items()}
+    proc = {k: s["default"] for k, s in proc_schema.items() if "default" in s}
     proc.update(d.get("processing", {}))
     raw = dict(d)
     raw["processing"] = proc
@@ -403,7 +557,8 @@ def flight_from_dict(d: dict, *, file="<flight config>", base_dir=".",
                                     centroid_window_px=int(proc["centroid_window_px"]),
                                     track_reset_s=float(proc["track_reset_s"]),
                                     pos_max_gap_s=float(proc["pos_max_gap_s"]),
-                                    range_max_gap_s=float(proc["range_max_gap_s"])),
+                                    range_max_gap_s=float(proc["range_max_gap_s"]),
+                                    leap_seconds_override=proc.get("leap_seconds_override") is True),
         raw=raw,
     )
 
@@ -432,8 +587,8 @@ def load_flight(path, *, repo_root=None) -> FlightConfig:
     path = Path(path)
     d, probs = _read_yaml(path, "flight config")
     if probs:
-        _raise(path, probs + _flight_problems(d, path.parent))
-    return flight_from_dict(d, file=path, base_dir=path.parent, repo_root=repo_root)
+        _raise(path, probs + _flight_problems(d, config_dir(path), repo_root))
+    return flight_from_dict(d, file=path, base_dir=config_dir(path), repo_root=repo_root)
 
 
 # --------------------------------------------------------------------------- calibration
@@ -445,6 +600,52 @@ def _unit_problem(v, key, what) -> list[Problem]:
     if abs(n - 1.0) > UNIT_TOL:
         return [(key, v, f"{what} has norm {n!r}, must be 1 within {UNIT_TOL}")]
     return []
+
+
+def _radial_fold(k1: float, k2: float, k3: float, rho: float) -> float | None:
+    """Where the radial distortion ``r (1 + k1 r^2 + k2 r^4 + k3 r^6)`` stops increasing
+    before it reaches the normalised radius ``rho`` (an image corner), or None (one to one)."""
+    r = np.linspace(0.0, 4.0 * rho, 4001)
+    rd = r * (1 + k1 * r**2 + k2 * r**4 + k3 * r**6)
+    reach = np.flatnonzero(rd >= rho)
+    fold = np.flatnonzero(np.diff(rd) <= 0)
+    stop = reach[0] if reach.size else r.size
+    return float(r[fold[0]]) if fold.size and fold[0] < stop else (
+        None if reach.size else float(r[-1]))
+
+
+def _intrinsics_problems(cam: Any, side: str) -> list[Problem]:
+    """Principal point inside the image; a distortion that maps the image one to one.
+
+    Without these a wrong ``cx`` or ``k1`` surfaces only in a job, as frames that match no
+    pose (reported against the laser beam)."""
+    if not isinstance(cam, dict):
+        return []
+    num = {k: cam.get(k) for k in ("width", "height", "fx", "fy", "cx", "cy")}
+    if not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+               for v in num.values()) or min(num["width"], num["height"], num["fx"], num["fy"]) <= 0:
+        return []  # the schema reports these
+    probs: list[Problem] = []
+    for c, size in (("cx", "width"), ("cy", "height")):
+        if not -0.5 <= num[c] <= num[size] - 0.5:
+            probs.append((f"{side}.camera.{c}", num[c], f"principal point outside the image "
+                          f"[-0.5, {size} - 0.5 = {num[size] - 0.5}] px"))
+    dist = _num_array(cam.get("distortion"), (5,))
+    if dist is not None and np.all(np.isfinite(dist)) and not probs:
+        k1, k2, p1, p2, k3 = dist
+        du = max(num["cx"] + 0.5, num["width"] - 0.5 - num["cx"]) / num["fx"]
+        dv = max(num["cy"] + 0.5, num["height"] - 0.5 - num["cy"]) / num["fy"]
+        rho = math.hypot(du, dv)
+        r = _radial_fold(k1, k2, k3, rho)
+        if r is not None:
+            probs.append((f"{side}.camera.distortion", dist.tolist(),
+                          f"the radial distortion folds back at normalised radius {r:.4g}, inside "
+                          f"the image (corner at {rho:.4g}): not a lens model (k1, k2, k3 wrong?)"))
+        elif max(abs(p1), abs(p2)) * rho > 0.1:
+            probs.append((f"{side}.camera.distortion", dist.tolist(),
+                          "tangential distortion p1, p2 displaces the image corners by more than "
+                          "10 % of their radius: not a lens model"))
+    return probs
 
 
 def _calibration_problems(d: Any) -> list[Problem]:
@@ -461,6 +662,7 @@ def _calibration_problems(d: Any) -> list[Problem]:
             v = _num_array(_get(d, side, *keys), (3,))
             if v is not None and np.all(np.isfinite(v)):
                 probs += _unit_problem(v.tolist(), _fmt_path((side,) + keys), what)
+        probs += _intrinsics_problems(_get(d, side, "camera"), side)
         leds = _num_array(_get(d, side, "target", "leds"), (3, 3))
         if leds is not None and np.all(np.isfinite(leds)):
             a, b, c = leds
