@@ -987,7 +987,10 @@ def _layout(fig, left=0.08, right=0.97, top=0.94, bottom=0.08, hspace=0.4, wspac
 
 
 def _save(fig, path: Path):
-    fig.savefig(path, dpi=90, metadata={"Software": None})
+    from pipeline.io.files import open_write
+
+    with open_write(path, "wb") as f:
+        fig.savefig(f, format="png", dpi=90, metadata={"Software": None})
     import matplotlib.pyplot as plt
     plt.close(fig)
 
@@ -1423,6 +1426,8 @@ def write_report(output_dir, truth_path=None) -> Path:
     matplotlib.use("Agg", force=True)
     import matplotlib.pyplot as plt
 
+    from pipeline.io.files import write_text
+
     output_dir = Path(output_dir)
     ld = _load(output_dir, truth_path, plots=True)
     s = _summary_from(ld)
@@ -1439,7 +1444,7 @@ def write_report(output_dir, truth_path=None) -> Path:
         for name, make in makers:
             _save(make(c, plt), rep / name)
             figs.append((name, *_TEXT[name]))
-    (rep / "summary.json").write_text(json.dumps(s, indent=2, sort_keys=True, default=float) + "\n")
+    write_text(rep / "summary.json", json.dumps(s, indent=2, sort_keys=True, default=float) + "\n")
     index = rep / "index.html"
-    index.write_text(_html(s, ld, figs), encoding="utf-8")
+    write_text(index, _html(s, ld, figs))
     return index

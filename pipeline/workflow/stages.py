@@ -31,6 +31,7 @@ from pipeline.measure import FrameTable, measure_segment, nominal_pose, solve_se
 from pipeline.products import AntennaTrack, PosInterpolator, baseline_blocks, pos_epochs, trajectories_at
 from pipeline.resection import PoseStatus, UNUSABLE
 from pipeline.timebase import unix_ns_to_gps_s
+from pipeline.io.files import open_write, write_text
 from pipeline.workflow.plan import Plan, bag_span_ns, from_params
 
 log = logging.getLogger("pipeline")
@@ -342,7 +343,7 @@ def hash_inputs(plan: Plan, out_path) -> None:
     log.info("hashed %d files, %.2f GB in %.1f s; %d MCAP chunk checksums verified", len(files),
              total / 1e9, time.monotonic() - t0, n_crc)
     tmp = Path(out_path).with_suffix(".tmp")
-    tmp.write_text(json.dumps(out, sort_keys=True, indent=1))
+    write_text(tmp, json.dumps(out, sort_keys=True, indent=1))
     tmp.replace(out_path)
 
 
@@ -428,7 +429,7 @@ def write_products_stage(plan: Plan, ant1, ant2, baseline_path, trajectories_pat
 
 def run(smk, stage: str) -> None:
     """Entry point of the Snakemake scripts: logging to the rule's log, then the stage."""
-    handlers = [logging.FileHandler(smk.log[0], mode="w"), logging.StreamHandler(sys.stderr)]
+    handlers = [logging.StreamHandler(open_write(smk.log[0])), logging.StreamHandler(sys.stderr)]
     logging.basicConfig(level=logging.INFO, handlers=handlers, force=True,
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     plan = from_params(smk.params["plan"])

@@ -1,4 +1,6 @@
 # Validate the flight config once, up front, and plan the chunks.
+import os
+import socket
 import sys
 from pathlib import Path
 
@@ -15,8 +17,10 @@ def _flight_config_path():
     return files[-1].resolve()
 
 
+# The flight file is read again with the project's loader (YAML 1.2 floats, duplicate keys,
+# alias bombs); Snakemake's `config` must hold the same (no --config overrides).
 try:
-    PLAN = plan.make_plan(dict(config), _flight_config_path())
+    PLAN = plan.plan_from_file(_flight_config_path(), dict(config))
 except InputError as err:
     raise WorkflowError(f"invalid flight: {err}")
 
@@ -26,3 +30,14 @@ WORK = OUT / "work"
 SIDES = ["ant1", "ant2"]
 CHUNKS = list(range(len(PLAN.chunks)))
 INPUTS = PLAN.input_files
+
+
+onstart:
+    # one output_dir, one run at a time, whatever the checkout (pipeline.workflow.plan.lock_output_dir);
+    # not in dry runs, nor in the jobs (spawned with --no-hooks)
+    try:
+        plan.lock_output_dir(FLIGHT, FLIGHT.config_path,
+                             f"pid {os.getpid()} on {socket.gethostname()}, checkout {workflow.basedir}, "
+                             f"flight config {FLIGHT.config_path}")
+    except InputError as err:
+        raise WorkflowError(f"invalid flight: {err}")
