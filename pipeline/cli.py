@@ -47,12 +47,20 @@ def snakemake_cmd(flight, cores, extra=()) -> list[str]:
 
 
 def cmd_run(args) -> int:
-    from pipeline.errors import InputError
     from pipeline.io.config import check_flight
+    from pipeline.workflow.plan import output_dir_busy, plan_from_file
 
-    problems = check_flight(args.flight)
+    problems = check_flight(args.flight, repo_root=REPO)
     if problems:
         print("\n".join(problems), file=sys.stderr)
+        return EXIT_INPUT
+    # the checks Snakemake makes while it parses (calibration, output_dir, bags, topics), here
+    # too, so that they exit 2; InputError -> exit 2 in main
+    flight = plan_from_file(Path(args.flight).resolve(), repo_root=REPO).flight
+    holder = output_dir_busy(flight.output_dir)
+    if holder:
+        print(f"error: {args.flight}: output_dir = {flight.raw['output_dir']!r}: another run is "
+              f"using this output_dir ({holder})", file=sys.stderr)
         return EXIT_INPUT
     cores = "all" if args.cores in (None, "all") else str(args.cores)
     extra = []
@@ -61,9 +69,7 @@ def cmd_run(args) -> int:
     rc = subprocess.call(snakemake_cmd(args.flight, cores, extra), cwd=REPO)
     if rc != 0:
         return EXIT_FAILED
-    from pipeline.io.config import load_flight
-
-    out = load_flight(args.flight, repo_root=REPO).output_dir
+    out = flight.output_dir
     from pipeline.report import format_summary, summary
 
     print(format_summary(summary(out)))  # the DAG's write_report rule wrote the report
@@ -107,7 +113,7 @@ def cmd_inspect(args) -> int:
 def cmd_validate(args) -> int:
     from pipeline.validate import errors_in, validate
 
-    msgs = validate(args.flight)
+    msgs = validate(args.flight, repo_root=REPO)
     for m in msgs:
         print(m)
     n_err = len(errors_in(msgs))
@@ -119,7 +125,7 @@ def cmd_demo(args) -> int:
     from pipeline.evaluate import compare, format_report
     from pipeline.sim.flight import load_scenario, simulate
 
-    sc = load_scenario(args.scenario)
+    sc = load_scenario(args.scenario)  # flight_id checked there: a single path component
     simdir = REPO / "outputs" / sc["flight_id"] / "sim"
     out = Path("outputs") / sc["flight_id"]
     if not (simdir / "truth.h5").exists() or args.resimulate:
@@ -130,10 +136,37 @@ def cmd_demo(args) -> int:
     if rc:
         return EXIT_FAILED
     stats = compare(REPO / out / "baseline.h5", simdir / "truth.h5")
-    (REPO / out / "accuracy.json").write_text(json.dumps(stats, indent=2, sort_keys=True) + "\n")
+    from pipeline.io.files import write_text
+
+    write_text(REPO / out / "accuracy.json", json.dumps(stats, indent=2, sort_keys=True) + "\n")
     print(f"\nAccuracy of {REPO / out / 'baseline.h5'} against the simulator's truth:")
     print(format_report(stats))
     return _report_and_summary(REPO / out, simdir / "truth.h5")
+
+
+def _cores(value: str) -> str:
+    """``--cores``: ``all`` or a positive integer (else a usage error, exit 3)."""
+    if value == "all" or (value.isdigit() and int(value) >= 1):
+        return value
+    raise argparse.ArgumentTypeError(f"{value!r}: expected a positive integer or 'all'")
+
+
+def _int_in(lo: int, hi: int):
+    def parse(value: str) -> int:
+        try:
+            v = int(value)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{value!r}: expected an integer") from None
+        if not lo <= v <= hi:
+            raise argparse.ArgumentTypeError(f"{value!r}: expected {lo} to {hi}")
+        return v
+    return parse
+
+
+def _directory(value: str) -> str:
+    if not Path(value).is_dir():
+        raise argparse.ArgumentTypeError(f"{value!r}: not a directory")
+    return value
 
 
 class _Parser(argparse.ArgumentParser):
@@ -152,8 +185,9 @@ def main(argv=None) -> int:
     sub = ap.add_subparsers(dest="cmd", required=True, parser_class=_Parser)
     p = sub.add_parser("run", help="process a flight (the Snakemake DAG)")
     p.add_argument("flight", help="flight config YAML (ICD section 4)")
-    p.add_argument("--cores", default="all", help="cores to use (default: all)")
-    p.add_argument("--profile", help="Snakemake workflow profile directory (e.g. profiles/slurm)")
+    p.add_argument("--cores", default="all", type=_cores, help="cores to use (default: all)")
+    p.add_argument("--profile", type=_directory,
+                   help="Snakemake workflow profile directory (e.g. profiles/slurm)")
     p.set_defaults(func=cmd_run)
     p = sub.add_parser("simulate", help="simulate a flight with its truth")
     p.add_argument("scenario", help="scenario YAML (docs/simulator.md)")
@@ -162,7 +196,7 @@ def main(argv=None) -> int:
     p.set_defaults(func=cmd_simulate)
     p = sub.add_parser("demo", help="simulate the demo flight, process it, print the accuracy")
     p.add_argument("--scenario", default=str(REPO / "config" / "demo.yaml"))
-    p.add_argument("--cores", default="all")
+    p.add_argument("--cores", default="all", type=_cores)
     p.add_argument("--resimulate", action="store_true", help="simulate again even if present")
     p.set_defaults(func=cmd_demo)
     p = sub.add_parser("validate", help="check every input of a flight and list all problems")
@@ -171,8 +205,8 @@ def main(argv=None) -> int:
     p = sub.add_parser("inspect", help="topics, counts, rates, time spans and gaps of a recording")
     p.add_argument("bags", nargs="+", help="ROS 1 .bag files or ROS 2 bag folders (parts of one recording)")
     p.add_argument("--json", action="store_true", help="print JSON instead of text")
-    p.add_argument("--gps-week", type=int, help="GPS week for the seconds of week (default: from the stamps)")
-    p.add_argument("--leap-seconds", type=int, help="GPS-UTC, s (default: from the table)")
+    p.add_argument("--gps-week", type=_int_in(0, 9999), help="GPS week for the seconds of week (default: from the stamps)")
+    p.add_argument("--leap-seconds", type=_int_in(0, 100), help="GPS-UTC, s (default: from the table)")
     p.set_defaults(func=cmd_inspect)
     p = sub.add_parser("report", help="write OUTPUT_DIR/report/index.html for a processed flight")
     p.add_argument("output_dir", help="the flight's output_dir (holds baseline.h5)")

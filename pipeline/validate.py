@@ -14,7 +14,11 @@ Checks
 - bags: readable; each configured topic present, with messages and of the ICD type
   (image: ``sensor_msgs/msg/Image`` or ``CompressedImage``; range: ``sensor_msgs/msg/Range``);
   the first image of each image topic decodes and has the calibration's width x height;
-- warnings: configured leap seconds differ from the table; range readings invalid;
+- run checks: output_dir writable, no symbolic link where the run writes
+  (`pipeline.workflow.plan`); a configured leap_seconds that differs from the table at the
+  first stamp is an error, as in the run (unless ``processing.leap_seconds_override``);
+- warnings: configured leap seconds differ from the table (overridden, or past the
+  table's known range); output_dir in use by another run; range readings invalid;
   stamps more than `pipeline.io.bags.RECEIVE_MARGIN_NS` from the receive time; pulses
   outside the SBET span or in SBET gaps wider than ``processing.pos_max_gap_s``; pulses
   outside each camera's span (time offsets applied).
@@ -58,7 +62,9 @@ def _lenient_paths(path: Path) -> dict:
         return {}
     if not isinstance(d, dict):
         return {}
-    base = path.parent
+    from pipeline.io.config import config_dir
+
+    base = config_dir(path)
     out = {}
     for k in ("sbet", "pulses", "calibration"):
         if isinstance(d.get(k), str):
@@ -92,10 +98,11 @@ def _stamps_and_first(reader, conns, is2):
     return np.array(st, np.int64), np.array(rv, np.int64), first
 
 
-def _check_bags(msgs, bags, topics, calib, gps_week, leap) -> dict:
+def _check_bags(msgs, bags, topics, calib, gps_week, leap, flight=None) -> dict:
     """Bag checks; returns ``{side: t_gps_s of the images}`` where they could be read."""
     from pipeline.io.bags import RECEIVE_MARGIN_NS, _open, decode_image, read_ranges
     from pipeline.timebase import leap_seconds_for, unix_ns_to_gps_s
+    from pipeline.workflow import plan
 
     spans = {}
     label = ", ".join(str(b) for b in bags)
@@ -143,9 +150,13 @@ def _check_bags(msgs, bags, topics, calib, gps_week, leap) -> dict:
                     checked_leap = True
                     try:
                         table = leap_seconds_for(int(st.min()))
+                        if table != leap and flight is not None:  # the run's own check
+                            plan.check_leap_at(flight, flight.config_path, int(st.min()))
                         if table != leap:
                             _warn(msgs, f"leap_seconds = {leap}, but GPS-UTC at the first stamp of "
                                         f"{topic} is {table} s by the table")
+                    except InputError as err:
+                        _err(msgs, str(err))
                     except (ValueError, TypeError) as err:
                         _err(msgs, f"{label}: {topic}: first stamp {int(st.min())} ns: {err}")
                 if kind == "image":
@@ -210,7 +221,7 @@ def _coverage(msgs, t_pulse, sbet, spans, pos_max_gap_s):
                         f"[{t.min():.6f}, {t.max():.6f}] s (they will be invalid)")
 
 
-def validate(flight_path) -> list[str]:
+def validate(flight_path, repo_root=None) -> list[str]:
     """All problems of a flight's inputs, errors and warnings, in one list.
 
     Parameters
@@ -229,14 +240,26 @@ def validate(flight_path) -> list[str]:
     from pipeline.io.pulses import read_pulses
     from pipeline.io.sbet import read_sbet
 
+    from pipeline.workflow.plan import check_output_dir, check_output_links, output_dir_busy
+
     path = Path(flight_path)
     msgs: list[str] = []
-    probs = check_flight(path)
+    probs = check_flight(path, repo_root=repo_root)
     for p in probs:
         _err(msgs, p)
     pos_max_gap_s = None
+    fl = None
     if not probs:
-        fl = load_flight(path)
+        fl = load_flight(path, repo_root=repo_root)
+        for check in (check_output_dir, check_output_links):
+            try:
+                check(fl, path)
+            except InputError as err:
+                _err(msgs, str(err))
+        holder = output_dir_busy(fl.output_dir)
+        if holder:
+            _warn(msgs, f"{path}: output_dir = {fl.raw['output_dir']!r}: another run is using this "
+                        f"output_dir now ({holder})")
         inputs = {"sbet": fl.sbet, "pulses": fl.pulses, "calibration": fl.calibration,
                   "bags": list(fl.bags),
                   "topics": {s: {"image": t.image, "range": t.range} for s, t in fl.topics.items()},
@@ -266,7 +289,7 @@ def validate(flight_path) -> list[str]:
     spans = {}
     if inputs.get("bags") and all(b.exists() for b in inputs["bags"]):
         spans = _check_bags(msgs, inputs["bags"], inputs.get("topics", {}), calib,
-                            inputs.get("gps_week"), inputs.get("leap_seconds"))
+                            inputs.get("gps_week"), inputs.get("leap_seconds"), fl)
     if t_pulse is not None:
         _coverage(msgs, t_pulse, sbet, spans, pos_max_gap_s)
     return msgs

@@ -25,7 +25,7 @@ from pipeline.frames import R_ned_body
 from pipeline.io.h5 import write_h5
 from pipeline.io.pulses import write_pulses
 from pipeline.io.sbet import write_sbet
-from pipeline.io.config import dump_calibration
+from pipeline.io.config import check_flight_id, dump_calibration
 from pipeline.render import PAPER_LIKE, render_spots
 from pipeline.sim.kinematics import Aircraft, Mode, Wing, R_ecef_body
 from pipeline.timebase import GPS_EPOCH_UNIX_S, SECONDS_PER_WEEK, gps_s_to_unix_ns, leap_seconds_for
@@ -106,7 +106,9 @@ def load_scenario(path) -> dict:
     for k in over:
         if k not in DEFAULTS:
             raise InputError(path, k, over[k], "unknown scenario key", f"use one of {sorted(DEFAULTS)}")
-    return merge(DEFAULTS, over)
+    sc = merge(DEFAULTS, over)
+    check_flight_id(sc["flight_id"], path)  # it names folders (outputs/<flight_id>)
+    return sc
 
 
 @dataclass
@@ -180,6 +182,28 @@ def _grid(t0, t1, rate_hz, phase_s, jitter_s, rng):
     return t[(t >= t0) & (t <= t1)]
 
 
+#: Written first into a simulation's folder: marks it as the simulator's (with truth.h5).
+SIM_MARKER = ".insar-simulation"
+
+
+def check_sim_outdir(outdir) -> None:
+    """``simulate`` writes into a new or empty folder, or over an earlier simulation (it has
+    SIM_MARKER or the simulator's ``truth.h5``), never over a real flight's files."""
+    from pipeline.errors import InputError
+
+    outdir = Path(outdir)
+    if outdir.exists() and not outdir.is_dir():
+        raise InputError(outdir, "OUTDIR", str(outdir), "exists and is not a folder",
+                         "choose a new or empty folder")
+    if outdir.is_dir() and any(outdir.iterdir()) and not (outdir / SIM_MARKER).is_file() \
+            and not (outdir / "truth.h5").is_file():
+        names = sorted(p.name for p in outdir.iterdir())
+        raise InputError(outdir, "OUTDIR", str(outdir), f"is not empty ({', '.join(names[:5])}"
+                         f"{', ...' if len(names) > 5 else ''}) and holds no simulation (no "
+                         f"{SIM_MARKER} nor truth.h5): simulating would overwrite flight.yaml, raw/ "
+                         "and truth.h5 there", "choose a new or empty folder")
+
+
 def simulate(sc: dict, outdir, *, output_dir=None, progress=None) -> Path:
     """Write a simulated flight under ``outdir``; return the path of its flight config.
 
@@ -189,8 +213,11 @@ def simulate(sc: dict, outdir, *, output_dir=None, progress=None) -> Path:
     from pipeline.io.bags import BagWriter  # rosbags is imported only when writing bags
 
     outdir = Path(outdir)
+    check_flight_id(sc["flight_id"], "<scenario>")
+    check_sim_outdir(outdir)
     raw = outdir / "raw"
     raw.mkdir(parents=True, exist_ok=True)
+    (outdir / SIM_MARKER).write_text("written by pipeline.sim.flight.simulate\n")
     rng = np.random.default_rng(int(sc["seed"]))
     start = dt.datetime.fromisoformat(sc["start_utc"]).replace(tzinfo=dt.timezone.utc)
     unix0_ns = int(round(start.timestamp())) * 1_000_000_000
