@@ -79,8 +79,11 @@ def _lenient_paths(path: Path) -> dict:
             if isinstance(s, dict):
                 t[side] = {k: s[k] for k in ("image", "range") if isinstance(s.get(k), str)}
         out["topics"] = t
-    for k in ("gps_week", "leap_seconds"):
-        if isinstance(d.get(k), int) and not isinstance(d.get(k), bool):
+    from pipeline.io.config import _schema, _schema_problems
+
+    props = _schema("flight.schema.json")["properties"]
+    for k in ("gps_week", "leap_seconds"):  # only values in range: they enter the time conversion
+        if k in d and not _schema_problems(d[k], props[k]):
             out[k] = d[k]
     return out
 

@@ -365,8 +365,9 @@ def _leap_problems(d: dict) -> list[Problem]:
     """``leap_seconds`` against the table for the GPS week (issue 13: one off is a silent
     error of a whole second between the cameras and the POS).
 
-    Accepted: a value the table gives somewhere in the week (or the day after it: flights
-    may cross the week's end); any value when the week reaches past
+    Accepted: a value the table gives somewhere in the week or the day before or after it
+    (GPS and UTC days differ by the leap seconds; flights may cross the week's end; the
+    recording's start is checked exactly by `pipeline.workflow.plan.check_leap_at`); any value when the week reaches past
     `pipeline.timebase.LEAP_SECONDS_KNOWN_UNTIL` (the table may not know a newer leap
     second yet); any value with ``processing.leap_seconds_override: true``.
     """
@@ -380,7 +381,7 @@ def _leap_problems(d: dict) -> list[Problem]:
     if not 0 <= week <= 9999 or _get(d, "processing", "leap_seconds_override") is True:
         return []
     first, last = gps_week_dates(week)
-    last += dt.timedelta(days=1)
+    first, last = first - dt.timedelta(days=1), last + dt.timedelta(days=1)
     if last >= LEAP_SECONDS_KNOWN_UNTIL:
         return []
     table = sorted({leap_seconds_for(first), leap_seconds_for(last)})
