@@ -31,6 +31,7 @@ from __future__ import annotations
 import datetime as _dt
 import html
 import json
+import os
 from pathlib import Path
 
 import numpy as np
@@ -1426,12 +1427,16 @@ def write_report(output_dir, truth_path=None) -> Path:
     matplotlib.use("Agg", force=True)
     import matplotlib.pyplot as plt
 
+    from pipeline.errors import InputError
     from pipeline.io.files import write_text
 
     output_dir = Path(output_dir)
     ld = _load(output_dir, truth_path, plots=True)
     s = _summary_from(ld)
     rep = output_dir / "report"
+    if rep.is_symlink():  # the figures would be written outside output_dir (pipeline.io.files)
+        raise InputError(rep, "report", os.readlink(rep), "the report folder is a symbolic link",
+                         "remove the link")
     rep.mkdir(parents=True, exist_ok=True)
     c = _Ctx(ld, rep)
     makers = [("baseline.png", _fig_baseline), ("height_error.png", _fig_height),

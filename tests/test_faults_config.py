@@ -401,3 +401,30 @@ def test_snakemake_reads_the_flight_file_with_the_projects_loader(fl, tmp_path):
     # --config overrides would be ignored by the re-read: refused
     proc = snakemake(flight, "--dry-run", "--config", "output_dir=/tmp/elsewhere")
     assert_parse_error(proc, out, "snakemake config = ['output_dir']", "differs from the flight config file")
+
+
+@pytest.mark.parametrize("path, value, words", [
+    (("camera", "centroid_sigma"), 1e-300, "is less than the minimum of 1e-06"),
+    (("lrf", "sigma"), 1e-300, "is less than the minimum of 1e-09"),
+    (("camera", "time_offset"), 1e9, "is greater than the maximum of 10"),
+    (("camera", "fx"), 1e300, "is greater than the maximum of 1000000.0"),
+    (("camera", "distortion"), [0.0, 0.0, 0.5, 0.0, 0.0], "tangential distortion"),
+])
+def test_calibration_numbers_are_bounded(fl, tmp_path, capsys, path, value, words):
+    cal = fl.calibration()
+    cal["ant2"][path[0]][path[1]] = value
+    flight = fl.variant(tmp_path, tmp_path / "out", calibration=cal)
+    assert_cli_error(capsys, flight, "calibration.yaml", f"ant2.{'.'.join(path)}", words,
+                     commands=("validate",))
+
+
+def test_report_refuses_a_linked_report_folder(fl, tmp_path, capsys):
+    import shutil
+
+    out = tmp_path / "out"
+    shutil.copytree(fl.out, out, ignore=shutil.ignore_patterns("report", "chunk_*.h5"))
+    (tmp_path / "elsewhere").mkdir()
+    (out / "report").symlink_to(tmp_path / "elsewhere")
+    rc, text = cli(capsys, "report", out)
+    assert rc == EXIT_INPUT and "the report folder is a symbolic link" in text
+    assert list((tmp_path / "elsewhere").iterdir()) == []

@@ -212,6 +212,8 @@ def _schema_problems(data: Any, schema: dict) -> list[Problem]:
                 if key not in allowed:
                     probs.append((_fmt_path(parts + [key]), err.instance[key],
                                   f"unknown key (allowed: {', '.join(allowed)})"))
+        elif err.validator == "not":
+            probs.append((_fmt_path(parts), err.instance, f"{err.instance!r} is not allowed"))
         else:
             probs.append((_fmt_path(parts), err.instance, err.message))
     return probs
@@ -642,7 +644,7 @@ def _intrinsics_problems(cam: Any, side: str) -> list[Problem]:
             probs.append((f"{side}.camera.distortion", dist.tolist(),
                           f"the radial distortion folds back at normalised radius {r:.4g}, inside "
                           f"the image (corner at {rho:.4g}): not a lens model (k1, k2, k3 wrong?)"))
-        elif max(abs(p1), abs(p2)) * rho > 0.1:
+        elif 3 * max(abs(p1), abs(p2)) * rho > 0.1:  # 2 p1 x y + p2 (r^2 + 2 x^2) <= 3 p r^2
             probs.append((f"{side}.camera.distortion", dist.tolist(),
                           "tangential distortion p1, p2 displaces the image corners by more than "
                           "10 % of their radius: not a lens model"))

@@ -119,8 +119,9 @@ def estimate_nominal(plan: Plan, side: str, ranges_path, out_path) -> None:
                              "have 3 or more spots and a valid range, none is consistent with the LED "
                              "layout, the camera and the laser beam / reflector plate (e.g. a beam nearly "
                              "parallel to the plate, or pointing off the target)",
-                             f"check {side}.lrf.origin, {side}.lrf.direction, {side}.target.leds and "
-                             f"{side}.target.reflector")
+                             f"check {side}.lrf.origin, {side}.lrf.direction, {side}.target.leds, "
+                             f"{side}.target.reflector and the camera model {side}.camera (fx, fy, "
+                             "cx, cy, distortion)")
     log.info("%s nominal pose: %s", side, json.dumps(info, sort_keys=True))
     if pose is None:
         log.warning("%s: no nominal pose (no frame with 3 LEDs and a range matched); segment starts "
