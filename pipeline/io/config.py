@@ -189,8 +189,7 @@ def _fmt_path(parts) -> str:
 def _full_pattern(validator, pattern, instance, schema):
     """``pattern`` matching the whole string: JSON Schema's ``^...$`` under Python's `re`
     lets ``$`` match before a trailing newline (``"short\\n"``)."""
-    if isinstance(instance, str) and not re.fullmatch(pattern.removeprefix("^").removesuffix("$"),
-                                                       instance):
+    if isinstance(instance, str) and not re.fullmatch(pattern, instance):
         yield ValidationError(f"{instance!r} does not match {pattern!r}")
 
 
