@@ -149,7 +149,11 @@ def output_dir_busy(output_dir) -> str | None:
         return None
     import fcntl
 
-    with open(path, "r+", encoding="utf-8") as f:
+    try:
+        f = open(path, encoding="utf-8")  # flock needs no write access
+    except OSError:
+        return None  # unreadable: the run itself will tell
+    with f:
         try:
             fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except OSError:
@@ -175,8 +179,13 @@ def lock_output_dir(flight, config_path, owner: str) -> None:
 
     out = Path(flight.output_dir)
     value = flight.raw.get("output_dir", str(out))
-    out.mkdir(parents=True, exist_ok=True)
-    fd = os.open(out / LOCK_NAME, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW | os.O_CLOEXEC, 0o644)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        fd = os.open(out / LOCK_NAME, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW | os.O_CLOEXEC, 0o644)
+    except OSError as err:
+        raise InputError(config_path, "output_dir", value, f"cannot open the run lock "
+                         f"{out / LOCK_NAME}: {err.strerror}", "fix its permissions, or choose "
+                         "another output_dir") from None
     f = os.fdopen(fd, "r+", encoding="utf-8")
     try:
         fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
