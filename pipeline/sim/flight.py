@@ -100,8 +100,11 @@ def merge(base: dict, over: dict) -> dict:
 def load_scenario(path) -> dict:
     """Scenario YAML merged onto :data:`DEFAULTS` (unknown top-level keys are an error)."""
     from pipeline.errors import InputError
-    with open(path, encoding="utf-8") as f:
-        over = yaml.safe_load(f) or {}
+    from pipeline.io.config import read_yaml
+
+    over = read_yaml(path, "scenario") or {}  # the project's loader: no alias bombs, duplicates
+    if not isinstance(over, dict):
+        raise InputError(path, "<root>", over, "a scenario is a mapping of keys")
     over = over.get("scenario", over)
     for k in over:
         if k not in DEFAULTS:
