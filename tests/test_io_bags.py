@@ -234,6 +234,7 @@ def test_measure_chunk_falls_back_to_two_passes(tmp_path, monkeypatch):
             topics = {"ant1": type("T", (), {"image": "/c"})}
             processing = type("P", (), {"track_reset_s": 1.0, "range_max_gap_s": 0.1})
         chunks = [(T0, T0 + 10 * DT)]
+        read_bags = ["b"]
 
     monkeypatch.setattr(stages, "load_calibration", lambda _: {"ant1": Cal()})
     monkeypatch.setattr(stages, "read_h5", lambda _: {})
