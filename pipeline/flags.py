@@ -14,6 +14,8 @@ class Flag(enum.IntFlag):
     ANT2_NO_MEASUREMENT = 1 << 1   # same for antenna 2
     POS_NO_DATA = 1 << 2           # outside the SBET span or inside an SBET gap
     OUTSIDE_MEASURED_SPAN = 1 << 3  # before the first / after the last measurement of any input
+    ANT1_NO_TRAJECTORY = 1 << 4    # measured, but the antenna-1 orbit of trajectories.h5 cannot be interpolated here
+    ANT2_NO_TRAJECTORY = 1 << 5    # same for antenna 2
     ANT1_RANGE_NOT_USED = 1 << 8   # nearest antenna-1 frame: range missing/invalid/outlier, image-only pose
     ANT2_RANGE_NOT_USED = 1 << 9
     ANT1_AMBIGUOUS = 1 << 10       # nearest antenna-1 frame: two P3P roots fit the data equally well
@@ -24,13 +26,16 @@ class Flag(enum.IntFlag):
     ANT2_SATURATED = 1 << 15
 
 
-INVALIDATING = Flag.ANT1_NO_MEASUREMENT | Flag.ANT2_NO_MEASUREMENT | Flag.POS_NO_DATA | Flag.OUTSIDE_MEASURED_SPAN
+INVALIDATING = (Flag.ANT1_NO_MEASUREMENT | Flag.ANT2_NO_MEASUREMENT | Flag.POS_NO_DATA | Flag.OUTSIDE_MEASURED_SPAN
+                | Flag.ANT1_NO_TRAJECTORY | Flag.ANT2_NO_TRAJECTORY)
 
 DESCRIPTIONS = {
     Flag.ANT1_NO_MEASUREMENT: "invalid: no antenna-1 pose within processing.max_gap_s of this time",
     Flag.ANT2_NO_MEASUREMENT: "invalid: no antenna-2 pose within processing.max_gap_s of this time",
     Flag.POS_NO_DATA: "invalid: time outside the SBET span or in an SBET gap > processing.pos_max_gap_s",
     Flag.OUTSIDE_MEASURED_SPAN: "invalid: time outside the span measured by the cameras",
+    Flag.ANT1_NO_TRAJECTORY: "invalid: measured, but the antenna-1 orbit of trajectories.h5 has no 4 finite rows around this time for its Hermite interpolation (within about one POS interval of the ends of the measured span or of a gap)",
+    Flag.ANT2_NO_TRAJECTORY: "invalid: measured, but the antenna-2 orbit of trajectories.h5 has no 4 finite rows around this time for its Hermite interpolation (within about one POS interval of the ends of the measured span or of a gap)",
     Flag.ANT1_RANGE_NOT_USED: "info: a neighbouring antenna-1 frame was solved without its range (missing, invalid or outlier)",
     Flag.ANT2_RANGE_NOT_USED: "info: a neighbouring antenna-2 frame was solved without its range (missing, invalid or outlier)",
     Flag.ANT1_AMBIGUOUS: "info: a neighbouring antenna-1 frame had two P3P roots fitting equally well",

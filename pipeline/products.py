@@ -7,8 +7,10 @@ Both products sample the same continuous interpolants:
 * the POS: cubic spline of the body origin in ECEF and RotationSpline of ``R_ecef_body``
   (gap limit ``pos_max_gap_s``).
 
-``trajectories.h5`` evaluates them at the POS epochs, ``baseline.h5`` at the pulse times;
-no value is produced outside a segment of either (never extrapolated).
+``trajectories.h5`` evaluates them on the uniform grid of the SBET records (:func:`pos_grid`),
+``baseline.h5`` at the pulse times; no value is produced outside a segment of either (never
+extrapolated), and a pulse is valid only where both antennas' orbits can be interpolated
+(:class:`OrbitCoverage`).
 """
 
 from __future__ import annotations
@@ -147,11 +149,15 @@ def _apply(M, v):
 BLOCK_PULSES = 1 << 13
 
 
-def baseline_at(t_gps_s, side1, side2, pos: PosInterpolator, radar: dict, max_gap_s: float) -> dict:
+def baseline_at(t_gps_s, side1, side2, pos: PosInterpolator, radar: dict, max_gap_s: float,
+                coverage=None) -> dict:
     """All per-pulse quantities of ``baseline.h5`` (arrays keyed by dataset path).
 
     ``side1``, ``side2``: :class:`AntennaTrack` or (to evaluate many blocks of pulses without
-    rebuilding the interpolants) :class:`TrackSampler`.
+    rebuilding the interpolants) :class:`TrackSampler`. ``coverage``: optional pair of
+    :class:`OrbitCoverage` (the orbits of ``trajectories.h5``); a pulse that is otherwise valid
+    but where an antenna's orbit cannot be interpolated gets ``ANTk_NO_TRAJECTORY`` (so every
+    valid pulse can be joined to both orbits).
     """
     t = np.asarray(t_gps_s, float)
     samplers = [s if isinstance(s, TrackSampler) else TrackSampler(s, max_gap_s) for s in (side1, side2)]
@@ -174,6 +180,10 @@ def baseline_at(t_gps_s, side1, side2, pos: PosInterpolator, radar: dict, max_ga
     lo = max(tr1.t_gps_s[:1].tolist() + tr2.t_gps_s[:1].tolist() or [np.inf])
     hi = min(tr1.t_gps_s[-1:].tolist() + tr2.t_gps_s[-1:].tolist() or [-np.inf])
     flags[(t < lo) | (t > hi)] |= np.uint32(Flag.OUTSIDE_MEASURED_SPAN)
+    if coverage is not None:
+        measured = (flags & np.uint32(INVALIDATING)) == 0
+        for cov, bit in zip(coverage, (Flag.ANT1_NO_TRAJECTORY, Flag.ANT2_NO_TRAJECTORY)):
+            flags[measured & ~cov(t)] |= np.uint32(bit)
     for s, bits in ((s1, (Flag.ANT1_RANGE_NOT_USED, Flag.ANT1_AMBIGUOUS, Flag.ANT1_FRAMES_DROPPED,
                           Flag.ANT1_SATURATED)),
                     (s2, (Flag.ANT2_RANGE_NOT_USED, Flag.ANT2_AMBIGUOUS, Flag.ANT2_FRAMES_DROPPED,
@@ -219,7 +229,7 @@ def baseline_at(t_gps_s, side1, side2, pos: PosInterpolator, radar: dict, max_ga
 
 
 def baseline_blocks(t_gps_s, side1: AntennaTrack, side2: AntennaTrack, pos: PosInterpolator,
-                    radar: dict, max_gap_s: float, block: int = BLOCK_PULSES):
+                    radar: dict, max_gap_s: float, block: int = BLOCK_PULSES, coverage=None):
     """:func:`baseline_at` over ``block`` pulses at a time: yields ``(start, arrays)`` in order.
 
     The interpolants are built once; memory is bounded by one block, not the flight (every
@@ -229,26 +239,124 @@ def baseline_blocks(t_gps_s, side1: AntennaTrack, side2: AntennaTrack, pos: PosI
     t = np.asarray(t_gps_s, float)
     s1, s2 = TrackSampler(side1, max_gap_s), TrackSampler(side2, max_gap_s)
     for a in range(0, t.size, block):
-        yield a, baseline_at(t[a:a + block], s1, s2, pos, radar, max_gap_s)
+        yield a, baseline_at(t[a:a + block], s1, s2, pos, radar, max_gap_s, coverage)
+
+
+#: the SBET's median record interval must be within this fraction of a nominal one (1/n s or n s)
+NOMINAL_RTOL = 1e-3
+#: records farther than this from the grid are reported (the products are still right: they are
+#: interpolated at the grid, never at the records)
+OFF_GRID_WARN_S = 1e-6
+
+
+def nominal_interval(median_s: float) -> float:
+    """The round record interval nearest a measured median: ``1/n`` s (n Hz) below 1 s, else whole seconds."""
+    if not np.isfinite(median_s) or median_s <= 0:
+        raise ValueError(f"median record interval {median_s!r} s: expected a positive number")
+    return 1.0 / round(1.0 / median_s) if median_s < 1.0 else float(round(median_s))
+
+
+@dataclass(frozen=True)
+class PosGrid:
+    """The trajectories' time grid: ``t0 + k * dt`` for k in 0..n-1 (GPS seconds of week).
+
+    ``t0`` is the first SBET record, ``dt`` the SBET's nominal interval; every record is on the
+    grid (to ``max_offset_s``, at ``worst_record``). Rows are computed as ``t0' + k * dt`` from the
+    row number (no accumulation), so the grid is exact to a few 1e-11 s over any flight length.
+    """
+
+    t0_gps_s: float
+    dt_s: float
+    n: int
+    max_offset_s: float = 0.0
+    worst_record: int = 0
+
+    def times(self, offset_s: float = 0.0, start: int = 0, stop: int | None = None) -> np.ndarray:
+        """Rows ``start .. stop`` as seconds since ``offset_s`` (GPS seconds of week)."""
+        k = np.arange(start, self.n if stop is None else stop, dtype=np.float64)
+        return (self.t0_gps_s - offset_s) + k * self.dt_s
+
+
+def pos_grid(t_gps_s, path="SBET") -> PosGrid:
+    """The uniform grid of the SBET records (ICD section 5, product version 1.1).
+
+    ``dt`` is the nominal interval (:func:`nominal_interval` of the median spacing); records
+    missing inside the span are grid rows without a record (interpolated across a gap up to
+    ``pos_max_gap_s``, NaN beyond). Raises :class:`~pipeline.errors.InputError` (naming ``path``)
+    when the median interval is not a nominal one or two records fall on the same grid row.
+    """
+    from pipeline.errors import InputError
+
+    t = np.asarray(t_gps_s, np.float64)
+    if t.size < 2:
+        raise InputError(path, "time", t.tolist(), "fewer than 2 SBET records: no trajectory grid")
+    med = float(np.median(np.diff(t)))
+    dt = nominal_interval(med)
+    if abs(med - dt) > NOMINAL_RTOL * dt:
+        raise InputError(path, "time", med, f"the median record interval is not a nominal one (nearest "
+                         f"{dt:g} s = {1.0 / dt:g} Hz is {abs(med - dt) / dt:.2e} off, more than "
+                         f"{NOMINAL_RTOL:g}): the trajectories need a uniform grid of the records")
+    k = np.rint((t - t[0]) / dt)
+    same = np.flatnonzero(np.diff(k) < 1)
+    if same.size:
+        i = int(same[0]) + 1
+        raise InputError(path, f"record {i} time", float(t[i]), f"falls on the grid row of record {i - 1} "
+                         f"({float(t[i - 1])!r}) with the nominal interval {dt:g} s: the records are not "
+                         "on a uniform grid")
+    off = np.abs(t - (t[0] + k * dt))
+    w = int(np.argmax(off))
+    return PosGrid(float(t[0]), dt, int(k[-1]) + 1, float(off[w]), w)
 
 
 def pos_epochs(sbet) -> np.ndarray:
-    """Uniform POS epochs spanning the SBET: ``t0 + k * dt`` with dt the median spacing.
+    """The grid rows of :func:`pos_grid` of an SBET, GPS seconds of week."""
+    return pos_grid(sbet.t_gps_s).times()
 
-    SBET records missing inside the span become epochs without a POS value (NaN rows).
+
+class OrbitCoverage:
+    """Where one antenna's orbit in ``trajectories.h5`` can be interpolated as ISCE3 does.
+
+    ``time_utc``: the orbit's ``time`` as written (seconds since the epoch, ``offset_s`` GPS
+    seconds of week); ``valid``: its finite rows. ISCE3 keeps an orbit as first time + spacing
+    (the first interval) + size (``cxx/isce3/core/detail/BuildOrbit.cpp`` 25-45), checks only the
+    time span (``detail/InterpolateOrbit.icc`` 172-182) and interpolates from the 4 rows
+    ``idx .. idx+3``, ``idx = clip(search(t) - 2, 0, n - 4)`` (17-19; ``Linspace::search`` is
+    ``int((t - first) / spacing) + 1``). A time is covered when it is inside that span by 1e-9 s
+    (ISCE3's own time tolerance) and the 4 rows are finite (both candidate windows where the time
+    is within 1e-6 rows of a row).
     """
-    t = np.asarray(sbet.t_gps_s, float)
-    if t.size < 2:
-        return t.copy()
-    dt = float(np.median(np.diff(t)))
-    n = int(np.floor((t[-1] - t[0]) / dt + 1e-6)) + 1
-    return t[0] + dt * np.arange(n)
+
+    def __init__(self, time_utc, valid, offset_s: float):
+        self.time = np.asarray(time_utc, np.float64)
+        self.valid = np.asarray(valid, bool)
+        self.offset_s = offset_s
+        self._bad = np.concatenate([[0], np.cumsum(~self.valid)])
+
+    def __call__(self, t_gps_s) -> np.ndarray:
+        tu = np.asarray(t_gps_s, np.float64) - np.float64(self.offset_s)  # as /pulse/time_utc
+        n = self.valid.size
+        if n < 4:
+            return np.zeros(tu.shape, bool)
+        first, spacing = self.time[0], self.time[1] - self.time[0]
+        last = min(first + (n - 1) * spacing, self.time[-1])
+        ok = (tu >= first + 1e-9) & (tu <= last - 1e-9)
+        x = np.where(ok, (tu - first) / spacing, 0.0)
+        for eps in (-1e-6, 1e-6):
+            lo = np.clip(np.floor(x + eps) - 1, 0, n - 4).astype(np.int64)
+            ok &= (self._bad[lo + 4] - self._bad[lo]) == 0
+        return ok
 
 
-def trajectories_at(t_gps_s, side1: AntennaTrack, side2: AntennaTrack, pos: PosInterpolator,
+def trajectories_at(grid: PosGrid, side1: AntennaTrack, side2: AntennaTrack, pos: PosInterpolator,
                     max_gap_s: float) -> dict:
-    """Antenna ECEF positions, velocities and ``R_ecef_ant`` at the POS epochs."""
-    t = np.asarray(t_gps_s, float)
+    """Antenna ECEF positions, velocities and ``R_ecef_ant`` at the rows of ``grid``.
+
+    Per antenna ``k``: ``row0`` (first grid row), and from there ``position``, ``velocity``,
+    ``quat_xyzw`` and ``valid`` on the rows from the first to the last one where the antenna
+    was measured (every value finite; empty when it never was); rows in between without a
+    measurement are NaN.
+    """
+    t = grid.times()
     p_ecef_body, q_ecef_body, pos_in, _ = pos(t)
     q_ecef_body = _unit(q_ecef_body)
     M_ecef_body = quat_matrix(q_ecef_body)
@@ -269,6 +377,22 @@ def trajectories_at(t_gps_s, side1: AntennaTrack, side2: AntennaTrack, pos: PosI
                     rows = idx[i0:i1]
                     v[rows] = CubicSpline(t[rows] - t[rows[0]], p[rows], axis=0)(t[rows] - t[rows[0]], 1)
         q = quat_mul(q_ecef_body, _unit(s.q_body))
-        q[~ok] = np.nan
-        out[k] = {"position": p, "velocity": v, "quat_xyzw": q, "valid": ok}
+        ok &= np.isfinite(p).all(1) & np.isfinite(v).all(1) & np.isfinite(q).all(1)
+        for arr in (p, v, q):
+            arr[~ok] = np.nan
+        idx = np.flatnonzero(ok)
+        r0, r1 = (int(idx[0]), int(idx[-1]) + 1) if idx.size else (0, 0)
+        out[k] = {"row0": r0, "position": p[r0:r1], "velocity": v[r0:r1], "quat_xyzw": q[r0:r1],
+                  "valid": ok[r0:r1]}
     return out
+
+
+def orbit_time_utc(grid: PosGrid, traj_k: dict, offset_s: int) -> np.ndarray:
+    """The ``time`` of one antenna's groups in ``trajectories.h5``: seconds since the epoch."""
+    return grid.times(offset_s, traj_k["row0"], traj_k["row0"] + len(traj_k["valid"]))
+
+
+def orbit_coverage(grid: PosGrid, traj: dict, offset_s: int) -> tuple:
+    """:class:`OrbitCoverage` of both antennas of :func:`trajectories_at`."""
+    return tuple(OrbitCoverage(orbit_time_utc(grid, traj[k], offset_s), traj[k]["valid"], offset_s)
+                 for k in (1, 2))

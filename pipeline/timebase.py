@@ -20,6 +20,7 @@ sub-nanosecond-to-nanosecond resolution (the ICD asks for sub-microsecond).
 from __future__ import annotations
 
 import datetime as _dt
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -31,7 +32,9 @@ __all__ = [
     "unix_ns_to_gps_s",
     "gps_s_to_unix_ns",
     "gps_week_start_iso",
-    "utc_epoch_for_week",
+    "ProductEpoch",
+    "product_epoch",
+    "leap_second_problem",
 ]
 
 #: Unix time of the GPS epoch 1980-01-06T00:00:00Z, s.
@@ -228,27 +231,73 @@ def gps_week_start_iso(gps_week: int) -> str:
     return _week_start(gps_week).strftime("%Y-%m-%dT%H:%M:%S")
 
 
-def utc_epoch_for_week(gps_week: int, leap_seconds: int) -> tuple[str, int]:
-    """Whole-second UTC epoch for trajectory ``time`` datasets (ICD section 5).
+# ------------------------------------------------------------------ product epoch (ICD 5, v1.1)
 
-    The epoch is 00:00:00 UTC of the calendar day on which the GPS week starts (a
-    Sunday). That instant is ``leap_seconds`` later than the GPS week start
-    (00:00:00 GPS), so ``t_utc_since_epoch = t_gps_s - offset_s`` with
-    ``offset_s = leap_seconds``. Elapsed seconds in both scales agree as long as no
-    leap second is inserted during the flight.
+_DAY_S = 86400
 
-    Parameters
-    ----------
-    gps_week : int
-        GPS week.
-    leap_seconds : int
-        GPS-UTC, s, in effect during the flight.
 
-    Returns
-    -------
-    iso : str
-        The UTC epoch, ``"YYYY-mm-ddT00:00:00"``, for ``units = "seconds since <iso>"``.
-    offset_s : int
-        Seconds to subtract from ``t_gps_s`` to get seconds since `iso`.
+@dataclass(frozen=True)
+class ProductEpoch:
+    """The UTC epoch of both products' UTC times (``trajectories.h5`` ``time``, ``/pulse/time_utc``).
+
+    ``iso`` is 00:00:00 UTC of a day (``"YYYY-mm-ddT00:00:00"``, for ``units = "seconds since
+    <iso>"``); ``offset_s`` is that instant in the flight's time base, GPS seconds since the start
+    of ``gps_week`` (an integer, so ``t_utc = t_gps_s - offset_s`` is exact or within one rounding).
+    Valid while GPS-UTC stays ``leap_seconds`` (:func:`check_leap_seconds` makes sure of that).
     """
-    return _week_start(gps_week).strftime("%Y-%m-%dT%H:%M:%S"), int(leap_seconds)
+
+    iso: str
+    offset_s: int
+
+    @property
+    def units(self) -> str:
+        return f"seconds since {self.iso}"
+
+    def utc_s(self, t_gps_s) -> np.ndarray:
+        """UTC seconds since the epoch of GPS seconds of week (float64)."""
+        return np.asarray(t_gps_s, np.float64) - np.float64(self.offset_s)
+
+
+def product_epoch(t_gps_s: float, gps_week: int, leap_seconds: int) -> ProductEpoch:
+    """00:00:00 UTC of the day of the instant ``t_gps_s`` (GPS seconds of ``gps_week``).
+
+    A flight that crosses a UTC midnight keeps the epoch of its first instant: later times run
+    past 86400 s (CF and ISCE3 read them so; ISCE3 advises an epoch within about a day).
+    """
+    if not np.isfinite(t_gps_s):
+        raise ValueError(f"product_epoch: t_gps_s must be finite, got {t_gps_s!r}")
+    _week_start(gps_week)  # checks gps_week
+    to_unix = GPS_EPOCH_UNIX_S + SECONDS_PER_WEEK * int(gps_week) - int(leap_seconds)
+    unix_s = int(np.floor(t_gps_s)) + to_unix
+    midnight = unix_s - unix_s % _DAY_S
+    iso = _dt.datetime.fromtimestamp(midnight, _dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%S")
+    return ProductEpoch(iso, midnight - to_unix)
+
+
+def leap_second_problem(t_first_gps_s: float, t_last_gps_s: float, gps_week: int, leap_seconds: int,
+                        from_table: bool) -> str | None:
+    """Why a flight's UTC times cannot be written with one ``leap_seconds``, or None.
+
+    - a step of :data:`LEAP_SECONDS_TABLE` inside ``[t_first, t_last]``: UTC repeats a second
+      there, so no uniform UTC grid (ISCE3's orbits) and no single CF epoch can label both sides;
+      such a flight is refused (split it at the step);
+    - ``from_table``: the table's value at the flight differs from the one taken at the start of
+      the GPS week (a step earlier in the same week): every UTC time would be 1 s off.
+    A ``leap_seconds`` given in the flight config is trusted (it may be a step newer than the table).
+    """
+    to_unix = GPS_EPOCH_UNIX_S + SECONDS_PER_WEEK * int(gps_week) - int(leap_seconds)
+    u0, u1 = int(np.floor(t_first_gps_s)) + to_unix, int(np.ceil(t_last_gps_s)) + to_unix
+    i = np.flatnonzero((_STEP_UNIX_S > u0) & (_STEP_UNIX_S <= u1 + 1))
+    if i.size:
+        step = _dt.datetime.fromtimestamp(int(_STEP_UNIX_S[i[0]]), _dt.timezone.utc)
+        return (f"the flight [{t_first_gps_s:.3f}, {t_last_gps_s:.3f}] s of GPS week {gps_week} crosses "
+                f"the leap second before {step:%Y-%m-%dT%H:%M:%S} UTC (GPS-UTC "
+                f"{int(_STEP_LEAP_S[i[0]]) - 1} -> {int(_STEP_LEAP_S[i[0]])} s): not supported, "
+                "process the parts before and after it as two flights")
+    if from_table:
+        at_flight = leap_seconds_for(u0 * _NS)
+        if at_flight != int(leap_seconds):
+            return (f"leap_seconds = {leap_seconds} (the table at the start of GPS week {gps_week}) but "
+                    f"GPS-UTC is {at_flight} s during the flight: give leap_seconds: {at_flight} in the "
+                    "flight config")
+    return None

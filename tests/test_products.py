@@ -10,6 +10,7 @@ from pipeline.frames import R_ecef_ned, ecef2geodetic
 from pipeline.io.product import root_attributes, write_baseline, write_baseline_blocks
 from pipeline.io.sbet import Sbet
 from pipeline.products import AntennaTrack, PosInterpolator, baseline_at, baseline_blocks
+from pipeline.timebase import product_epoch
 
 RADAR = {"look_angle": np.deg2rad(45.0), "slant_range": 8000.0}
 
@@ -79,9 +80,10 @@ def test_blocks_equal_one_call_and_the_file(tmp_path):
     for name, arr in one.items():
         np.testing.assert_array_equal(np.concatenate([b[name] for _, b in blocks]), arr, err_msg=name)
     attrs = root_attributes("f", 2300, {})
-    write_baseline(tmp_path / "one.h5", one, t, np.arange(t.size), 2300, attrs)
+    ep = product_epoch(t[0], 2300, 18)
+    write_baseline(tmp_path / "one.h5", one, t, np.arange(t.size), 2300, attrs, ep)
     write_baseline_blocks(tmp_path / "blocks.h5", t.size,
-                          ((a, t[a:a + 700], np.arange(t.size)[a:a + 700], b) for a, b in blocks), 2300, attrs)
+                          ((a, t[a:a + 700], np.arange(t.size)[a:a + 700], b) for a, b in blocks), 2300, attrs, ep)
     assert (tmp_path / "one.h5").read_bytes() == (tmp_path / "blocks.h5").read_bytes()
     with h5py.File(tmp_path / "blocks.h5") as f:
         np.testing.assert_array_equal(f["/baseline/length"][()], one["/baseline/length"])
@@ -96,5 +98,5 @@ def test_missing_rows_leave_no_file(tmp_path):
     with pytest.raises(ValueError, match="900 pulse rows written, expected 1000"):
         write_baseline_blocks(tmp_path / "b.h5", t.size,
                               ((a, t[a:a + 300], np.arange(a, a + 300), b) for a, b in blocks), 2300,
-                              root_attributes("f", 2300, {}))
+                              root_attributes("f", 2300, {}), product_epoch(t[0], 2300, 18))
     assert list(tmp_path.iterdir()) == []

@@ -108,13 +108,31 @@ def test_gps_to_unix_errors_and_types():
         tb.unix_ns_to_gps_s(np.array([1.0]), 2000, 18)
 
 
-def test_utc_epoch_for_week():
-    iso, offset_s = tb.utc_epoch_for_week(2048, 18)
-    assert iso == "2019-04-07T00:00:00"
-    assert offset_s == 18
-    # A stamp at 2019-04-07T01:00:00 UTC is 3600 s after the UTC epoch.
+def test_product_epoch_is_the_utc_midnight_of_the_instant():
+    # 2019-04-07T01:00:00 UTC (GPS week 2048 starts 2019-04-07T00:00:00 GPS = 04-06T23:59:42 UTC)
     stamp_ns = np.int64(unix_s(2019, 4, 7, 1, 0, 0) * NS)
-    t_gps_s = tb.unix_ns_to_gps_s(stamp_ns, 2048, 18)
-    assert t_gps_s - offset_s == 3600.0
-    epoch = dt.datetime.fromisoformat(iso).replace(tzinfo=dt.timezone.utc)
-    assert epoch.timestamp() + (t_gps_s - offset_s) == stamp_ns / NS
+    t_gps_s = float(tb.unix_ns_to_gps_s(stamp_ns, 2048, 18))
+    ep = tb.product_epoch(t_gps_s, 2048, 18)
+    assert ep.iso == "2019-04-07T00:00:00" and ep.units == "seconds since 2019-04-07T00:00:00"
+    assert ep.offset_s == 18 and ep.utc_s(t_gps_s) == 3600.0
+    epoch = dt.datetime.fromisoformat(ep.iso).replace(tzinfo=dt.timezone.utc)
+    assert epoch.timestamp() + ep.utc_s(t_gps_s) == stamp_ns / NS
+    # 10 s into the GPS week is still Saturday in UTC: the epoch is that Saturday's midnight
+    ep = tb.product_epoch(10.0, 2048, 18)
+    assert ep.iso == "2019-04-06T00:00:00" and ep.offset_s == 18 - 86400
+    assert ep.utc_s(10.0) == 86400 - 8.0  # 23:59:52 UTC
+    # a time in the next GPS week (> 604800 s): a week later
+    ep = tb.product_epoch(604800.0 + 3600.0, 2048, 18)
+    assert ep.iso == "2019-04-14T00:00:00" and ep.offset_s == 604800 + 18
+
+
+def test_leap_second_problem():
+    # GPS week 1929 starts 2016-12-25; the leap second 2016-12-31T23:59:60 UTC, GPS-UTC 17 -> 18,
+    # is at 2017-01-01T00:00:00 UTC = 604817 s of week 1929
+    assert tb.leap_second_problem(600000.0, 604000.0, 1929, 17, True) is None
+    msg = tb.leap_second_problem(604800.0, 604830.0, 1929, 17, False)
+    assert "crosses the leap second before 2017-01-01T00:00:00 UTC" in msg and "17 -> 18" in msg
+    # a whole flight after the step of the same week: the table value at the week start is wrong
+    msg = tb.leap_second_problem(3600.0 * 24 * 3.5, 3600.0 * 24 * 3.6, 1851, 16, True)  # 2015-07-02
+    assert "GPS-UTC is 17 s during the flight" in msg and "leap_seconds: 17" in msg
+    assert tb.leap_second_problem(3600.0 * 24 * 3.5, 3600.0 * 24 * 3.6, 1851, 17, False) is None

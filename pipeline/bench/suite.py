@@ -367,6 +367,7 @@ def bench_products(dag_out: Path, cfg: Path, n_pulses: int, reps: int, tmp: Path
     from pipeline.io.product import root_attributes, write_baseline_blocks
     from pipeline.io.sbet import read_sbet
     from pipeline.products import PosInterpolator, baseline_blocks
+    from pipeline.timebase import product_epoch
     from pipeline.workflow.stages import load_track
     plan = _plan(cfg)
     fl = plan.flight
@@ -386,7 +387,8 @@ def bench_products(dag_out: Path, cfg: Path, n_pulses: int, reps: int, tmp: Path
                 valid.append(int(arr["/quality/valid"].sum()))
                 yield a, t[a:a + arr["/quality/valid"].size], index[a:a + arr["/quality/valid"].size], arr
         write_baseline_blocks(path, n_pulses, blocks(), fl.gps_week,
-                              root_attributes(fl.flight_id, fl.gps_week, {}))
+                              root_attributes(fl.flight_id, fl.gps_week, {}),
+                              product_epoch(t0, fl.gps_week, fl.leap_seconds))
         return sum(valid) / n_pulses
 
     runs = _interleave({"products": run}, reps)

@@ -51,6 +51,7 @@ class H5Writer:
         self.root_attrs = root_attrs or {}
         self.need_bytes = int(need_bytes)
         self.dims: dict = {}
+        self.links: dict = {}
         self._ds: dict = {}
         self._tmp = None
         self._f = None
@@ -100,6 +101,11 @@ class H5Writer:
         """Named dimensions for netCDF readers, attached at the end (see :func:`write_h5`)."""
         self.dims.update(dims)
 
+    def set_links(self, links: dict) -> None:
+        """``{"/new/name": "/existing/dataset"}``: HDF5 hard links (the same dataset under a second
+        name, no copy), made at the end, after the dimensions."""
+        self.links.update(links)
+
     def _attach_dims(self) -> None:
         f = self._f
         for name, dimnames in self.dims.items():
@@ -127,6 +133,8 @@ class H5Writer:
         try:
             if exc_type is None:
                 self._attach_dims()
+                for name in sorted(self.links):
+                    self._f[name] = self._f[self.links[name]]
             self._f.close()
             if exc_type is not None:
                 Path(tmp).unlink(missing_ok=True)
@@ -147,7 +155,8 @@ class H5Writer:
             raise
 
 
-def write_h5(path, datasets: dict, root_attrs: dict | None = None, dims: dict | None = None) -> None:
+def write_h5(path, datasets: dict, root_attrs: dict | None = None, dims: dict | None = None,
+             links: dict | None = None) -> None:
     """Write ``{"/group/name": (array, attrs)}`` atomically to ``path``.
 
     Parameters
@@ -159,21 +168,25 @@ def write_h5(path, datasets: dict, root_attrs: dict | None = None, dims: dict | 
         `datasets` used as the coordinate of that axis (it becomes a dimension scale named after
         itself); any other name is a dimension without coordinate, created once at the root
         (visible from every group) with the axis length.
+    links : optional ``{"/new/name": "/existing/dataset"}`` hard links (:meth:`H5Writer.set_links`)
     """
     need = sum(np.asarray(a).nbytes for a, _ in datasets.values()) + 8192 * (len(datasets) + 1)
     with H5Writer(path, root_attrs, need) as w:
         for name, (arr, attrs) in datasets.items():
             w.create(name, None, None, attrs, data=arr)
         w.set_dims(dims or {})
+        w.set_links(links or {})
 
 
 def read_h5(path) -> dict:
-    """All datasets of a file as ``{"/group/name": array}`` (for intermediates and tests)."""
+    """All datasets of a file as ``{"/group/name": array}`` (for intermediates and tests); a
+    dataset with several names (hard links) is there under each."""
     out = {}
     with h5py.File(path, "r") as f:
-        def visit(name, obj):
+        def visit(name, link):
+            obj = f[name]
             if isinstance(obj, h5py.Dataset) and not str(obj.attrs.get("NAME", b"")).startswith(
                     ("b'" + _PURE_DIM, _PURE_DIM)):
                 out["/" + name] = obj[()]
-        f.visititems(visit)
+        f.visititems_links(visit)
     return out

@@ -28,9 +28,10 @@ from pipeline.io.pulses import read_pulses
 from pipeline.io.sbet import read_sbet
 from pipeline.leds import detect_spots
 from pipeline.measure import FrameTable, measure_segment, nominal_pose, solve_segments, range_outliers
-from pipeline.products import AntennaTrack, PosInterpolator, baseline_blocks, pos_epochs, trajectories_at
+from pipeline.products import (AntennaTrack, OFF_GRID_WARN_S, PosInterpolator, baseline_blocks, orbit_coverage,
+                               pos_grid, trajectories_at)
 from pipeline.resection import PoseStatus, UNUSABLE
-from pipeline.timebase import unix_ns_to_gps_s
+from pipeline.timebase import leap_second_problem, product_epoch, unix_ns_to_gps_s
 from pipeline.workflow.plan import Plan, bag_span_ns, from_params
 
 log = logging.getLogger("pipeline")
@@ -272,7 +273,9 @@ def check_inputs(plan: Plan, out_path) -> None:
     sbet = read_sbet(fl.sbet)
     t, index = read_pulses(fl.pulses)
     t_pos = sbet.t_gps_s
+    grid = check_time_base(plan, t_pos, t)  # nominal SBET interval, no leap second in the flight
     summary = {"sbet_records": len(sbet), "sbet_span_gps_s": [float(t_pos[0]), float(t_pos[-1])],
+               "sbet_interval_s": grid.dt_s, "sbet_grid_rows": grid.n, "sbet_off_grid_s": grid.max_offset_s,
                "pulses": int(t.size), "pulse_span_gps_s": [float(t[0]), float(t[-1])]}
     gaps = np.flatnonzero(np.diff(t_pos) > fl.processing.pos_max_gap_s)
     summary["sbet_gaps"] = [[float(t_pos[i]), float(t_pos[i + 1])] for i in gaps[:100]]
@@ -360,29 +363,46 @@ def provenance(plan: Plan, hashes: dict | None = None) -> dict:
     return {"flight_config": fl.raw, "calibration": calib, "sha256": dict(sorted(hashes.items()))}
 
 
-def write_trajectories_stage(plan: Plan, tracks, pos, sbet, attrs: dict, out_path) -> None:
-    """``trajectories.h5``: both antennas at the POS epochs."""
+def check_time_base(plan: Plan, t_sbet, t_pulse):
+    """The trajectories' grid of the SBET records (:func:`pipeline.products.pos_grid`), after
+    refusing a flight whose UTC times cannot be written with one ``leap_seconds``
+    (:func:`pipeline.timebase.leap_second_problem`). Both raise :class:`InputError`."""
     fl = plan.flight
-    t = pos_epochs(sbet)
-    traj = trajectories_at(t, tracks[0], tracks[1], pos, fl.processing.max_gap_s)
+    ends = [float(t_sbet[0]), float(t_sbet[-1])] + ([float(t_pulse[0]), float(t_pulse[-1])] if len(t_pulse) else [])
+    problem = leap_second_problem(min(ends), max(ends), fl.gps_week, fl.leap_seconds, fl.leap_seconds_from_table)
+    if problem:
+        raise InputError(fl.sbet, "time", [min(ends), max(ends)], problem)
+    grid = pos_grid(t_sbet, fl.sbet)
+    if grid.max_offset_s > OFF_GRID_WARN_S:
+        log.warning("SBET %s: records up to %.3g s off the uniform grid of %g s (record %d at %.9f s); the "
+                    "trajectories are interpolated at the grid", fl.sbet, grid.max_offset_s, grid.dt_s,
+                    grid.worst_record, t_sbet[grid.worst_record])
+    return grid
+
+
+def write_trajectories_stage(plan: Plan, traj, grid, epoch, attrs: dict, out_path) -> None:
+    """``trajectories.h5``: both antennas on the grid of the SBET records."""
     for k in (1, 2):
-        log.info("antenna %d: %d of %d POS epochs valid", k, int(traj[k]["valid"].sum()), t.size)
-    write_trajectories(out_path, traj, t, fl.gps_week, fl.leap_seconds, attrs)
+        log.info("antenna %d: %d of %d POS epochs valid, rows %d .. %d of the grid (%g s from %.6f s)", k,
+                 int(traj[k]["valid"].sum()), grid.n, traj[k]["row0"], traj[k]["row0"] + len(traj[k]["valid"]),
+                 grid.dt_s, grid.t0_gps_s)
+    write_trajectories(out_path, traj, grid, epoch, attrs)
 
 
-def write_baseline_stage(plan: Plan, tracks, pos, attrs: dict, out_path) -> None:
+def write_baseline_stage(plan: Plan, tracks, pos, attrs: dict, out_path, pulses, coverage, epoch) -> None:
     """``baseline.h5``: both antennas and the baseline at the pulse times, in blocks of
     :data:`pipeline.products.BLOCK_PULSES` pulses (memory does not grow with the flight beyond
     the pulse times themselves, 16 bytes a pulse)."""
     fl = plan.flight
-    t, index = read_pulses(fl.pulses)
+    t, index = pulses
     radar = {"look_angle": fl.radar.look_angle_rad, "slant_range": fl.radar.slant_range_m}
     stats = {"valid": 0, "length_sum": 0.0, "s_len": [], "s_roll": []}
     t_start, last = time.monotonic(), time.monotonic()
 
     def blocks():
         nonlocal last
-        for a, arrays in baseline_blocks(t, tracks[0], tracks[1], pos, radar, fl.processing.max_gap_s):
+        for a, arrays in baseline_blocks(t, tracks[0], tracks[1], pos, radar, fl.processing.max_gap_s,
+                                         coverage=coverage):
             v = arrays["/quality/valid"]
             stats["valid"] += int(v.sum())
             stats["length_sum"] += float(np.nansum(arrays["/baseline/length"]))
@@ -395,7 +415,7 @@ def write_baseline_stage(plan: Plan, tracks, pos, attrs: dict, out_path) -> None
                 log.info("baseline: %d of %d pulses, %.0f pulses/s", b, t.size, b / (last - t_start))
             yield a, t[a:b], index[a:b], arrays
 
-    write_baseline_blocks(out_path, t.size, blocks(), fl.gps_week, attrs)
+    write_baseline_blocks(out_path, t.size, blocks(), fl.gps_week, attrs, epoch)
     nv = stats["valid"]
     log.info("%d pulses, %d valid (%.2f %%)", t.size, nv, 100.0 * nv / t.size if t.size else 0.0)
     if nv:
@@ -408,16 +428,25 @@ def write_baseline_stage(plan: Plan, tracks, pos, attrs: dict, out_path) -> None
 def write_products_stage(plan: Plan, ant1, ant2, baseline_path, trajectories_path, hashes_path=None) -> None:
     """Both products in one job: if either cannot be written, the job fails and Snakemake
     removes both (each file is itself written atomically, :func:`pipeline.io.h5.write_h5`).
-    The inputs are read, and hashed for the provenance, once for both."""
+    The inputs are read, and hashed for the provenance, once for both. The trajectories are
+    computed first: their first row sets the UTC epoch of both products, and a pulse is valid
+    only where both orbits can be interpolated."""
     fl = plan.flight
     try:
         sbet = read_sbet(fl.sbet)
+        pulses = read_pulses(fl.pulses)
+        grid = check_time_base(plan, sbet.t_gps_s, pulses[0])
         pos = PosInterpolator(sbet, fl.processing.pos_max_gap_s)
         tracks = (load_track(ant1), load_track(ant2))
         hashes = None if hashes_path is None else json.loads(Path(hashes_path).read_text())
         attrs = root_attributes(fl.flight_id, fl.gps_week, provenance(plan, hashes))
-        write_baseline_stage(plan, tracks, pos, attrs, baseline_path)
-        write_trajectories_stage(plan, tracks, pos, sbet, attrs, trajectories_path)
+        traj = trajectories_at(grid, tracks[0], tracks[1], pos, fl.processing.max_gap_s)
+        firsts = [grid.times(0.0, traj[k]["row0"], traj[k]["row0"] + 1)[0] for k in (1, 2) if len(traj[k]["valid"])]
+        firsts += [float(pulses[0][0])] if len(pulses[0]) else []
+        epoch = product_epoch(min(firsts, default=grid.t0_gps_s), fl.gps_week, fl.leap_seconds)
+        coverage = orbit_coverage(grid, traj, epoch.offset_s)
+        write_baseline_stage(plan, tracks, pos, attrs, baseline_path, pulses, coverage, epoch)
+        write_trajectories_stage(plan, traj, grid, epoch, attrs, trajectories_path)
     except BaseException:
         for p in (baseline_path, trajectories_path):
             Path(p).unlink(missing_ok=True)
