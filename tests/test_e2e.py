@@ -15,7 +15,8 @@ from pipeline.io.h5 import read_h5
 from conftest import run_dag, with_processing
 
 ICD_BASELINE = {
-    "/pulse/time": ((None,), np.float64), "/pulse/index": ((None,), np.int64),
+    "/pulse/time": ((None,), np.float64), "/pulse/time_utc": ((None,), np.float64),
+    "/pulse/index": ((None,), np.int64),
     **{f"/antenna{k}/{n}": ((None, w), np.float64) for k in (1, 2)
        for n, w in (("position_ecef", 3), ("position_body", 3), ("attitude_body", 4), ("attitude_ned", 4))},
     "/baseline/vector_body": ((None, 3), np.float64), "/baseline/vector_ned": ((None, 3), np.float64),
@@ -39,8 +40,15 @@ def test_baseline_product_layout(small_flight):
             assert d.dtype == dtype, name
             assert d.shape == (n,) + shape[1:], name
             assert "units" in d.attrs and "description" in d.attrs, name
-        assert f["/pulse/time"].attrs["units"] == "seconds since 2024-05-26T00:00:00"
-        assert f["/pulse/time"].attrs["time_scale"] == "GPS"
+        # product version 1.1: GPS time without a CF "since" string, UTC time the pulse coordinate
+        assert f.attrs["product_version"] == "1.1"
+        pt = f["/pulse/time"].attrs
+        assert (pt["units"], pt["time_scale"], pt["gps_week"], pt["reference_epoch"]) == (
+            "s", "GPS", 2316, "2024-05-26T00:00:00")
+        tu = f["/pulse/time_utc"]
+        assert tu.attrs["units"] == "seconds since 2024-06-01T00:00:00" and tu.attrs["calendar"] == "standard"
+        # the small flight starts 2024-06-01T10:00:00 UTC; GPS-UTC 18 s
+        np.testing.assert_array_equal(tu[()], f["/pulse/time"][()] - (6 * 86400 + 18))
         for a in ("product_version", "software_version", "flight_id", "gps_week", "provenance"):
             assert a in f.attrs
         prov = json.loads(f.attrs["provenance"])
@@ -50,7 +58,7 @@ def test_baseline_product_layout(small_flight):
         valid = f["/quality/valid"][()]
         assert 0.9 < valid.mean() < 1.0  # the first/last pulses lie outside the measured span
         for name, (_, dtype) in ICD_BASELINE.items():
-            if dtype == np.float64 and name != "/pulse/time":
+            if dtype == np.float64 and not name.startswith("/pulse/time"):
                 v = f[name][()]
                 assert np.all(np.isnan(v[~valid])), name
                 assert np.all(np.isfinite(v[valid])), name
@@ -63,14 +71,16 @@ def test_trajectories_layout(small_flight):
     with h5py.File(out / "trajectories.h5", "r") as f:
         for k in (1, 2):
             t = f[f"antenna{k}/orbit/time"]
-            assert t.attrs["units"] == "seconds since 2024-05-26T00:00:00"
+            assert t.attrs["units"] == "seconds since 2024-06-01T00:00:00"
             dt = np.diff(t[()])
-            assert np.allclose(dt, dt[0], rtol=0, atol=1e-9)  # uniform POS epochs
+            assert np.allclose(dt, 0.005, rtol=0, atol=1e-9)  # uniform POS epochs, the nominal interval
+            assert f[f"antenna{k}/orbit/orbitType"][()] == b"Custom"
+            assert f[f"antenna{k}/orbit/interpMethod"][()] == b"Hermite"
             assert f[f"antenna{k}/orbit/position"].shape == (t.shape[0], 3)
             assert f[f"antenna{k}/orbit/velocity"].shape == (t.shape[0], 3)
             q = f[f"antenna{k}/attitude/quaternions"][()]
             ok = np.isfinite(q).all(1)
-            assert ok.sum() > 0.5 * q.shape[0]
+            assert ok.all()  # the small flight has no gap: every row of the measured span is finite
             np.testing.assert_allclose(np.linalg.norm(q[ok], axis=1), 1.0, atol=1e-12)
 
 
@@ -91,11 +101,12 @@ def test_trajectory_positions_match_truth(small_flight):
     b = read_h5(out / "baseline.h5")
     # antenna ECEF positions at the pulses and at the POS epochs sample the same interpolants:
     # check the trajectory against the product's own per-pulse positions at common instants
-    offset = 18.0  # leap seconds: trajectory times are UTC seconds since the week's UTC day
-    t_traj = tr["/antenna1/orbit/time"] + offset
-    common, i_tr, i_b = np.intersect1d(np.round(t_traj, 6), np.round(b["/pulse/time"], 6), return_indices=True)
-    assert common.size > 10
+    # both products' UTC times share one epoch
     for k in (1, 2):
+        t_traj = tr[f"/antenna{k}/orbit/time"]
+        common, i_tr, i_b = np.intersect1d(np.round(t_traj, 6), np.round(b["/pulse/time_utc"], 6),
+                                           return_indices=True)
+        assert common.size > 10
         p_tr = tr[f"/antenna{k}/orbit/position"][i_tr]
         p_b = b[f"/antenna{k}/position_ecef"][i_b]
         ok = np.isfinite(p_tr).all(1) & np.isfinite(p_b).all(1)
@@ -132,6 +143,16 @@ def test_variant_inputs_ros1_split_png_week_crossing(variant_flight):
     assert len(flight["bags"]) == 3 and "leap_seconds" not in flight
     b = read_h5(out / "baseline.h5")
     assert b["/pulse/time"].max() > 604800.0  # the pulses run into the next GPS week
+    # one epoch, the UTC midnight of the first row (Saturday 2024-05-25, 23:59:41 UTC); the GPS
+    # week's start (23:59:42 UTC) changes nothing in the UTC times: 86381 s and on
+    tr = read_h5(out / "trajectories.h5")
+    with h5py.File(out / "trajectories.h5", "r") as f, h5py.File(out / "baseline.h5", "r") as g:
+        for ds in (f["antenna1/orbit/time"], f["antenna2/attitude/time"], g["pulse/time_utc"]):
+            assert ds.attrs["units"] == "seconds since 2024-05-25T00:00:00", ds.name
+        assert g["pulse/time"].attrs["gps_week"] == flight["gps_week"]
+    np.testing.assert_array_equal(b["/pulse/time_utc"], b["/pulse/time"] - (6 * 86400 + 18))  # Saturday of week 2315
+    assert 86381.0 < tr["/antenna1/orbit/time"][0] < b["/pulse/time_utc"][b["/quality/valid"]][0]
+    assert np.max(np.abs(np.diff(tr["/antenna1/orbit/time"]) - 0.005)) < 1e-9  # across the week boundary
     s = compare(out / "baseline.h5", sim / "truth.h5")
     assert s["valid"] > 0.9 * s["pulses"]
     assert 0.7 <= s["length_error_over_sigma_rms"] <= 1.4
@@ -142,13 +163,13 @@ def test_products_open_in_xarray_with_named_dimensions(small_flight):
     xr = pytest.importorskip("xarray")
     sim, out = small_flight
     b = xr.open_dataset(out / "baseline.h5", engine="h5netcdf", group="baseline")
-    assert b["vector_body"].dims == ("pulses", "xyz")
-    assert b["length"].dims == ("pulses",)
+    assert b["vector_body"].dims == ("time_utc", "xyz")
+    assert b["length"].dims == ("time_utc",)
     assert b["length"].attrs["units"] == "m"
     q = xr.open_dataset(out / "baseline.h5", engine="h5netcdf", group="antenna1")
-    assert q["attitude_ned"].dims == ("pulses", "xyzw")
-    p = xr.open_dataset(out / "baseline.h5", engine="h5netcdf", group="pulse", decode_times=False)
-    assert p["time"].attrs["time_scale"] == "GPS"
+    assert q["attitude_ned"].dims == ("time_utc", "xyzw")
+    p = xr.open_dataset(out / "baseline.h5", engine="h5netcdf", group="pulse")
+    assert p["time"].attrs["time_scale"] == "GPS" and p["time"].dtype == np.float64
     o = xr.open_dataset(out / "trajectories.h5", engine="h5netcdf", group="antenna2/orbit", decode_times=False)
     assert o["position"].dims == ("time", "xyz") and "time" in o.coords
     a = xr.open_dataset(out / "trajectories.h5", engine="h5netcdf", group="antenna2/attitude")
