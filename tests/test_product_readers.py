@@ -135,7 +135,7 @@ def test_hermite_of_the_orbits_matches_every_valid_pulse(small_flight):
             # between rows slerp is not the product's spline through noisy frame attitudes (steps of
             # up to 1.8 mrad a row on this short-lens flight), but close to it
             assert ang.max() < 2e-3, ang.max()
-        assert max(dev) < 5e-5, dev  # measured ~3e-7 m on the small flight
+        assert max(dev) < 5e-5, dev  # measured 5.2 um on the small flight (2.9 um on the demo)
 
 
 # ----------------------------------------------------------------------------- xarray, CF times
