@@ -14,6 +14,8 @@ Checks
 - bags: readable; each configured topic present, with messages and of the ICD type
   (image: ``sensor_msgs/msg/Image`` or ``CompressedImage``; range: ``sensor_msgs/msg/Range``);
   the first image of each image topic decodes and has the calibration's width x height;
+- the time base of the trajectories: the SBET on a uniform grid of a nominal interval, no leap
+  second during the flight (`pipeline.workflow.stages.check_time_base`);
 - warnings: configured leap seconds differ from the table; range readings invalid;
   stamps more than `pipeline.io.bags.RECEIVE_MARGIN_NS` from the receive time; pulses
   outside the SBET span or in SBET gaps wider than ``processing.pos_max_gap_s``; pulses
@@ -269,4 +271,11 @@ def validate(flight_path) -> list[str]:
                             inputs.get("gps_week"), inputs.get("leap_seconds"))
     if t_pulse is not None:
         _coverage(msgs, t_pulse, sbet, spans, pos_max_gap_s)
+    if not probs and sbet is not None and t_pulse is not None:
+        # the trajectories' time base (product version 1.1): nominal SBET grid, no leap second
+        from pipeline.workflow.stages import check_time_base
+        try:
+            check_time_base(fl, sbet.t_gps_s, t_pulse)
+        except InputError as err:
+            _err(msgs, str(err))
     return msgs

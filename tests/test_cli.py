@@ -109,6 +109,23 @@ def test_validate_lists_every_problem(small_flight, tmp_path, capsys):
     assert out.out.count("error: ") == len(errs)
 
 
+def test_validate_refuses_an_sbet_off_any_nominal_grid(small_flight, tmp_path, capsys):
+    """The trajectories need the SBET records on a uniform grid of a nominal interval (product
+    version 1.1): records every 4.99 ms are an input error, exit 2, before any job."""
+    from mutate import read_sbet_records, write_sbet_records
+
+    sim, _ = small_flight
+    flight = _copy_flight(sim, tmp_path)
+    sbet = flight.parent / "raw" / "sbet.out"
+    rec = read_sbet_records(sbet)
+    rec[:, 0] = rec[0, 0] + (rec[:, 0] - rec[0, 0]) * 0.998
+    write_sbet_records(rec, sbet)
+    errs = errors_in(validate(flight))
+    assert any(str(sbet) in e and "time = 0.00499" in e and "not a nominal one" in e for e in errs), errs
+    assert main(["validate", str(flight)]) == EXIT_INPUT
+    capsys.readouterr()
+
+
 def test_validate_broken_config_still_checks_inputs(small_flight, tmp_path):
     sim, _ = small_flight
     flight = _copy_flight(sim, tmp_path)

@@ -255,8 +255,8 @@ def test_a_flight_across_a_leap_second_is_refused():
     from pipeline.workflow.stages import check_time_base
 
     def plan(leap, from_table):
-        return SimpleNamespace(flight=SimpleNamespace(gps_week=1929, leap_seconds=leap, sbet="raw/sbet.out",
-                                                      leap_seconds_from_table=from_table))
+        return SimpleNamespace(gps_week=1929, leap_seconds=leap, sbet="raw/sbet.out",
+                               leap_seconds_from_table=from_table)
 
     t = 604770.0 + 0.005 * np.arange(20000)  # 100 s across the step
     with pytest.raises(InputError, match=r"raw/sbet.out: time = .*crosses the leap second before "

@@ -273,7 +273,7 @@ def check_inputs(plan: Plan, out_path) -> None:
     sbet = read_sbet(fl.sbet)
     t, index = read_pulses(fl.pulses)
     t_pos = sbet.t_gps_s
-    grid = check_time_base(plan, t_pos, t)  # nominal SBET interval, no leap second in the flight
+    grid = check_time_base(fl, t_pos, t)  # nominal SBET interval, no leap second in the flight
     summary = {"sbet_records": len(sbet), "sbet_span_gps_s": [float(t_pos[0]), float(t_pos[-1])],
                "sbet_interval_s": grid.dt_s, "sbet_grid_rows": grid.n, "sbet_off_grid_s": grid.max_offset_s,
                "pulses": int(t.size), "pulse_span_gps_s": [float(t[0]), float(t[-1])]}
@@ -363,11 +363,11 @@ def provenance(plan: Plan, hashes: dict | None = None) -> dict:
     return {"flight_config": fl.raw, "calibration": calib, "sha256": dict(sorted(hashes.items()))}
 
 
-def check_time_base(plan: Plan, t_sbet, t_pulse):
+def check_time_base(fl, t_sbet, t_pulse):
     """The trajectories' grid of the SBET records (:func:`pipeline.products.pos_grid`), after
     refusing a flight whose UTC times cannot be written with one ``leap_seconds``
-    (:func:`pipeline.timebase.leap_second_problem`). Both raise :class:`InputError`."""
-    fl = plan.flight
+    (:func:`pipeline.timebase.leap_second_problem`). Both raise :class:`InputError`.
+    ``fl``: the flight (:func:`pipeline.io.config.load_flight`)."""
     ends = [float(t_sbet[0]), float(t_sbet[-1])] + ([float(t_pulse[0]), float(t_pulse[-1])] if len(t_pulse) else [])
     problem = leap_second_problem(min(ends), max(ends), fl.gps_week, fl.leap_seconds, fl.leap_seconds_from_table)
     if problem:
@@ -435,7 +435,7 @@ def write_products_stage(plan: Plan, ant1, ant2, baseline_path, trajectories_pat
     try:
         sbet = read_sbet(fl.sbet)
         pulses = read_pulses(fl.pulses)
-        grid = check_time_base(plan, sbet.t_gps_s, pulses[0])
+        grid = check_time_base(fl, sbet.t_gps_s, pulses[0])
         pos = PosInterpolator(sbet, fl.processing.pos_max_gap_s)
         tracks = (load_track(ant1), load_track(ant2))
         hashes = None if hashes_path is None else json.loads(Path(hashes_path).read_text())
