@@ -22,6 +22,7 @@ from scipy.interpolate import CubicSpline
 from scipy.spatial.transform import Rotation
 
 from pipeline.chain import height_error, length_and_roll
+from pipeline.errors import InputError
 from pipeline.flags import INVALIDATING, Flag
 from pipeline.frames import (R_ecef_ned, ecef2geodetic, geodetic2ecef, quat_conj, quat_ecef_ned, quat_heading,
                              quat_matrix, quat_mul)
@@ -285,8 +286,6 @@ def pos_grid(t_gps_s, path="SBET") -> PosGrid:
     ``pos_max_gap_s``, NaN beyond). Raises :class:`~pipeline.errors.InputError` (naming ``path``)
     when the median interval is not a nominal one or two records fall on the same grid row.
     """
-    from pipeline.errors import InputError
-
     t = np.asarray(t_gps_s, np.float64)
     if t.size < 2:
         raise InputError(path, "time", t.tolist(), "fewer than 2 SBET records: no trajectory grid")
@@ -306,11 +305,6 @@ def pos_grid(t_gps_s, path="SBET") -> PosGrid:
     off = np.abs(t - (t[0] + k * dt))
     w = int(np.argmax(off))
     return PosGrid(float(t[0]), dt, int(k[-1]) + 1, float(off[w]), w)
-
-
-def pos_epochs(sbet) -> np.ndarray:
-    """The grid rows of :func:`pos_grid` of an SBET, GPS seconds of week."""
-    return pos_grid(sbet.t_gps_s).times()
 
 
 class OrbitCoverage:
