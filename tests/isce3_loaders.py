@@ -7,6 +7,8 @@ re-implementation. Source: isce-framework/isce3 @ e065414add5faaf0695864446b5bdf
 - ``cxx/isce3/core/Serialization.h``: ``loadFromH5(IGroup&, Orbit&)`` 59-123 and
   ``loadFromH5(IGroup&, Attitude&)`` 217-236;
 - ``cxx/isce3/io/Serialization.h``: ``getRefEpoch`` 268-295 (the epoch cut out of ``units``);
+  ``cxx/isce3/io/IH5.cpp`` 373-400 (a string attribute or dataset must be a scalar; fixed or
+  variable length, trailing NULs stripped);
 - ``cxx/isce3/core/DateTime.h`` 165 (``TOL_SECONDS = 1e-9``), 170-172 (``ISOFMT8601``) and
   ``DateTime.cpp`` 272-280 (``DateTime + TimeDelta``), 337-349 (difference, ``isClose``),
   409-439 (``strptime``: the ISO 8601 regex must match the whole string);

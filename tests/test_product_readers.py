@@ -160,7 +160,7 @@ def test_xarray_decodes_true_utc_and_nothing_wrong(small_flight):
         # every group opens with the pulse coordinate, decoded to the true UTC instant of every pulse
         assert ds["time_utc"].dtype == np.dtype("datetime64[ns]"), g
         err = np.abs((ds["time_utc"].values - truth).astype(np.int64))
-        assert err.max() <= 1000, (g, err.max())  # ns; measured 0-1 ns
+        assert err.max() <= 10, (g, err.max())  # ns; measured 1 ns (float64 seconds at 3.6e4 s)
         for name, v in ds.variables.items():
             if v.dtype.kind in "mM":
                 decoded[f"{g}/{name}"] = v
