@@ -386,6 +386,16 @@ def orbit_time_utc(grid: PosGrid, traj_k: dict, offset_s: int) -> np.ndarray:
     return grid.times(offset_s, traj_k["row0"], traj_k["row0"] + len(traj_k["valid"]))
 
 
+def products_epoch(grid: PosGrid, traj: dict, t_pulse, gps_week: int, leap_seconds: int):
+    """The UTC epoch of both products: 00:00:00 UTC of the day of the earliest of the antennas'
+    first trajectory rows and the first pulse (the first SBET record when there are neither)."""
+    from pipeline.timebase import product_epoch
+
+    firsts = [float(grid.times(0.0, traj[k]["row0"], traj[k]["row0"] + 1)[0]) for k in (1, 2) if len(traj[k]["valid"])]
+    firsts += [float(t_pulse[0])] if len(t_pulse) else []
+    return product_epoch(min(firsts, default=grid.t0_gps_s), gps_week, leap_seconds)
+
+
 def orbit_coverage(grid: PosGrid, traj: dict, offset_s: int) -> tuple:
     """:class:`OrbitCoverage` of both antennas of :func:`trajectories_at`."""
     return tuple(OrbitCoverage(orbit_time_utc(grid, traj[k], offset_s), traj[k]["valid"], offset_s)

@@ -154,7 +154,7 @@ def test_pos_grid_gaps_jitter_and_bad_rates():
 
 def _grid_products(tmp_path, t0_pos, t0_track, gap=None, week=2316):
     from pipeline.io.product import write_trajectories
-    from pipeline.products import orbit_coverage, pos_grid, trajectories_at
+    from pipeline.products import orbit_coverage, pos_grid, products_epoch, trajectories_at
 
     rng = np.random.default_rng(8)
     s1, s2 = _track(rng, -6.0, t0=t0_track), _track(rng, 6.0, t0=t0_track, gap=gap)
@@ -162,9 +162,8 @@ def _grid_products(tmp_path, t0_pos, t0_track, gap=None, week=2316):
     pos = PosInterpolator(sbet, 0.05)
     grid = pos_grid(sbet.t_gps_s)
     traj = trajectories_at(grid, s1, s2, pos, 0.05)
-    first = min(grid.t0_gps_s + grid.dt_s * traj[k]["row0"] for k in (1, 2))
     t = np.arange(t0_track - 0.5, t0_track + 4.5, 1 / 997.0)
-    ep = product_epoch(min(first, t[0]), week, 18)
+    ep = products_epoch(grid, traj, t, week, 18)
     cov = orbit_coverage(grid, traj, ep.offset_s)
     out = baseline_at(t, s1, s2, pos, RADAR, 0.05, coverage=cov)
     attrs = root_attributes("f", week, {})

@@ -9,6 +9,7 @@ import numpy as np
 from pipeline import __version__
 from pipeline.flags import flag_attributes
 from pipeline.io.h5 import H5Writer, write_h5
+from pipeline.products import orbit_time_utc
 from pipeline.timebase import ProductEpoch, gps_week_start_iso
 
 PRODUCT_VERSION = "1.1"
@@ -128,8 +129,6 @@ def write_trajectories(path, traj: dict, grid, epoch: ProductEpoch, root_attrs: 
     ``traj`` from :func:`pipeline.products.trajectories_at` on ``grid``
     (:func:`pipeline.products.pos_grid`); times are seconds since ``epoch``.
     """
-    from pipeline.products import orbit_time_utc
-
     ds = {}
     for k in (1, 2):
         tr = traj[k]

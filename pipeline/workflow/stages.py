@@ -29,9 +29,9 @@ from pipeline.io.sbet import read_sbet
 from pipeline.leds import detect_spots
 from pipeline.measure import FrameTable, measure_segment, nominal_pose, solve_segments, range_outliers
 from pipeline.products import (AntennaTrack, OFF_GRID_WARN_S, PosInterpolator, baseline_blocks, orbit_coverage,
-                               pos_grid, trajectories_at)
+                               pos_grid, products_epoch, trajectories_at)
 from pipeline.resection import PoseStatus, UNUSABLE
-from pipeline.timebase import leap_second_problem, product_epoch, unix_ns_to_gps_s
+from pipeline.timebase import leap_second_problem, unix_ns_to_gps_s
 from pipeline.workflow.plan import Plan, bag_span_ns, from_params
 
 log = logging.getLogger("pipeline")
@@ -441,9 +441,7 @@ def write_products_stage(plan: Plan, ant1, ant2, baseline_path, trajectories_pat
         hashes = None if hashes_path is None else json.loads(Path(hashes_path).read_text())
         attrs = root_attributes(fl.flight_id, fl.gps_week, provenance(plan, hashes))
         traj = trajectories_at(grid, tracks[0], tracks[1], pos, fl.processing.max_gap_s)
-        firsts = [grid.times(0.0, traj[k]["row0"], traj[k]["row0"] + 1)[0] for k in (1, 2) if len(traj[k]["valid"])]
-        firsts += [float(pulses[0][0])] if len(pulses[0]) else []
-        epoch = product_epoch(min(firsts, default=grid.t0_gps_s), fl.gps_week, fl.leap_seconds)
+        epoch = products_epoch(grid, traj, pulses[0], fl.gps_week, fl.leap_seconds)
         coverage = orbit_coverage(grid, traj, epoch.offset_s)
         write_baseline_stage(plan, tracks, pos, attrs, baseline_path, pulses, coverage, epoch)
         write_trajectories_stage(plan, traj, grid, epoch, attrs, trajectories_path)
