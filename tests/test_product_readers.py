@@ -23,7 +23,18 @@ from pipeline.io.sbet import read_sbet
 from pipeline.timebase import GPS_EPOCH_UNIX_S, SECONDS_PER_WEEK
 
 GROUPS_BASELINE = ("pulse", "antenna1", "antenna2", "baseline", "quality")
+DEMO = REPO / "outputs" / "demo-001"  # `make demo` (config/demo.yaml)
 GROUPS_TRAJ = tuple(f"antenna{k}/{g}" for k in (1, 2) for g in ("orbit", "attitude"))
+
+
+@pytest.fixture(params=["small", "demo"])
+def products(request):
+    """(simdir, outdir) of the small test flight, and of the demo flight where `make demo` made it."""
+    if request.param == "demo":
+        if not ((DEMO / "baseline.h5").exists() and (DEMO / "sim" / "flight.yaml").exists()):
+            pytest.skip("no demo products (make demo)")
+        return DEMO / "sim", DEMO
+    return request.getfixturevalue("small_flight")
 
 
 def _flight(sim):
@@ -40,8 +51,8 @@ def true_utc_ns(t_gps_s, gps_week, leap_seconds):
 
 # ----------------------------------------------------------------------------- ISCE3's loaders
 
-def test_isce3_loaders_accept_the_trajectories(small_flight):
-    sim, out = small_flight
+def test_isce3_loaders_accept_the_trajectories(products):
+    sim, out = products
     with h5py.File(out / "trajectories.h5", "r") as f:
         assert f.attrs["product_version"] == "1.1"
         for k in (1, 2):
@@ -101,10 +112,10 @@ def test_isce3_loader_checks_fail_on_bad_groups(tmp_path):
         o.interpolate(99.0)
 
 
-def test_hermite_of_the_orbits_matches_every_valid_pulse(small_flight):
+def test_hermite_of_the_orbits_matches_every_valid_pulse(products):
     """At every valid pulse, ISCE3's Hermite interpolation of each antenna's orbit at time_utc is
     finite and within 0.05 mm of position_ecef (the same interpolants sampled twice)."""
-    sim, out = small_flight
+    sim, out = products
     with h5py.File(out / "trajectories.h5", "r") as f, h5py.File(out / "baseline.h5", "r") as b:
         valid = b["quality/valid"][()]
         t = b["pulse/time_utc"][()][valid]
@@ -146,9 +157,9 @@ def _all_vars(xr, path, groups):
         yield g, ds
 
 
-def test_xarray_decodes_true_utc_and_nothing_wrong(small_flight):
+def test_xarray_decodes_true_utc_and_nothing_wrong(products):
     xr = pytest.importorskip("xarray")
-    sim, out = small_flight
+    sim, out = products
     fl = _flight(sim)
     week, leap = fl["gps_week"], fl.get("leap_seconds", 18)
     with h5py.File(out / "baseline.h5", "r") as f:
