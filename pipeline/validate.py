@@ -17,6 +17,8 @@ Checks
 - run checks: output_dir writable, no symbolic link where the run writes
   (`pipeline.workflow.plan`); a configured leap_seconds that differs from the table at the
   first stamp is an error, as in the run (unless ``processing.leap_seconds_override``);
+- the time base of the trajectories: the SBET on a uniform grid of a nominal interval, no leap
+  second during the flight (`pipeline.workflow.stages.check_time_base`);
 - warnings: configured leap seconds differ from the table (overridden, or past the
   table's known range); output_dir in use by another run; range readings invalid;
   stamps more than `pipeline.io.bags.RECEIVE_MARGIN_NS` from the receive time; pulses
@@ -295,4 +297,11 @@ def validate(flight_path, repo_root=None) -> list[str]:
                             inputs.get("gps_week"), inputs.get("leap_seconds"), fl)
     if t_pulse is not None:
         _coverage(msgs, t_pulse, sbet, spans, pos_max_gap_s)
+    if not probs and sbet is not None and t_pulse is not None:
+        # the trajectories' time base (product version 1.1): nominal SBET grid, no leap second
+        from pipeline.workflow.stages import check_time_base
+        try:
+            check_time_base(fl, sbet.t_gps_s, t_pulse)
+        except InputError as err:
+            _err(msgs, str(err))
     return msgs
