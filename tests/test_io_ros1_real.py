@@ -94,13 +94,13 @@ def test_bags_of_the_real_ros1_library_read_as_the_original(original, tmp_path, 
     np.testing.assert_array_equal(r.range_m, [1.0 + k for k in sorted(set(ORDER))])
 
 
-@pytest.mark.parametrize("compression", ["bz2", "lz4"])
-def test_flight_compressed_by_the_real_ros1_library_gives_the_same_product(small_flight, tmp_path,
-                                                                           compression):
-    """The small flight as ``rosbag compress`` writes it (bz2, its default, or lz4), split in two
-    parts: each part is hashed and decompressed once (``unpack_bag``), every reading job reads
-    the uncompressed copies (deleted after the run), and both products equal the original's
-    dataset for dataset; the provenance names the original parts."""
+def test_flight_compressed_by_the_real_ros1_library_gives_the_same_product(small_flight, tmp_path):
+    """The small flight as ``rosbag compress`` writes it by default (bz2; lz4 chunks are read
+    the same way, see above), split in two parts: each part is hashed and decompressed once
+    (``unpack_bag``), every reading job reads the uncompressed copies (deleted after the run),
+    and both products equal the original's dataset for dataset; the provenance names the
+    original parts."""
+    compression = "bz2"
     import json
 
     import h5py
