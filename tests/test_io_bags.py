@@ -246,32 +246,36 @@ def test_measure_chunk_falls_back_to_two_passes(tmp_path, monkeypatch):
     assert written["ds"]["/stamp_ns"][0].size == 0  # the first pass's frame was discarded
 
 
+#: stamps in storage order: out of order and repeated (as recorders may store them)
+DISORDER = [0, 2, 1, 2, 4, 3, 5, 6, 5, 8, 7, 9]
+
+
+def _disordered_two_parts(p, kind):
+    """Images on /c and ranges on /r stored in DISORDER, split in two parts; the writer."""
+    with BagWriter(p, kind) as w:
+        for j, k in enumerate(DISORDER):
+            if j == 6:
+                w.new_part()
+            w.add_image("/c", T0 + k * DT, frame(k), receive_ns=T0 + j * DT + 10**6)
+            w.add_range("/r", T0 + k * DT, 1.0 + k, 0.1, 100.0, receive_ns=T0 + j * DT)
+    return w
+
+
 @pytest.mark.parametrize("compressed", [False, True])
-def test_zero_copy_mcap_messages_equal_rosbags(tmp_path, compressed):
+def test_zero_copy_mcap_messages_equal_rosbags(tmp_path, monkeypatch, compressed):
     """The memory-mapped MCAP source yields what rosbags' own reader yields, message for
     message and in the same order (out of order storage, duplicates, two topics, split parts,
     a receive-time window); compressed chunks go through rosbags."""
     from rosbags.rosbag2 import CompressionFormat, CompressionMode, Writer as Writer2
 
-    stamp_order = [0, 2, 1, 2, 4, 3, 5, 6, 5, 8, 7, 9]
-    p = bag_path(tmp_path, "ros2-mcap")
     if compressed:
         real_open = Writer2.open
 
         def open_compressed(self):
             self.set_compression(CompressionMode.STORAGE, CompressionFormat.ZSTD)
             return real_open(self)
-        Writer2.open = open_compressed
-    try:
-        with BagWriter(p, "ros2-mcap") as w:
-            for j, k in enumerate(stamp_order):
-                if j == 6:
-                    w.new_part()
-                w.add_image("/c", T0 + k * DT, frame(k), receive_ns=T0 + j * DT + 10**6)
-                w.add_range("/r", T0 + k * DT, 1.0 + k, 0.1, 100.0, receive_ns=T0 + j * DT)
-    finally:
-        if compressed:
-            Writer2.open = real_open
+        monkeypatch.setattr(Writer2, "open", open_compressed)
+    w = _disordered_two_parts(bag_path(tmp_path, "ros2-mcap"), "ros2-mcap")
     with bags._open(w.paths) as reader:
         assert bags._mcap_storages(reader) is not None
         chunks = [c for _, files in bags._mcap_storages(reader) for st in files for c in st.chunks]
@@ -346,14 +350,12 @@ def test_image_stamp_span_from_the_ends_of_an_mcap(tmp_path):
 
 
 @pytest.mark.parametrize("compression", ["none", "bz2", "lz4"])
-def test_ros1_messages_equal_rosbags(tmp_path, compression):
+def test_ros1_messages_equal_rosbags(tmp_path, monkeypatch, compression):
     """The ROS 1 index-driven source (uncompressed chunks zero-copy) yields what rosbags' own
     reader yields, message for message and in the same order: out of order storage,
     duplicates, two topics, split parts, small chunks, a receive-time window."""
     from rosbags.rosbag1 import Writer as Writer1
 
-    stamp_order = [0, 2, 1, 2, 4, 3, 5, 6, 5, 8, 7, 9]
-    p = tmp_path / "rec.bag"
     real_open = Writer1.open
 
     def open_small_chunks(self):
@@ -361,16 +363,10 @@ def test_ros1_messages_equal_rosbags(tmp_path, compression):
             self.set_compression(getattr(Writer1.CompressionFormat, compression.upper()))
         self.chunk_threshold = 5000  # a few messages per chunk
         return real_open(self)
-    Writer1.open = open_small_chunks
-    try:
-        with BagWriter(p, "ros1") as w:
-            for j, k in enumerate(stamp_order):
-                if j == 6:
-                    w.new_part()
-                w.add_image("/c", T0 + k * DT, frame(k), receive_ns=T0 + j * DT + 10**6)
-                w.add_range("/r", T0 + k * DT, 1.0 + k, 0.1, 100.0, receive_ns=T0 + j * DT)
-    finally:
-        Writer1.open = real_open
+    monkeypatch.setattr(Writer1, "open", open_small_chunks)
+    w = _disordered_two_parts(tmp_path / "rec.bag", "ros1")
+    monkeypatch.undo()  # the copies below are written by the plain writer
+    stamp_order = DISORDER
     assert len(w.paths) == 2
     with bags._open(w.paths) as reader:
         from rosbags.rosbag1.reader import decompressors

@@ -31,29 +31,9 @@ import subprocess
 import time
 from pathlib import Path
 
-from pipeline.bench.suite import ROOT, machine, run_dag
+from pipeline.bench.suite import flight, machine, run_dag
 
 TARGETS = {"rtf": 3.0, "wall_over_cat": 4.0, "compressed_over_read": 1.5, "disk_over_size": 1.1}
-
-
-def _flight(out: Path, duration_s: float, fmt: str, log=print) -> Path:
-    """A cached simulated flight of two raw 100 Hz cameras in bag format ``fmt``."""
-    from pipeline.sim.flight import DEFAULTS, merge, simulate
-
-    sc = {"flight_id": f"read-{fmt}-{duration_s:g}s", "seed": 11, "start_utc": "2024-06-01T10:00:00",
-          "duration_s": float(duration_s), "bag": {"format": fmt, "parts": 1, "encoding": "mono8"},
-          "camera": {"rate_hz": 100.0}, "laser": {"rate_hz": 100.0}}
-    d = out / "data" / sc["flight_id"]
-    done = d / "DONE"
-    if done.exists() and json.loads(done.read_text()) == sc:
-        return d / "flight.yaml"
-    shutil.rmtree(d, ignore_errors=True)
-    t0 = time.perf_counter()
-    log(f"generating {sc['flight_id']} ...")
-    simulate(merge(DEFAULTS, sc), d, output_dir=str((out / "runs" / sc["flight_id"]).resolve()))
-    done.write_text(json.dumps(sc))
-    log(f"  {time.perf_counter() - t0:.0f} s")
-    return d / "flight.yaml"
 
 
 def _config(cfg: Path) -> dict:
@@ -159,7 +139,7 @@ def main(argv=None) -> int:
     log = lambda s: print(s, flush=True)  # noqa: E731
     r = {"machine": machine(), "targets": TARGETS}
     for fmt in ("ros1", "ros2-mcap"):
-        cfg = _flight(out, a.rtf_s, fmt, log)
+        cfg = flight(out, a.rtf_s, 100.0, "mono8", log, fmt=fmt)
         paths = _bag_paths(cfg)
         size = _size(paths)
         runs = [run_dag(cfg) for _ in range(2)]  # the second in the page cache
@@ -173,7 +153,7 @@ def main(argv=None) -> int:
                            "rules": best["rules"]}
         log(f"{fmt} {a.rtf_s:g} s: wall {best['wall_s']:.1f} s ({a.rtf_s / best['wall_s']:.2f}x real time), "
             f"cat {c:.1f} s, disk {'n/a' if disk is None else f'{disk / size:.2f}'} x size")
-    base = _flight(out, a.compressed_s, "ros1", log)
+    base = flight(out, a.compressed_s, 100.0, "mono8", log, fmt="ros1")
     for comp in ("bz2", "lz4"):
         cfg = compressed_variant(base, comp, log)
         paths = _bag_paths(cfg)

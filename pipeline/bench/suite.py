@@ -61,18 +61,20 @@ TARGETS = {
 
 # --------------------------------------------------------------------------- data
 
-def _scenario(duration_s, rate_hz, encoding, seed=11):
-    return {"flight_id": f"bench-{encoding}-{rate_hz:g}hz-{duration_s:g}s", "seed": seed,
+def _scenario(duration_s, rate_hz, encoding, seed=11, fmt="ros2-mcap"):
+    tag = "" if fmt == "ros2-mcap" else f"-{fmt}"
+    return {"flight_id": f"bench-{encoding}-{rate_hz:g}hz-{duration_s:g}s{tag}", "seed": seed,
             "start_utc": "2024-06-01T10:00:00", "duration_s": float(duration_s),
-            "bag": {"format": "ros2-mcap", "parts": 1, "encoding": encoding},
+            "bag": {"format": fmt, "parts": 1, "encoding": encoding},
             "camera": {"rate_hz": float(rate_hz)}, "laser": {"rate_hz": 100.0}}
 
 
-def flight(out: Path, duration_s, rate_hz, encoding="mono8", log=print) -> Path:
-    """Flight config of a cached simulated flight (generated on first use)."""
+def flight(out: Path, duration_s, rate_hz, encoding="mono8", log=print, fmt="ros2-mcap") -> Path:
+    """Flight config of a cached simulated flight (generated on first use); ``fmt`` the bag
+    format (`pipeline.io.bags.BAG_KINDS`)."""
     from pipeline.sim.flight import DEFAULTS, merge, simulate
 
-    sc = _scenario(duration_s, rate_hz, encoding)
+    sc = _scenario(duration_s, rate_hz, encoding, fmt=fmt)
     key = sc["flight_id"]
     d = out / "data" / key
     done = d / "DONE"
