@@ -148,7 +148,7 @@ class SegmentInterpolator:
         tq = np.asarray(t_query, float)
         cov = np.asarray(cov, float)
         d = cov.shape[1:]
-        flat = cov.reshape(cov.shape[0], -1)
+        flat = cov.reshape(cov.shape[0], int(np.prod(d, dtype=np.int64)))  # also for N = 0 samples
         out = np.full((tq.size,) + d, np.nan)
         if flat.shape[0] == 0:
             return out
