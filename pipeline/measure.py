@@ -458,6 +458,10 @@ def nominal_pose(frames, range_m, range_sigma_m, side, *, cluster_rad: float = 0
             rng.append(range_m[i])
             rs.append(range_sigma_m[i])
     info = {"sampled": len(frames), "matched": len(uv)}
+    if not uv and not np.isfinite(np.asarray(range_m, float)).any():
+        # no valid range on this side at all (a dead laser): the LEDs are identified from the
+        # images alone (docs/faults.md); frames are then solved image-only (RANGE_MISSING)
+        return nominal_pose_from_images(frames, side, cluster_rad=cluster_rad, info=info)
     if not uv:
         return None, info
     sol = solve_poses(cam, side.laser, side.reflector, side.leds_tgt, np.array(uv), np.array(rng),
@@ -476,3 +480,90 @@ def nominal_pose(frames, range_m, range_sigma_m, side, *, cluster_rad: float = 0
     best = min(score)[2]
     info.update(cluster_size=int(count[best]), poses=int(len(R)))
     return (R[best], t[best]), info
+
+
+#: Image-only LED identification (a side without any valid range): the reflector plate faces its
+#: laser, so of the candidate poses (ordered spot triples x P3P roots) the one whose plate the
+#: beam meets most directly is taken, when its incidence is within this angle of the normal ...
+IMAGE_ONLY_MAX_INCIDENCE_RAD = np.radians(15.0)
+#: ... and every other candidate's incidence is at least this much farther from the normal
+#: (otherwise the frame is not used: the identification would be a guess).
+IMAGE_ONLY_INCIDENCE_MARGIN_RAD = np.radians(15.0)
+
+
+def image_only_candidate(spots_uv_px, side):
+    """The LED identification and pose of one frame from the image alone, or None.
+
+    Every ordered triple of up to 8 spots and every P3P root (all fit the image exactly: without
+    a range nothing in the image tells them apart) is a candidate; candidates with an LED behind
+    the camera or the plate facing away from the beam are dropped, and the one whose plate the
+    beam meets most directly is returned when it is unambiguous (see
+    :data:`IMAGE_ONLY_MAX_INCIDENCE_RAD`, :data:`IMAGE_ONLY_INCIDENCE_MARGIN_RAD`).
+
+    Returns
+    -------
+    (uv (3, 2), R_cam_tgt Rotation, t_cam_tgt (3,), incidence_rad) or None
+    """
+    import itertools
+
+    from pipeline.resection import _p3p_roots
+
+    spots = np.asarray(spots_uv_px, float).reshape(-1, 2)
+    spots = spots[np.all(np.isfinite(spots), axis=1)][:8]
+    if len(spots) < 3:
+        return None
+    trip = np.array(list(itertools.permutations(range(len(spots)), 3)), int)
+    uv = spots[trip]
+    R, t, valid = _p3p_roots(side.camera, side.leds_tgt, uv)
+    n_cam = np.einsum("nrij,j->nri", R, np.asarray(side.reflector.normal, float))
+    d = np.asarray(side.laser.direction, float)
+    cos = np.einsum("nri,i->nr", n_cam, d)
+    # the beam must meet the plate from its front (the plate normal against the beam) or back;
+    # either way the incidence is arccos |n . d|
+    inc = np.where(valid, np.arccos(np.clip(np.abs(cos), 0.0, 1.0)), np.inf)
+    order = np.argsort(inc, axis=None)
+    best = np.unravel_index(order[0], inc.shape)
+    if not np.isfinite(inc[best]) or inc[best] > IMAGE_ONLY_MAX_INCIDENCE_RAD:
+        return None
+    # the runner-up must be clearly worse, unless it is the same pose (refinement duplicates)
+    Rb, tb = R[best], t[best]
+    for k in order[1:]:
+        j = np.unravel_index(k, inc.shape)
+        if not np.isfinite(inc[j]):
+            break
+        same = np.linalg.norm(t[j] - tb) < 1e-3 and np.allclose(R[j], Rb, atol=1e-3)
+        if same:
+            continue
+        if inc[j] - inc[best] < IMAGE_ONLY_INCIDENCE_MARGIN_RAD:
+            return None
+        break
+    return uv[best[0]], Rotation.from_matrix(Rb), tb, float(inc[best])
+
+
+def nominal_pose_from_images(frames, side, *, cluster_rad: float = 0.05, info=None):
+    """:func:`nominal_pose` for a side without any valid range: the LEDs identified by
+    :func:`image_only_candidate` in each sampled frame, the largest rotation cluster kept.
+
+    Returns
+    -------
+    (Rotation, t (3,)) or None, and a dict of diagnostics (``image_only``: True)
+    """
+    info = dict(info or {}, image_only=True)
+    Rs, ts = [], []
+    for _, image in frames:
+        got = image_only_candidate(detect_spots(image).uv_px, side)
+        if got is not None:
+            Rs.append(got[1])
+            ts.append(got[2])
+    info["matched"] = len(Rs)
+    if not Rs:
+        return None, info
+    R = Rotation.concatenate(Rs)
+    q = R.as_quat()
+    ang = 2.0 * np.arccos(np.clip(np.abs(q @ q.T), 0.0, 1.0))
+    count = (ang <= cluster_rad).sum(1)
+    best = int(np.argmax(count))
+    info.update(cluster_size=int(count[best]), poses=len(Rs))
+    if count[best] < max(3, (len(Rs) + 1) // 2):  # no majority: do not guess
+        return None, info
+    return (R[best], np.asarray(ts[best], float)), info
