@@ -244,6 +244,10 @@ def validate(flight_path) -> list[str]:
         pos_max_gap_s = fl.processing.pos_max_gap_s
     else:
         inputs = _lenient_paths(path)
+    from pipeline.workflow.plan import topic_problems
+
+    for keys, value, problem, fix in topic_problems(inputs.get("topics", {})):
+        _err(msgs, str(InputError(path, keys, value, problem, fix)))
     calib = None
     if "calibration" in inputs and inputs["calibration"].exists():
         cprobs = check_calibration(inputs["calibration"])

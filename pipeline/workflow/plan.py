@@ -119,13 +119,42 @@ TOPIC_TYPES = {"image": ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedIma
                "range": ("sensor_msgs/msg/Range",)}
 
 
+def topic_problems(topics) -> list[tuple[str, object, str, str]]:
+    """The four topics of a flight config must be distinct: one camera and one laser per side.
+
+    ``topics``: ``{side: {"image": ..., "range": ...}}`` (or ``SideTopics``). A topic given twice
+    (``ant2``'s topics copied from ``ant1``, an image topic as both sides' image) would measure
+    one antenna twice and call it both. Returns ``(keys, value, problem, fix)`` per repeated
+    topic; used at parse time (:func:`check_topics`) and by ``insar-baseline validate``/``run``.
+    """
+    seen: dict = {}
+    for side in sorted(topics or {}):
+        t = topics[side]
+        for kind in ("image", "range"):
+            v = t.get(kind) if isinstance(t, dict) else getattr(t, kind, None)
+            if isinstance(v, str):
+                seen.setdefault(v, []).append(f"topics.{side}.{kind}")
+    out = []
+    for v, keys in seen.items():
+        if len(keys) > 1:
+            out.append((", ".join(keys), v,
+                        f"the same topic for {len(keys)} sensors: every side needs its own camera and laser "
+                        "topic (ICD section 4; antenna 1 is on the left wing, camera 1 looks along it)",
+                        "give each of topics.ant1.image, topics.ant1.range, topics.ant2.image, "
+                        "topics.ant2.range its own topic (insar-baseline inspect lists them)"))
+    return out
+
+
 def check_topics(flight, config_path) -> None:
-    """Every topic of the flight config is in the recording, with messages of an ICD type.
+    """Every topic of the flight config is distinct and in the recording, with messages of an
+    ICD type.
 
     Bag metadata only (no message is read), so it runs at parse time, before any job.
     """
     from pipeline.io.bags import list_topics
 
+    for keys, value, problem, fix in topic_problems(flight.topics):
+        raise InputError(config_path, keys, value, problem, fix)
     topics = list_topics(flight.bags)
     avail = ", ".join(f"{t} [{m}, {n}]" for t, (m, n) in sorted(topics.items())) or "none"
     for side in sorted(flight.topics):
