@@ -14,6 +14,8 @@ class Flag(enum.IntFlag):
     ANT2_NO_MEASUREMENT = 1 << 1   # same for antenna 2
     POS_NO_DATA = 1 << 2           # outside the SBET span or inside an SBET gap
     OUTSIDE_MEASURED_SPAN = 1 << 3  # before the first / after the last measurement of any input
+    ANT1_RANGE_INCONSISTENT = 1 << 4  # antenna-1 laser and images disagree here (pipeline.consistency)
+    ANT2_RANGE_INCONSISTENT = 1 << 5
     ANT1_RANGE_NOT_USED = 1 << 8   # nearest antenna-1 frame: range missing/invalid/outlier, image-only pose
     ANT2_RANGE_NOT_USED = 1 << 9
     ANT1_AMBIGUOUS = 1 << 10       # nearest antenna-1 frame: two P3P roots fit the data equally well
@@ -22,15 +24,20 @@ class Flag(enum.IntFlag):
     ANT2_FRAMES_DROPPED = 1 << 13
     ANT1_SATURATED = 1 << 14       # a neighbouring antenna-1 frame had saturated LED spots
     ANT2_SATURATED = 1 << 15
+    ANT1_REPEATED_FRAMES = 1 << 16  # an antenna-1 frame next to this time repeated the previous picture
+    ANT2_REPEATED_FRAMES = 1 << 17
 
 
-INVALIDATING = Flag.ANT1_NO_MEASUREMENT | Flag.ANT2_NO_MEASUREMENT | Flag.POS_NO_DATA | Flag.OUTSIDE_MEASURED_SPAN
+INVALIDATING = (Flag.ANT1_NO_MEASUREMENT | Flag.ANT2_NO_MEASUREMENT | Flag.POS_NO_DATA | Flag.OUTSIDE_MEASURED_SPAN
+                | Flag.ANT1_RANGE_INCONSISTENT | Flag.ANT2_RANGE_INCONSISTENT)
 
 DESCRIPTIONS = {
     Flag.ANT1_NO_MEASUREMENT: "invalid: no antenna-1 pose within processing.max_gap_s of this time",
     Flag.ANT2_NO_MEASUREMENT: "invalid: no antenna-2 pose within processing.max_gap_s of this time",
     Flag.POS_NO_DATA: "invalid: time outside the SBET span or in an SBET gap > processing.pos_max_gap_s",
     Flag.OUTSIDE_MEASURED_SPAN: "invalid: time outside the span measured by the cameras",
+    Flag.ANT1_RANGE_INCONSISTENT: "invalid: an antenna-1 frame next to this time lies in a window where its laser range disagrees with the range its images predict (pipeline.consistency; the frame has no pose)",
+    Flag.ANT2_RANGE_INCONSISTENT: "invalid: an antenna-2 frame next to this time lies in a window where its laser range disagrees with the range its images predict (pipeline.consistency; the frame has no pose)",
     Flag.ANT1_RANGE_NOT_USED: "info: a neighbouring antenna-1 frame was solved without its range (missing, invalid or outlier)",
     Flag.ANT2_RANGE_NOT_USED: "info: a neighbouring antenna-2 frame was solved without its range (missing, invalid or outlier)",
     Flag.ANT1_AMBIGUOUS: "info: a neighbouring antenna-1 frame had two P3P roots fitting equally well",
@@ -39,6 +46,8 @@ DESCRIPTIONS = {
     Flag.ANT2_FRAMES_DROPPED: "info: an antenna-2 frame next to this time had no pose (LEDs occluded, too few spots)",
     Flag.ANT1_SATURATED: "info: a neighbouring antenna-1 frame had saturated LED spots (their centre sigma inflated, pipeline.measure.SATURATED_SIGMA_FACTOR)",
     Flag.ANT2_SATURATED: "info: a neighbouring antenna-2 frame had saturated LED spots (their centre sigma inflated, pipeline.measure.SATURATED_SIGMA_FACTOR)",
+    Flag.ANT1_REPEATED_FRAMES: "info: an antenna-1 frame next to this time was the previous picture sent again (frozen camera or frame grabber; the frame has no pose); invalid as well when the gap exceeds processing.max_gap_s (bit 0)",
+    Flag.ANT2_REPEATED_FRAMES: "info: an antenna-2 frame next to this time was the previous picture sent again (frozen camera or frame grabber; the frame has no pose); invalid as well when the gap exceeds processing.max_gap_s (bit 1)",
 }
 
 

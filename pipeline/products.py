@@ -44,6 +44,10 @@ class AntennaTrack:
     range_not_used: np.ndarray  # (N,) bool
     ambiguous: np.ndarray       # (N,) bool
     saturated: np.ndarray | None = None  # (N,) bool, a saturated LED spot in the frame
+    # times of dropped frames (among t_dropped_gps_s) that repeated the previous picture, and
+    # that were dropped because their laser disagreed with the images (pipeline.consistency)
+    t_repeated_gps_s: np.ndarray | None = None
+    t_inconsistent_gps_s: np.ndarray | None = None
 
 
 @dataclass
@@ -59,6 +63,8 @@ class Sampled:
     near_ambiguous: np.ndarray
     near_dropped: np.ndarray
     near_saturated: np.ndarray
+    near_repeated: np.ndarray | None = None      # a repeated picture between the bracketing frames
+    near_inconsistent: np.ndarray | None = None  # a frame whose laser disagreed with its images
 
 
 class TrackSampler:
@@ -94,18 +100,35 @@ class TrackSampler:
                 return np.zeros(tq.shape, bool)
             return (mask_t[ja] | mask_t[jb]) & inside
 
-        dropped = np.zeros(tq.shape, bool)
-        if track.t_dropped_gps_s.size and n:
+        def between(t_dropped):
+            """True where a dropped frame lies between the two frames bracketing the query:
+            inside the measured span, also across a gap too long to interpolate (then the row
+            is invalid for ANTk_NO_MEASUREMENT, and this bit says why: frames were dropped)."""
+            out = np.zeros(tq.shape, bool)
+            if t_dropped is None or not t_dropped.size or not n:
+                return out
             lo, hi = track.t_gps_s[ja], track.t_gps_s[jb]
-            k = np.searchsorted(track.t_dropped_gps_s, lo, side="right")
-            has = k < track.t_dropped_gps_s.size
-            # inside the measured span, also across a gap too long to interpolate (then the row
-            # is invalid for ANTk_NO_MEASUREMENT, and this bit says why: frames were dropped)
+            k = np.searchsorted(t_dropped, lo, side="right")
+            has = k < t_dropped.size
             span = (tq >= track.t_gps_s[0]) & (tq <= track.t_gps_s[-1])
-            dropped = has & (track.t_dropped_gps_s[np.clip(k, 0, track.t_dropped_gps_s.size - 1)] < hi) & span
+            return has & (t_dropped[np.clip(k, 0, t_dropped.size - 1)] < hi) & span
+
+        def between_any(t_dropped):
+            """True where a dropped frame lies between the query and the solved frames on either
+            side of it, beyond the ends of the measured span too (a camera frozen until the end
+            leaves no solved frame after the query: the bit still says why the row is invalid)."""
+            out = np.zeros(tq.shape, bool)
+            if t_dropped is None or not t_dropped.size:
+                return out
+            lo = np.where(j > 0, track.t_gps_s[np.clip(j - 1, 0, max(n - 1, 0))] if n else -np.inf, -np.inf)
+            hi = np.where(j < n, track.t_gps_s[np.clip(j, 0, max(n - 1, 0))] if n else np.inf, np.inf)
+            k = np.searchsorted(t_dropped, lo, side="right")
+            return (k < t_dropped.size) & (t_dropped[np.clip(k, 0, t_dropped.size - 1)] < hi)
+
         sat = track.saturated if track.saturated is not None else np.zeros(track.t_gps_s.shape, bool)
         return Sampled(p, q, c12[:, :9].reshape(-1, 3, 3), c12[:, 9:], inside, near(track.range_not_used),
-                       near(track.ambiguous), dropped, near(sat))
+                       near(track.ambiguous), between(track.t_dropped_gps_s), near(sat),
+                       between_any(track.t_repeated_gps_s), between_any(track.t_inconsistent_gps_s))
 
 
 def sample_track(track: AntennaTrack, t_query, max_gap_s: float) -> Sampled:
@@ -182,6 +205,12 @@ def baseline_at(t_gps_s, side1, side2, pos: PosInterpolator, radar: dict, max_ga
         flags[s.near_ambiguous] |= np.uint32(bits[1])
         flags[s.near_dropped] |= np.uint32(bits[2])
         flags[s.near_saturated] |= np.uint32(bits[3])
+    for s, rep, inc in ((s1, Flag.ANT1_REPEATED_FRAMES, Flag.ANT1_RANGE_INCONSISTENT),
+                        (s2, Flag.ANT2_REPEATED_FRAMES, Flag.ANT2_RANGE_INCONSISTENT)):
+        if s.near_repeated is not None:
+            flags[s.near_repeated] |= np.uint32(rep)
+        if s.near_inconsistent is not None:
+            flags[s.near_inconsistent] |= np.uint32(inc)
     valid = (flags & np.uint32(INVALIDATING)) == 0
 
     out = {}

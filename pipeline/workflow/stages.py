@@ -18,6 +18,9 @@ from scipy.spatial.transform import Rotation
 
 from pipeline.calibration import check_beam_geometry
 from pipeline.chain import chain_to_body
+from pipeline.consistency import (MAX_RANGE_DISAGREEMENT_SCALE, MAX_WINDOW_MEAN_Z2, RANGE_INCONSISTENT, REPEATED_FRAME,
+                                  REPEATED_FRAME_TOL_SIGMA, WINDOW_S, check_range_agreement, check_wing_side,
+                                  range_disagreement_scale, range_disagreement_windows, range_z2, repeated_frames)
 from pipeline.errors import InputError
 from pipeline.interp import SegmentInterpolator
 from pipeline.io.bags import RECEIVE_MARGIN_NS, ChunkCrcCheck, open_bags, REORDER_BUFFER, ReorderOverflow, iter_images, read_ranges
@@ -108,6 +111,12 @@ def estimate_nominal(plan: Plan, side: str, ranges_path, out_path) -> None:
     pose, info = nominal_pose(frames, r, rs, cal)
     if pose is not None:  # the beam must not graze the plate (needs the plate's orientation)
         check_beam_geometry(cal, pose[0], name=side, file=fl.calibration)
+        # the antenna must be on the wing of its side (swapped calibration blocks: the other)
+        p_body = cal.t_body_cam + cal.R_body_cam.apply(pose[1] + pose[0].apply(cal.t_tgt_ant))
+        log.info("%s nominal antenna position in body: %s m", side, np.array2string(p_body, precision=4))
+        check_wing_side(side, p_body, calibration_file=fl.calibration,
+                        topics={f"topics.{side}.image": fl.topics[side].image,
+                                f"topics.{side}.range": fl.topics[side].range})
     else:
         n_usable = sum(1 for (_, image), ri in zip(frames, r) if np.isfinite(ri) and len(detect_spots(image)) >= 3)
         if n_usable >= min(3, len(frames)) and n_usable:
@@ -121,6 +130,12 @@ def estimate_nominal(plan: Plan, side: str, ranges_path, out_path) -> None:
                              f"check {side}.lrf.origin, {side}.lrf.direction, {side}.target.leds and "
                              f"{side}.target.reflector")
     log.info("%s nominal pose: %s", side, json.dumps(info, sort_keys=True))
+    if not np.isfinite(r).any():
+        log.warning("%s: no valid laser range near any sampled frame (%s): %s; its frames are solved "
+                    "from the images alone (RANGE_MISSING, pulses flagged %s_RANGE_NOT_USED)", side,
+                    fl.topics[side].range, "LEDs identified by the plate facing the beam" if pose is not None
+                    else "the LEDs could not be identified from the images alone",
+                    "ANT" + side[-1])
     if pose is None:
         log.warning("%s: no nominal pose (no frame with 3 LEDs and a range matched); segment starts "
                     "will be matched without it", side)
@@ -228,13 +243,16 @@ def _log_status(side, table: FrameTable) -> None:
 
 
 def chain_frames(plan: Plan, side: str, chunk_paths, out_path) -> None:
-    """Concatenate the chunks of one side and chain them to the body frame (eqs 1-5)."""
-    cal = load_calibration(plan.flight.calibration)[side]
+    """Concatenate the chunks of one side, check them (repeated pictures, laser against the
+    images: :mod:`pipeline.consistency`) and chain them to the body frame (eqs 1-5)."""
+    fl = plan.flight
+    cal = load_calibration(fl.calibration)[side]
     table = FrameTable.concat(FrameTable.from_dict({k[1:]: v for k, v in read_h5(p).items()})
                               for p in chunk_paths)
     order = np.argsort(table.t_gps_s, kind="stable")
     table = FrameTable(**{k: v[order] for k, v in table.to_dict().items()})
     ok = (table.status & int(UNUSABLE)) == 0
+    ok &= _consistency(fl, side, cal, table, ok)
     R = Rotation.from_quat(np.where(ok[:, None], table.q_cam_tgt, [0, 0, 0, 1]))
     p, R_ba, cov = chain_to_body(cal.R_body_cam, cal.t_body_cam, R, np.nan_to_num(table.t_cam_tgt),
                                  cal.R_tgt_ant, cal.t_tgt_ant, np.nan_to_num(table.cov_cam_tgt))
@@ -244,6 +262,35 @@ def chain_frames(plan: Plan, side: str, chunk_paths, out_path) -> None:
     ds.update({"/p_body_ant": (p, {}), "/q_body_ant": (q, {}), "/cov_body_ant": (cov, {}), "/ok": (ok, {})})
     log.info("%s: %d frames, %d with a pose", side, len(table), int(ok.sum()))
     write_h5(out_path, ds)
+
+
+def _consistency(fl, side, cal, table: FrameTable, ok) -> np.ndarray:
+    """The checks of :mod:`pipeline.consistency` on one side's frames (sets their status bits);
+    returns which frames keep their pose. A whole flight of disagreement is an InputError."""
+    rep = repeated_frames(table.uv_px, cal.centroid_sigma_px) & ok
+    z2 = np.where(ok & ~rep, range_z2(table.chi2, table.dof, table.status), np.nan)
+    scale, n = range_disagreement_scale(z2)
+    bad, worst = range_disagreement_windows(table.t_gps_s, z2)
+    bad &= ok & ~rep
+    log.info("%s consistency: %d repeated pictures; laser - image range over the flight: robust RMS "
+             "%.3f sigma over %d frames (limit %g); largest mean z^2 over %g s windows %.3f (limit %g), "
+             "%d frames in failed windows", side, int(rep.sum()), scale, n, MAX_RANGE_DISAGREEMENT_SCALE,
+             WINDOW_S, worst, MAX_WINDOW_MEAN_Z2, int(bad.sum()))
+    check_range_agreement(side, z2, file=f"{fl.config_path}, {fl.calibration}",
+                          topics={f"topics.{side}.image": fl.topics[side].image,
+                                  f"topics.{side}.range": fl.topics[side].range})
+    if rep.any():
+        log.warning("%s: %d frames are the previous picture again (LED centres equal to %g x centroid_sigma: "
+                    "a frozen camera or frame grabber), first at stamp %d; their pulses are flagged "
+                    "ANT%s_REPEATED_FRAMES", side, int(rep.sum()), REPEATED_FRAME_TOL_SIGMA,
+                    int(table.stamp_ns[rep][0]), side[-1])
+    if bad.any():
+        log.warning("%s: %d frames where the laser range disagrees with the images over %g s (mean z^2 > %g), "
+                    "first at stamp %d; their pulses are invalid, ANT%s_RANGE_INCONSISTENT", side, int(bad.sum()),
+                    WINDOW_S, MAX_WINDOW_MEAN_Z2, int(table.stamp_ns[bad][0]), side[-1])
+    table.status[rep] |= np.uint8(REPEATED_FRAME)
+    table.status[bad] |= np.uint8(RANGE_INCONSISTENT)
+    return ~(rep | bad)
 
 
 def load_track(path) -> AntennaTrack:
@@ -257,6 +304,8 @@ def load_track(path) -> AntennaTrack:
         range_not_used=(st & int(PoseStatus.RANGE_MISSING | PoseStatus.RANGE_OUTLIER)) != 0,
         ambiguous=(st & int(PoseStatus.AMBIGUOUS)) != 0,
         saturated=d["/saturated"][ok].any(axis=1),
+        t_repeated_gps_s=d["/t_gps_s"][(d["/status"] & REPEATED_FRAME) != 0],
+        t_inconsistent_gps_s=d["/t_gps_s"][(d["/status"] & RANGE_INCONSISTENT) != 0],
     )
 
 
