@@ -8,6 +8,8 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
+import os
+import shutil
 import sys
 import time
 from pathlib import Path
@@ -457,7 +459,11 @@ def write_baseline_stage(plan: Plan, tracks, pos, attrs: dict, out_path) -> None
 def write_products_stage(plan: Plan, ant1, ant2, baseline_path, trajectories_path, hashes_path=None) -> None:
     """Both products in one job: if either cannot be written, the job fails and Snakemake
     removes both (each file is itself written atomically, :func:`pipeline.io.h5.write_h5`).
-    The inputs are read, and hashed for the provenance, once for both."""
+    The inputs are read, and hashed for the provenance, once for both.
+
+    The job writes them into ``<output_dir>/work/publish/``; :func:`publish_products` (the
+    rule ``publish_products``) then puts them in place, so the last good products stay until
+    both new ones are complete (docs/faults.md)."""
     fl = plan.flight
     try:
         sbet = read_sbet(fl.sbet)
@@ -471,6 +477,27 @@ def write_products_stage(plan: Plan, ant1, ant2, baseline_path, trajectories_pat
         for p in (baseline_path, trajectories_path):
             Path(p).unlink(missing_ok=True)
         raise
+
+
+def publish_products(sources, targets) -> None:
+    """Put complete products in place: each target becomes a hard link of its source (in
+    ``work/publish/``, the same file system), made under a temporary name and renamed over the
+    target (``os.replace``); a copy where hard links are not possible. Milliseconds for any size.
+
+    Snakemake deletes a job's outputs before the job starts, so the products of the last run
+    stay until this step, which runs only once both new products are complete; were it
+    interrupted in its milliseconds, the complete new products are still in ``work/publish/``
+    and the next run publishes them (docs/faults.md).
+    """
+    for src, dst in zip(sources, targets):
+        src, dst = Path(src), Path(dst)
+        tmp = dst.with_name(f".{dst.name}.publish.tmp")
+        tmp.unlink(missing_ok=True)
+        try:
+            os.link(src, tmp)
+        except OSError:  # no hard links here (another file system, some network mounts)
+            shutil.copyfile(src, tmp)
+        os.replace(tmp, dst)
 
 
 # ---------------------------------------------------------------------------------- runner

@@ -1,6 +1,7 @@
 # Combine both sides with the POS: trajectories at the POS epochs, baseline at the pulse times.
-# One job writes both products, so a failure of either (disk full, bad input) leaves neither:
-# Snakemake removes every output of a failed job (docs/faults.md).
+# One job writes both products, so a failure of either (disk full, bad input) leaves neither;
+# they are written into work/publish/ and put in place by publish_products only when both are
+# complete, so an interrupted or failed rerun keeps the last good products (docs/faults.md).
 
 
 rule hash_inputs:
@@ -30,8 +31,10 @@ rule write_products:
         pulses=INPUTS["pulses"],
         inputs=WORK / "inputs.h5",
     output:
-        baseline=OUT / "baseline.h5",
-        trajectories=OUT / "trajectories.h5",
+        # not the products themselves: Snakemake deletes a job's outputs before it starts, and
+        # the last good products must stay until both new ones are complete (publish_products)
+        baseline=WORK / "publish" / "baseline.h5",
+        trajectories=WORK / "publish" / "trajectories.h5",
     params:
         plan=PLAN.as_params(),
     log:
@@ -40,3 +43,22 @@ rule write_products:
         OUT / "benchmarks" / "write_products.tsv"
     script:
         "../scripts/write_products.py"
+
+
+localrules:
+    publish_products,
+
+
+rule publish_products:
+    # both complete products into output_dir: hard links renamed into place (milliseconds), in
+    # the main Snakemake process (also with the SLURM executor)
+    input:
+        baseline=WORK / "publish" / "baseline.h5",
+        trajectories=WORK / "publish" / "trajectories.h5",
+    output:
+        baseline=OUT / "baseline.h5",
+        trajectories=OUT / "trajectories.h5",
+    run:
+        from pipeline.workflow.stages import publish_products
+
+        publish_products([input.baseline, input.trajectories], [output.baseline, output.trajectories])
