@@ -19,6 +19,7 @@ import json
 import os
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parent.parent
@@ -46,11 +47,47 @@ def snakemake_cmd(flight, cores, extra=()) -> list[str]:
             "--rerun-incomplete", "--printshellcmds", "--show-failed-logs", *extra]
 
 
+def _unlock_if_stale(flight, extra) -> None:
+    """Remove Snakemake's lock of a killed run: stale when no Snakemake process runs in the
+    repository (pipeline.workflow.locks); otherwise Snakemake says which files are locked."""
+    from pipeline.workflow.locks import stale_locks
+
+    stale = stale_locks(REPO)
+    if not stale:
+        return
+    _progress(f"removing the stale Snakemake lock of an interrupted run ({len(stale)} lock files in "
+              f"{REPO / '.snakemake' / 'locks'}; no Snakemake process is running there)")
+    subprocess.call(snakemake_cmd(flight, 1, [*extra, "--unlock"]), cwd=REPO,
+                    stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+
+
+def _input_error_logged(output_dir, since: float) -> bool:
+    """True when a job of this run stopped on bad input: its log (written since ``since``)
+    has the InputError line of pipeline.workflow.stages.run (file, key, value)."""
+    for p in (Path(output_dir) / "logs").glob("*.log"):
+        try:
+            if p.stat().st_mtime < since:
+                continue
+            text = p.read_text(errors="replace")
+        except OSError:
+            continue
+        for line in text.splitlines():
+            i = line.find(" ERROR pipeline: ")
+            if i >= 0 and not line[i + 17:].startswith("stage "):
+                return True
+    return False
+
+
 def cmd_run(args) -> int:
     from pipeline.errors import InputError
-    from pipeline.io.config import check_flight
+    from pipeline.io.config import check_flight, load_flight
 
     problems = check_flight(args.flight)
+    if not problems:  # config-level checks of plan.py that need no bag (exit 2, not a failed DAG)
+        from pipeline.workflow.plan import topic_problems
+
+        fl = load_flight(args.flight, repo_root=REPO)
+        problems = [str(InputError(args.flight, *p)) for p in topic_problems(fl.topics)]
     if problems:
         print("\n".join(problems), file=sys.stderr)
         return EXIT_INPUT
@@ -58,12 +95,12 @@ def cmd_run(args) -> int:
     extra = []
     if args.profile:
         extra += ["--workflow-profile", str(args.profile)]
+    _unlock_if_stale(args.flight, extra)
+    t_start = time.time()
     rc = subprocess.call(snakemake_cmd(args.flight, cores, extra), cwd=REPO)
+    out = fl.output_dir
     if rc != 0:
-        return EXIT_FAILED
-    from pipeline.io.config import load_flight
-
-    out = load_flight(args.flight, repo_root=REPO).output_dir
+        return EXIT_INPUT if _input_error_logged(out, t_start) else EXIT_FAILED
     from pipeline.report import format_summary, summary
 
     print(format_summary(summary(out)))  # the DAG's write_report rule wrote the report

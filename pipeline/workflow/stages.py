@@ -532,8 +532,10 @@ def run(smk, stage: str) -> None:
         else:
             raise ValueError(f"stage: unknown {stage!r}")
     except InputError as err:
+        # bad input is not a bug: the message names the file, key and value; no traceback
+        # (the job fails with exit status 2; insar-baseline run exits 2 on this log line)
         log.error("%s", err)
-        raise
+        raise SystemExit(2) from None
     except Exception:
         log.exception("stage %s failed", stage)
         raise
