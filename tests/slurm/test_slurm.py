@@ -85,7 +85,11 @@ def test_slurm_run_is_byte_identical_to_local(flight):
         assert sha256(out / name) == sha256(local / name), (
             f"{name} differs between the local and the SLURM run")
 
-    # The jobs really went through SLURM and its accounting: every one COMPLETED.
+    # The jobs really went through SLURM and its accounting: every one COMPLETED, except the
+    # workflow's local rules (publish_products: a rename of the complete products; all).
+    slurm_local = set(re.findall(r"^localrule (\w+):$", proc.stderr, flags=re.M))
+    assert slurm_local <= {"all", "publish_products"}, slurm_local
+    local_jobs = [r for r in local_jobs if r not in slurm_local]
     m = re.search(r"SLURM run ID: (\S+)", proc.stdout + proc.stderr)
     assert m, "the SLURM executor did not report its run ID (was it used?)"
     acct = subprocess.run(["sacct", "-n", "-P", "-X", "--name", m.group(1),
