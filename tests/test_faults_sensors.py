@@ -311,7 +311,7 @@ def test_interrupted_or_failed_rerun_keeps_the_last_good_products(sbase, tmp_pat
     run(good, out, check=True)
     before = {p: _sha(out / p) for p in PRODUCTS}
     staging = out / "work" / "publish"  # where write_products writes them
-    assert sorted(p.name for p in staging.iterdir()) == sorted(PRODUCTS)
+    assert sorted(p.name for p in staging.iterdir()) == sorted([*PRODUCTS, "products.json"])
     for p in PRODUCTS:  # published as hard links: the same bytes
         assert (staging / p).stat().st_ino == (out / p).stat().st_ino
     # 1. an error inside the job that writes the products: a damaged intermediate it reads

@@ -153,8 +153,6 @@ def check_topics(flight, config_path) -> None:
     """
     from pipeline.io.bags import list_topics
 
-    for keys, value, problem, fix in topic_problems(flight.topics):
-        raise InputError(config_path, keys, value, problem, fix)
     topics = list_topics(flight.bags)
     avail = ", ".join(f"{t} [{m}, {n}]" for t, (m, n) in sorted(topics.items())) or "none"
     for side in sorted(flight.topics):
@@ -171,6 +169,10 @@ def check_topics(flight, config_path) -> None:
             if count == 0:
                 raise InputError(config_path, key, topic, f"topic has no messages; available: {avail}",
                                  "check the topics in the flight config and that the recorder ran")
+    # each in the recording with its type (the more specific message above comes first), and
+    # all four distinct
+    for keys, value, problem, fix in topic_problems(flight.topics):
+        raise InputError(config_path, keys, value, problem, fix)
 
 
 def chunk_grid(start_ns: int, stop_ns: int, chunk_ns: int) -> tuple:

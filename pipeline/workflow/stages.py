@@ -456,14 +456,16 @@ def write_baseline_stage(plan: Plan, tracks, pos, attrs: dict, out_path) -> None
                  np.rad2deg(np.nanmedian(s_roll)) * 3600 if np.isfinite(s_roll).any() else np.nan)
 
 
-def write_products_stage(plan: Plan, ant1, ant2, baseline_path, trajectories_path, hashes_path=None) -> None:
+def write_products_stage(plan: Plan, ant1, ant2, baseline_path, trajectories_path, hashes_path=None,
+                         done_path=None) -> None:
     """Both products in one job: if either cannot be written, the job fails and Snakemake
     removes both (each file is itself written atomically, :func:`pipeline.io.h5.write_h5`).
     The inputs are read, and hashed for the provenance, once for both.
 
-    The job writes them into ``<output_dir>/work/publish/``; :func:`publish_products` (the
-    rule ``publish_products``) then puts them in place, so the last good products stay until
-    both new ones are complete (docs/faults.md)."""
+    The job writes them into ``<output_dir>/work/publish/`` and then ``done_path`` (the list of
+    both, with their sizes); :func:`publish_products` (the rule ``publish_products``) then puts
+    them in place, so the last good products stay until both new ones are complete
+    (docs/faults.md)."""
     fl = plan.flight
     try:
         sbet = read_sbet(fl.sbet)
@@ -473,24 +475,40 @@ def write_products_stage(plan: Plan, ant1, ant2, baseline_path, trajectories_pat
         attrs = root_attributes(fl.flight_id, fl.gps_week, provenance(plan, hashes))
         write_baseline_stage(plan, tracks, pos, attrs, baseline_path)
         write_trajectories_stage(plan, tracks, pos, sbet, attrs, trajectories_path)
+        if done_path is not None:
+            done = {Path(p).name: Path(p).stat().st_size for p in (baseline_path, trajectories_path)}
+            tmp = Path(done_path).with_suffix(".tmp")
+            tmp.write_text(json.dumps(done, sort_keys=True))
+            tmp.replace(done_path)
     except BaseException:
-        for p in (baseline_path, trajectories_path):
-            Path(p).unlink(missing_ok=True)
+        for p in (baseline_path, trajectories_path, done_path):
+            if p is not None:
+                Path(p).unlink(missing_ok=True)
         raise
 
 
-def publish_products(sources, targets) -> None:
-    """Put complete products in place: each target becomes a hard link of its source (in
-    ``work/publish/``, the same file system), made under a temporary name and renamed over the
-    target (``os.replace``); a copy where hard links are not possible. Milliseconds for any size.
+def publish_products(done_path, targets) -> None:
+    """Put complete products in place: each target (``<output_dir>/<name>``) becomes a hard link
+    of ``<name>`` beside ``done_path`` (written by :func:`write_products_stage` once both are
+    complete, in ``work/publish/``: the same file system), made under a temporary name and
+    renamed over the target (``os.replace``); a copy where hard links are not possible.
+    Milliseconds for any size.
+
+    The rule's input is ``done_path`` alone, not the products beside it: Snakemake touches a
+    job's outputs when it ends, and a hard-linked output shares its inode (its time) with its
+    source, which would then look newer than the other output.
 
     Snakemake deletes a job's outputs before the job starts, so the products of the last run
     stay until this step, which runs only once both new products are complete; were it
     interrupted in its milliseconds, the complete new products are still in ``work/publish/``
     and the next run publishes them (docs/faults.md).
     """
-    for src, dst in zip(sources, targets):
-        src, dst = Path(src), Path(dst)
+    done_path = Path(done_path)
+    sizes = json.loads(done_path.read_text())
+    for dst in map(Path, targets):
+        src = done_path.parent / dst.name
+        if sizes.get(dst.name) != src.stat().st_size:
+            raise RuntimeError(f"{src}: size {src.stat().st_size}, but {done_path} records {sizes.get(dst.name)}")
         tmp = dst.with_name(f".{dst.name}.publish.tmp")
         tmp.unlink(missing_ok=True)
         try:
@@ -522,7 +540,7 @@ def run(smk, stage: str) -> None:
             chain_frames(plan, smk.wildcards["side"], list(smk.input["chunks"]), smk.output[0])
         elif stage == "write_products":
             write_products_stage(plan, smk.input["ant1"], smk.input["ant2"], smk.output["baseline"],
-                                 smk.output["trajectories"], smk.input["hashes"])
+                                 smk.output["trajectories"], smk.input["hashes"], smk.output["done"])
         elif stage == "hash_inputs":
             hash_inputs(plan, smk.output[0])
         elif stage == "write_report":

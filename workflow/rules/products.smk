@@ -35,6 +35,7 @@ rule write_products:
         # the last good products must stay until both new ones are complete (publish_products)
         baseline=WORK / "publish" / "baseline.h5",
         trajectories=WORK / "publish" / "trajectories.h5",
+        done=WORK / "publish" / "products.json",
     params:
         plan=PLAN.as_params(),
     log:
@@ -51,14 +52,15 @@ localrules:
 
 rule publish_products:
     # both complete products into output_dir: hard links renamed into place (milliseconds), in
-    # the main Snakemake process (also with the SLURM executor)
+    # the main Snakemake process (also with the SLURM executor). The input is the list that
+    # write_products writes last, not the products: a hard link shares its source's time, and
+    # Snakemake touches the outputs when the job ends (pipeline.workflow.stages.publish_products)
     input:
-        baseline=WORK / "publish" / "baseline.h5",
-        trajectories=WORK / "publish" / "trajectories.h5",
+        WORK / "publish" / "products.json",
     output:
         baseline=OUT / "baseline.h5",
         trajectories=OUT / "trajectories.h5",
     run:
         from pipeline.workflow.stages import publish_products
 
-        publish_products([input.baseline, input.trajectories], [output.baseline, output.trajectories])
+        publish_products(input[0], [output.baseline, output.trajectories])
