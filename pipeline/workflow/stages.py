@@ -8,6 +8,8 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
+import os
+import shutil
 import sys
 import time
 from pathlib import Path
@@ -18,6 +20,9 @@ from scipy.spatial.transform import Rotation
 
 from pipeline.calibration import check_beam_geometry
 from pipeline.chain import chain_to_body
+from pipeline.consistency import (MAX_RANGE_DISAGREEMENT_SCALE, MAX_WINDOW_MEAN_Z2, RANGE_INCONSISTENT, REPEATED_FRAME,
+                                  REPEATED_FRAME_TOL_SIGMA, WINDOW_S, check_range_agreement, check_wing_side,
+                                  range_disagreement_scale, range_disagreement_windows, range_z2, repeated_frames)
 from pipeline.errors import InputError
 from pipeline.interp import SegmentInterpolator
 from pipeline.io.bags import (RECEIVE_MARGIN_NS, REORDER_BUFFER, ChunkCrcCheck, ReorderOverflow, iter_images,
@@ -111,6 +116,12 @@ def estimate_nominal(plan: Plan, side: str, ranges_path, out_path) -> None:
     pose, info = nominal_pose(frames, r, rs, cal)
     if pose is not None:  # the beam must not graze the plate (needs the plate's orientation)
         check_beam_geometry(cal, pose[0], name=side, file=fl.calibration)
+        # the antenna must be on the wing of its side (swapped calibration blocks: the other)
+        p_body = cal.t_body_cam + cal.R_body_cam.apply(pose[1] + pose[0].apply(cal.t_tgt_ant))
+        log.info("%s nominal antenna position in body: %s m", side, np.array2string(p_body, precision=4))
+        check_wing_side(side, p_body, calibration_file=fl.calibration,
+                        topics={f"topics.{side}.image": fl.topics[side].image,
+                                f"topics.{side}.range": fl.topics[side].range})
     else:
         n_usable = sum(1 for (_, image), ri in zip(frames, r) if np.isfinite(ri) and len(detect_spots(image)) >= 3)
         if n_usable >= min(3, len(frames)) and n_usable:
@@ -125,6 +136,12 @@ def estimate_nominal(plan: Plan, side: str, ranges_path, out_path) -> None:
                              f"{side}.target.reflector and the camera model {side}.camera (fx, fy, "
                              "cx, cy, distortion)")
     log.info("%s nominal pose: %s", side, json.dumps(info, sort_keys=True))
+    if not np.isfinite(r).any():
+        log.warning("%s: no valid laser range near any sampled frame (%s): %s; its frames are solved "
+                    "from the images alone (RANGE_MISSING, pulses flagged %s_RANGE_NOT_USED)", side,
+                    fl.topics[side].range, "LEDs identified by the plate facing the beam" if pose is not None
+                    else "the LEDs could not be identified from the images alone",
+                    "ANT" + side[-1])
     if pose is None:
         log.warning("%s: no nominal pose (no frame with 3 LEDs and a range matched); segment starts "
                     "will be matched without it", side)
@@ -232,13 +249,16 @@ def _log_status(side, table: FrameTable) -> None:
 
 
 def chain_frames(plan: Plan, side: str, chunk_paths, out_path) -> None:
-    """Concatenate the chunks of one side and chain them to the body frame (eqs 1-5)."""
-    cal = load_calibration(plan.flight.calibration)[side]
+    """Concatenate the chunks of one side, check them (repeated pictures, laser against the
+    images: :mod:`pipeline.consistency`) and chain them to the body frame (eqs 1-5)."""
+    fl = plan.flight
+    cal = load_calibration(fl.calibration)[side]
     table = FrameTable.concat(FrameTable.from_dict({k[1:]: v for k, v in read_h5(p).items()})
                               for p in chunk_paths)
     order = np.argsort(table.t_gps_s, kind="stable")
     table = FrameTable(**{k: v[order] for k, v in table.to_dict().items()})
     ok = (table.status & int(UNUSABLE)) == 0
+    ok &= _consistency(fl, side, cal, table, ok)
     R = Rotation.from_quat(np.where(ok[:, None], table.q_cam_tgt, [0, 0, 0, 1]))
     p, R_ba, cov = chain_to_body(cal.R_body_cam, cal.t_body_cam, R, np.nan_to_num(table.t_cam_tgt),
                                  cal.R_tgt_ant, cal.t_tgt_ant, np.nan_to_num(table.cov_cam_tgt))
@@ -248,6 +268,35 @@ def chain_frames(plan: Plan, side: str, chunk_paths, out_path) -> None:
     ds.update({"/p_body_ant": (p, {}), "/q_body_ant": (q, {}), "/cov_body_ant": (cov, {}), "/ok": (ok, {})})
     log.info("%s: %d frames, %d with a pose", side, len(table), int(ok.sum()))
     write_h5(out_path, ds)
+
+
+def _consistency(fl, side, cal, table: FrameTable, ok) -> np.ndarray:
+    """The checks of :mod:`pipeline.consistency` on one side's frames (sets their status bits);
+    returns which frames keep their pose. A whole flight of disagreement is an InputError."""
+    rep = repeated_frames(table.uv_px, cal.centroid_sigma_px) & ok
+    z2 = np.where(ok & ~rep, range_z2(table.chi2, table.dof, table.status), np.nan)
+    scale, n = range_disagreement_scale(z2)
+    bad, worst = range_disagreement_windows(table.t_gps_s, z2)
+    bad &= ok & ~rep
+    log.info("%s consistency: %d repeated pictures; laser - image range over the flight: robust RMS "
+             "%.3f sigma over %d frames (limit %g); largest mean z^2 over %g s windows %.3f (limit %g), "
+             "%d frames in failed windows", side, int(rep.sum()), scale, n, MAX_RANGE_DISAGREEMENT_SCALE,
+             WINDOW_S, worst, MAX_WINDOW_MEAN_Z2, int(bad.sum()))
+    check_range_agreement(side, z2, file=f"{fl.config_path}, {fl.calibration}",
+                          topics={f"topics.{side}.image": fl.topics[side].image,
+                                  f"topics.{side}.range": fl.topics[side].range})
+    if rep.any():
+        log.warning("%s: %d frames are the previous picture again (LED centres equal to %g x centroid_sigma: "
+                    "a frozen camera or frame grabber), first at stamp %d; their pulses are flagged "
+                    "ANT%s_REPEATED_FRAMES", side, int(rep.sum()), REPEATED_FRAME_TOL_SIGMA,
+                    int(table.stamp_ns[rep][0]), side[-1])
+    if bad.any():
+        log.warning("%s: %d frames where the laser range disagrees with the images over %g s (mean z^2 > %g), "
+                    "first at stamp %d; their pulses are invalid, ANT%s_RANGE_INCONSISTENT", side, int(bad.sum()),
+                    WINDOW_S, MAX_WINDOW_MEAN_Z2, int(table.stamp_ns[bad][0]), side[-1])
+    table.status[rep] |= np.uint8(REPEATED_FRAME)
+    table.status[bad] |= np.uint8(RANGE_INCONSISTENT)
+    return ~(rep | bad)
 
 
 def load_track(path) -> AntennaTrack:
@@ -261,6 +310,8 @@ def load_track(path) -> AntennaTrack:
         range_not_used=(st & int(PoseStatus.RANGE_MISSING | PoseStatus.RANGE_OUTLIER)) != 0,
         ambiguous=(st & int(PoseStatus.AMBIGUOUS)) != 0,
         saturated=d["/saturated"][ok].any(axis=1),
+        t_repeated_gps_s=d["/t_gps_s"][(d["/status"] & REPEATED_FRAME) != 0],
+        t_inconsistent_gps_s=d["/t_gps_s"][(d["/status"] & RANGE_INCONSISTENT) != 0],
     )
 
 
@@ -460,12 +511,18 @@ def write_baseline_stage(plan: Plan, tracks, pos, attrs: dict, out_path, pulses,
                  np.rad2deg(np.nanmedian(s_roll)) * 3600 if np.isfinite(s_roll).any() else np.nan)
 
 
-def write_products_stage(plan: Plan, ant1, ant2, baseline_path, trajectories_path, hashes_paths=()) -> None:
+def write_products_stage(plan: Plan, ant1, ant2, baseline_path, trajectories_path, hashes_paths=(),
+                         done_path=None) -> None:
     """Both products in one job: if either cannot be written, the job fails and Snakemake
     removes both (each file is itself written atomically, :func:`pipeline.io.h5.write_h5`).
     The inputs are read, and hashed for the provenance, once for both. The trajectories are
     computed first: their first row sets the UTC epoch of both products, and a pulse is valid
-    only where both orbits can be interpolated."""
+    only where both orbits can be interpolated.
+
+    The job writes them into ``<output_dir>/work/publish/`` and then ``done_path`` (the list of
+    both, with their sizes); :func:`publish_products` (the rule ``publish_products``) then puts
+    them in place, so the last good products stay until both new ones are complete
+    (docs/faults.md)."""
     fl = plan.flight
     try:
         sbet = read_sbet(fl.sbet)
@@ -482,10 +539,47 @@ def write_products_stage(plan: Plan, ant1, ant2, baseline_path, trajectories_pat
         coverage = orbit_coverage(grid, traj, epoch.offset_s)
         write_baseline_stage(plan, tracks, pos, attrs, baseline_path, pulses, coverage, epoch)
         write_trajectories_stage(plan, traj, grid, epoch, attrs, trajectories_path)
+        if done_path is not None:
+            done = {Path(p).name: Path(p).stat().st_size for p in (baseline_path, trajectories_path)}
+            tmp = Path(done_path).with_suffix(".tmp")
+            tmp.write_text(json.dumps(done, sort_keys=True))
+            tmp.replace(done_path)
     except BaseException:
-        for p in (baseline_path, trajectories_path):
-            Path(p).unlink(missing_ok=True)
+        for p in (baseline_path, trajectories_path, done_path):
+            if p is not None:
+                Path(p).unlink(missing_ok=True)
         raise
+
+
+def publish_products(done_path, targets) -> None:
+    """Put complete products in place: each target (``<output_dir>/<name>``) becomes a hard link
+    of ``<name>`` beside ``done_path`` (written by :func:`write_products_stage` once both are
+    complete, in ``work/publish/``: the same file system), made under a temporary name and
+    renamed over the target (``os.replace``); a copy where hard links are not possible.
+    Milliseconds for any size.
+
+    The rule's input is ``done_path`` alone, not the products beside it: Snakemake touches a
+    job's outputs when it ends, and a hard-linked output shares its inode (its time) with its
+    source, which would then look newer than the other output.
+
+    Snakemake deletes a job's outputs before the job starts, so the products of the last run
+    stay until this step, which runs only once both new products are complete; were it
+    interrupted in its milliseconds, the complete new products are still in ``work/publish/``
+    and the next run publishes them (docs/faults.md).
+    """
+    done_path = Path(done_path)
+    sizes = json.loads(done_path.read_text())
+    for dst in map(Path, targets):
+        src = done_path.parent / dst.name
+        if sizes.get(dst.name) != src.stat().st_size:
+            raise RuntimeError(f"{src}: size {src.stat().st_size}, but {done_path} records {sizes.get(dst.name)}")
+        tmp = dst.with_name(f".{dst.name}.publish.tmp")
+        tmp.unlink(missing_ok=True)
+        try:
+            os.link(src, tmp)
+        except OSError:  # no hard links here (another file system, some network mounts)
+            shutil.copyfile(src, tmp)
+        os.replace(tmp, dst)
 
 
 # ---------------------------------------------------------------------------------- runner
@@ -510,7 +604,7 @@ def run(smk, stage: str) -> None:
             chain_frames(plan, smk.wildcards["side"], list(smk.input["chunks"]), smk.output[0])
         elif stage == "write_products":
             write_products_stage(plan, smk.input["ant1"], smk.input["ant2"], smk.output["baseline"],
-                                 smk.output["trajectories"], list(smk.input["hashes"]))
+                                 smk.output["trajectories"], list(smk.input["hashes"]), smk.output["done"])
         elif stage == "hash_inputs":
             hash_inputs(plan, smk.output[0])
         elif stage == "hash_bag_file":
@@ -524,8 +618,10 @@ def run(smk, stage: str) -> None:
         else:
             raise ValueError(f"stage: unknown {stage!r}")
     except InputError as err:
+        # bad input is not a bug: the message names the file, key and value; no traceback
+        # (the job fails with exit status 2; insar-baseline run exits 2 on this log line)
         log.error("%s", err)
-        raise
+        raise SystemExit(2) from None
     except Exception:
         log.exception("stage %s failed", stage)
         raise
