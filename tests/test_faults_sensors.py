@@ -31,29 +31,23 @@ import numpy as np
 import pytest
 
 from conftest import REPO
-from mutate import Flight, copy_records, load_records, write_records
+from mutate import copy_records, write_records
 from pipeline.cli import EXIT_INPUT, EXIT_OK, main, snakemake_cmd
 from pipeline.consistency import (MAX_RANGE_DISAGREEMENT_SCALE, MAX_WINDOW_MEAN_Z2, RANGE_INCONSISTENT,
                                   REPEATED_FRAME, WINDOW_S)
 from pipeline.flags import INVALIDATING, Flag
 from pipeline.io.h5 import read_h5
 from pipeline.validate import errors_in, validate
-from test_faults import FLOATS, PRODUCTS, assert_error, flags_of, near, run
+from test_faults import FLOATS, PRODUCTS, assert_error, base, flags_of, near, run  # noqa: F401 (base: fixture)
 
 CAM = {"ant1": "/cam1/image_raw", "ant2": "/cam2/image_raw"}
 LRF = {"ant1": "/lrf1/range", "ant2": "/lrf2/range"}
 
 
 @pytest.fixture(scope="module")
-def sbase(small_flight):
-    """The small flight, its records, its fault-free product and its truth."""
-    sim, out = small_flight
-    fl = Flight(sim)
-    fl.out = out
-    fl.records = load_records([sim / b for b in fl.config["bags"]])
-    fl.ref = read_h5(out / "baseline.h5")
-    fl.truth = read_h5(sim / "truth.h5")
-    return fl
+def sbase(base):
+    """The small flight, its records, its fault-free product and its truth (test_faults.base)."""
+    return base
 
 
 def _sorted(records, topic):
