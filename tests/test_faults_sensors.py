@@ -125,10 +125,15 @@ def test_calibration_blocks_swapped_is_error_naming_the_wing(sbase, tmp_path, ca
     assert main(["run", str(flight), "--cores", "2"]) == EXIT_INPUT
     text = capfd.readouterr()
     text = text.out + text.err
-    for w in (str(tmp_path / "calibration.yaml"), "ant1.camera.T_body_cam", "antenna 1 measured on the right wing",
-              "body y = +8.4", "ICD puts antenna 1 on the left wing", "blocks of the calibration are not swapped",
-              "topics.ant1.image"):
+    # both sides fail the check; the two estimate_nominal jobs run at once and the run reports
+    # the one that ends first
+    words = {1: ("ant1.camera.T_body_cam", "antenna 1 measured on the right wing", "body y = +8.4",
+                 "ICD puts antenna 1 on the left wing", "topics.ant1.image"),
+             2: ("ant2.camera.T_body_cam", "antenna 2 measured on the left wing", "body y = -8.4",
+                 "ICD puts antenna 2 on the right wing", "topics.ant2.image")}
+    for w in (str(tmp_path / "calibration.yaml"), "blocks of the calibration are not swapped"):
         assert w in text, w
+    assert any(all(w in text for w in words[k]) for k in (1, 2)), text[-3000:]
     for p in PRODUCTS:
         assert not (out / p).exists()
     assert "Traceback" not in text
@@ -144,9 +149,12 @@ def test_topics_swapped_between_sides_is_error(sbase, tmp_path, kind):
         t["ant1"][kind], t["ant2"][kind] = t["ant2"][kind], t["ant1"][kind]
     out = tmp_path / "out"
     proc = run(sbase.variant(tmp_path, out, config=swap), out)
-    text = assert_error(proc, out, "flight.yaml", "topics.ant1.image, topics.ant1.range, ant1.lrf",
+    text = assert_error(proc, out, "flight.yaml",
                         "disagrees with the range its images predict over the whole flight",
                         "not of the same antenna")
+    # both sides fail the check; the two chain_frames jobs run at once and Snakemake reports
+    # the one that ends first
+    assert any(f"topics.ant{k}.image, topics.ant{k}.range, ant{k}.lrf" in text for k in (1, 2)), text[-3000:]
     assert "Traceback" not in text
     scale = float(re.search(r"ant\d disagrees .*? robust RMS ([\d.]+) sigma", text).group(1))
     assert scale > MAX_RANGE_DISAGREEMENT_SCALE * 1.3  # measured 2.53 - 2.58
