@@ -482,10 +482,9 @@ def read_messages(reader, conns, start=None, stop=None, small=False):
     return _messages(reader, conns, start, stop, small)
 
 
-def mcap_chunk_crcs(path) -> list[tuple[int, int, int, str]]:
-    """``(start, stop, crc32, compression)`` of every chunk of an MCAP file: the file byte
-    range of an uncompressed chunk's records, or of a compressed chunk's data; crc32 is that
-    of the uncompressed records, 0 when the writer wrote none (``noChunkCRC``)."""
+def _mcap_chunk_table(path) -> tuple[list[tuple[int, int, int, str]], bool]:
+    """`mcap_chunk_crcs` of an MCAP file and whether every chunk has message index records,
+    from one read of its index."""
     from rosbags.rosbag2.storage_mcap import McapReader
 
     st = McapReader(Path(path))
@@ -498,9 +497,16 @@ def mcap_chunk_crcs(path) -> list[tuple[int, int, int, str]]:
             start = c.chunk_start_offset + 9 + 40 + len(c.compression)
             out.append((start, start + (c.compressed_size if c.compression else c.uncompressed_size),
                         crc, c.compression))
-        return sorted(out)
+        return sorted(out), all(c.message_index_offsets for c in st.chunks)
     finally:
         st.close()
+
+
+def mcap_chunk_crcs(path) -> list[tuple[int, int, int, str]]:
+    """``(start, stop, crc32, compression)`` of every chunk of an MCAP file: the file byte
+    range of an uncompressed chunk's records, or of a compressed chunk's data; crc32 is that
+    of the uncompressed records, 0 when the writer wrote none (``noChunkCRC``)."""
+    return _mcap_chunk_table(path)[0]
 
 
 def mcap_storage(path) -> dict:
@@ -508,15 +514,7 @@ def mcap_storage(path) -> dict:
     ``compression`` (sorted names, ``""`` for none), ``without_crc`` (chunks written without a
     CRC: damage there cannot be detected) and ``message_index`` (False when written with
     rosbag2's ``noMessageIndex``: read from the chunk records themselves)."""
-    from rosbags.rosbag2.storage_mcap import McapReader
-
-    chunks = mcap_chunk_crcs(path)
-    st = McapReader(Path(path))
-    st.open()
-    try:
-        indexed = all(c.message_index_offsets for c in st.chunks)
-    finally:
-        st.close()
+    chunks, indexed = _mcap_chunk_table(path)
     return {"chunks": len(chunks), "compression": sorted({c[3] for c in chunks}),
             "without_crc": sum(1 for c in chunks if not c[2]), "message_index": indexed}
 
