@@ -63,7 +63,7 @@ def _unlock_if_stale(flight, extra) -> None:
 
 def _input_error_logged(output_dir, since: float) -> bool:
     """True when a job of this run stopped on bad input: its log (written since ``since``)
-    has the InputError line of pipeline.workflow.stages.run (file, key, value)."""
+    has the InputError line of pipeline.workflow.runner.main (file, key, value)."""
     for p in (Path(output_dir) / "logs").glob("*.log"):
         try:
             if p.stat().st_mtime < since:

@@ -23,6 +23,8 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from pipeline.correspond import assign_with_prior, assign_without_prior
+from pipeline.errors import InputError
+from pipeline.interp import SegmentInterpolator
 from pipeline.leds import Spots, detect_in_windows_batch, detect_spots
 from pipeline.resection import PoseStatus, solve_poses
 
@@ -567,3 +569,28 @@ def nominal_pose_from_images(frames, side, *, cluster_rad: float = 0.05, info=No
     if count[best] < max(3, (len(Rs) + 1) // 2):  # no majority: do not guess
         return None, info
     return (R[best], np.asarray(ts[best], float)), info
+
+
+# ------------------------------------------------------------------ the range at each frame, the image size
+
+def range_at(ranges: dict, t_gps_s, sigma_m: float, max_gap_s: float):
+    """Laser range at the frame times: cubic spline of the valid readings within gaps.
+
+    Readings rejected as outliers (:func:`range_outliers`, step ``decode_ranges``) are left out like
+    invalid ones. ``ranges``: the ``ranges.h5`` of the side, as read.
+    """
+    ok = ranges["/valid"] & ~ranges.get("/outlier", np.zeros_like(ranges["/valid"]))
+    it = SegmentInterpolator(ranges["/t_gps_s"][ok], ranges["/range_m"][ok][:, None], max_gap_s=max_gap_s)
+    r, _, inside = it(t_gps_s)
+    var = it.propagate_cov(t_gps_s, np.full((int(ok.sum()), 1, 1), sigma_m**2))
+    return r[:, 0], np.sqrt(var[:, 0, 0])
+
+
+def check_image_size(bags, topic, stamp_ns, image, cal, calibration_file) -> None:
+    """InputError when an image's size differs from the calibration's width x height."""
+    if image.shape != (cal.camera.height, cal.camera.width):
+        raise InputError(", ".join(map(str, bags)), f"topic {topic} stamp {stamp_ns} image size (width, height)",
+                         tuple(image.shape[::-1]),
+                         f"differs from the calibration {calibration_file} "
+                         f"(camera.width x camera.height = {cal.camera.width} x {cal.camera.height})",
+                         "check the calibration file and the image topic of this side")

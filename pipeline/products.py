@@ -15,6 +15,7 @@ extrapolated), and a pulse is valid only where both antennas' orbits can be inte
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass
 
 import numpy as np
@@ -27,6 +28,9 @@ from pipeline.flags import INVALIDATING, Flag
 from pipeline.frames import (R_ecef_ned, ecef2geodetic, geodetic2ecef, quat_conj, quat_ecef_ned, quat_heading,
                              quat_matrix, quat_mul)
 from pipeline.interp import SegmentInterpolator, segment_bounds
+from pipeline.timebase import leap_second_problem
+
+log = logging.getLogger("pipeline")
 
 
 @dataclass(frozen=True)
@@ -429,3 +433,36 @@ def orbit_coverage(grid: PosGrid, traj: dict, offset_s: int) -> tuple:
     """:class:`OrbitCoverage` of both antennas of :func:`trajectories_at`."""
     return tuple(OrbitCoverage(orbit_time_utc(grid, traj[k], offset_s), traj[k]["valid"], offset_s)
                  for k in (1, 2))
+
+
+# ------------------------------------------------------------------ the time base and the SBET's coverage
+
+def check_time_base(fl, t_sbet, t_pulse):
+    """The trajectories' grid of the SBET records (:func:`pipeline.products.pos_grid`), after
+    refusing a flight whose UTC times cannot be written with one ``leap_seconds``
+    (:func:`pipeline.timebase.leap_second_problem`). Both raise :class:`InputError`.
+    ``fl``: the flight (:func:`pipeline.io.config.load_flight`)."""
+    ends = [float(t_sbet[0]), float(t_sbet[-1])] + ([float(t_pulse[0]), float(t_pulse[-1])] if len(t_pulse) else [])
+    problem = leap_second_problem(min(ends), max(ends), fl.gps_week, fl.leap_seconds, fl.leap_seconds_from_table)
+    if problem:
+        raise InputError(fl.sbet, "time", [min(ends), max(ends)], problem)
+    grid = pos_grid(t_sbet, fl.sbet)
+    if grid.max_offset_s > OFF_GRID_WARN_S:
+        log.warning("SBET %s: records up to %.3g s off the uniform grid of %g s (record %d at %.9f s); the "
+                    "trajectories are interpolated at the grid", fl.sbet, grid.max_offset_s, grid.dt_s,
+                    grid.worst_record, t_sbet[grid.worst_record])
+    return grid
+
+
+def sbet_coverage(t_sbet, t_pulse, pos_max_gap_s: float) -> dict:
+    """How the SBET covers the pulses: its gaps longer than ``pos_max_gap_s`` (``[[start, end],
+    ...]``, the first 100), the number of gaps, the pulses outside its span and in its gaps
+    (the pulses flagged ``POS_NO_DATA``). One function for ``write_products`` and ``validate``."""
+    t_sbet, t_pulse = np.asarray(t_sbet, float), np.asarray(t_pulse, float)
+    gaps = np.flatnonzero(np.diff(t_sbet) > pos_max_gap_s)
+    outside = (t_pulse < t_sbet[0]) | (t_pulse > t_sbet[-1])
+    k = np.searchsorted(t_sbet, t_pulse, side="right") - 1
+    in_gap = np.isin(k, gaps) & (t_pulse > t_sbet[np.clip(k, 0, t_sbet.size - 1)]) & ~outside
+    return {"gaps": [[float(t_sbet[i]), float(t_sbet[i + 1])] for i in gaps[:100]], "n_gaps": int(gaps.size),
+            "largest_gap_s": float(np.max(np.diff(t_sbet)[gaps])) if gaps.size else 0.0,
+            "pulses_outside": int(outside.sum()), "pulses_in_gaps": int(in_gap.sum())}

@@ -18,7 +18,7 @@ Checks
   (`pipeline.workflow.plan`); a configured leap_seconds that differs from the table at the
   first stamp is an error, as in the run (unless ``processing.leap_seconds_override``);
 - the time base of the trajectories: the SBET on a uniform grid of a nominal interval, no leap
-  second during the flight (`pipeline.workflow.stages.check_time_base`);
+  second during the flight (`pipeline.products.check_time_base`);
 - warnings: configured leap seconds differ from the table (overridden, or past the
   table's known range); output_dir in use by another run; range readings invalid;
   stamps more than `pipeline.io.bags.RECEIVE_MARGIN_NS` from the receive time; pulses
@@ -32,7 +32,6 @@ import os
 from pathlib import Path
 
 import numpy as np
-import yaml
 
 from pipeline.errors import InputError
 
@@ -57,10 +56,11 @@ def _warn(msgs, text):
 
 def _lenient_paths(path: Path) -> dict:
     """Input paths from a config that failed validation (whatever can be salvaged)."""
+    from pipeline.io.config import read_yaml_lenient
+
     try:
-        with open(path, encoding="utf-8") as f:
-            d = yaml.safe_load(f)
-    except Exception:
+        d = read_yaml_lenient(path, "flight config")  # the project's loader, duplicates let through
+    except InputError:
         return {}
     if not isinstance(d, dict):
         return {}
@@ -201,22 +201,19 @@ def _check_bags(msgs, bags, topics, calib, gps_week, leap, flight=None) -> dict:
 
 
 def _coverage(msgs, t_pulse, sbet, spans, pos_max_gap_s):
+    from pipeline.products import sbet_coverage
+
     n = t_pulse.size
     if sbet is not None and len(sbet):
         ts = sbet.t_gps_s
-        out = int(np.sum((t_pulse < ts[0]) | (t_pulse > ts[-1])))
-        if out:
-            _warn(msgs, f"{out} of {n} pulses outside the SBET span [{ts[0]:.6f}, {ts[-1]:.6f}] s "
+        c = sbet_coverage(ts, t_pulse, pos_max_gap_s if pos_max_gap_s is not None else np.inf)
+        if c["pulses_outside"]:
+            _warn(msgs, f"{c['pulses_outside']} of {n} pulses outside the SBET span [{ts[0]:.6f}, {ts[-1]:.6f}] s "
                         "(they will be invalid)")
-        if pos_max_gap_s is not None and ts.size >= 2:
-            gaps = np.flatnonzero(np.diff(ts) > pos_max_gap_s)
-            if gaps.size:
-                lo, hi = ts[gaps], ts[gaps + 1]
-                k = np.searchsorted(ts, t_pulse, side="right") - 1
-                in_gap = np.isin(k, gaps) & (t_pulse > ts[np.clip(k, 0, ts.size - 1)])
-                _warn(msgs, f"SBET has {gaps.size} gaps wider than processing.pos_max_gap_s = "
-                            f"{pos_max_gap_s} s (largest {np.max(hi - lo):.3f} s); "
-                            f"{int(in_gap.sum())} pulses fall in them")
+        if c["n_gaps"]:
+            _warn(msgs, f"SBET has {c['n_gaps']} gaps wider than processing.pos_max_gap_s = "
+                        f"{pos_max_gap_s} s (largest {c['largest_gap_s']:.3f} s); "
+                        f"{c['pulses_in_gaps']} pulses fall in them")
     for side, t in sorted(spans.items()):
         if t.size == 0:
             continue
@@ -303,7 +300,7 @@ def validate(flight_path, repo_root=None) -> list[str]:
         _coverage(msgs, t_pulse, sbet, spans, pos_max_gap_s)
     if not probs and sbet is not None and t_pulse is not None:
         # the trajectories' time base (product version 1.1): nominal SBET grid, no leap second
-        from pipeline.workflow.stages import check_time_base
+        from pipeline.products import check_time_base
         try:
             check_time_base(fl, sbet.t_gps_s, t_pulse)
         except InputError as err:

@@ -202,13 +202,14 @@ def test_batched_tracking_equals_per_frame_tracking_in_accuracy(small_flight):
     from pipeline.io.bags import iter_images
     from pipeline.io.config import load_calibration
     from pipeline.measure import measure_segment
-    from pipeline.workflow.plan import make_plan
-    from pipeline.workflow.stages import load_nominal, range_at
+    from pipeline.measure import range_at
+    from pipeline.workflow.plan import plan_from_file
+    from pipeline.workflow.steps.measure_frames import load_nominal
     from pipeline.timebase import unix_ns_to_gps_s
 
     sim, out = small_flight
     flight_yaml = next(sim.glob("*.yaml"))
-    plan = make_plan(yaml.safe_load(flight_yaml.read_text()), flight_yaml)
+    plan = plan_from_file(flight_yaml)
     fl = plan.flight
     cal = load_calibration(fl.calibration)["ant1"]
     ranges = read_h5(out / "work/ant1/ranges.h5")

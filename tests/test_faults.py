@@ -657,7 +657,7 @@ def test_sbet_gap_and_not_covering_flagged(base, pos_run):
         assert np.all(np.isnan(prod["/baseline/length"][rows]))
     tr = read_h5(out / "trajectories.h5")
     assert np.isnan(tr["/antenna1/orbit/position"]).any()
-    log = (out / "logs" / "check_inputs.log").read_text()
+    log = (out / "logs" / "write_products.log").read_text()
     assert "1 gaps longer than processing.pos_max_gap_s" in log and "outside the SBET span" in log
 
 

@@ -207,7 +207,9 @@ def test_single_pass_equals_two_pass_and_overflow(tmp_path, kind):
 
 def test_measure_chunk_falls_back_to_two_passes(tmp_path, monkeypatch):
     # The stage restarts in two passes on ReorderOverflow and logs it.
-    from pipeline.workflow import stages
+    from types import SimpleNamespace
+
+    from pipeline.workflow.steps import measure_frames as stages
 
     calls = []
 
@@ -235,13 +237,14 @@ def test_measure_chunk_falls_back_to_two_passes(tmp_path, monkeypatch):
             processing = type("P", (), {"track_reset_s": 1.0, "range_max_gap_s": 0.1})
         chunks = [(T0, T0 + 10 * DT)]
         read_bags = ["b"]
+        calibration = {"ant1": Cal()}
 
-    monkeypatch.setattr(stages, "load_calibration", lambda _: {"ant1": Cal()})
     monkeypatch.setattr(stages, "read_h5", lambda _: {})
     monkeypatch.setattr(stages, "load_nominal", lambda _: None)
     written = {}
     monkeypatch.setattr(stages, "write_h5", lambda path, ds, attrs: written.update(ds=ds, attrs=attrs))
-    stages.measure_chunk(Plan, "ant1", 0, "r", "n", tmp_path / "out.h5")
+    stages.run(Plan, SimpleNamespace(ranges="r", nominal="n"), SimpleNamespace(frames=tmp_path / "out.h5"),
+               SimpleNamespace(side="ant1", chunk="0"))
     assert calls == [bags.REORDER_BUFFER, None]
     assert written["ds"]["/stamp_ns"][0].size == 0  # the first pass's frame was discarded
 

@@ -91,7 +91,7 @@ def test_load_flight_valid(flight_dir, monkeypatch):
     assert f.radar.slant_range_m == 7071.0
     assert f.processing.chunk_seconds == 5.0
     assert f.processing.max_gap_s == 0.05          # schema default
-    assert f.processing.centroid_window_px == 15   # schema default
+    assert f.processing.track_reset_s == 1.0   # schema default
     assert f.raw["processing"]["max_gap_s"] == 0.05
     assert cfg.check_flight(p) == []
 
@@ -103,7 +103,7 @@ def test_flight_defaults_and_table_leap(flight_dir):
     f = cfg.flight_from_dict(d, base_dir=flight_dir, repo_root="/repo")
     assert f.leap_seconds == 18 and f.leap_seconds_from_table
     assert f.output_dir == Path("/abs/out")
-    assert f.processing == cfg.ProcessingConfig(60.0, 0.05, 15, 1.0, 0.05, 0.05)
+    assert f.processing == cfg.ProcessingConfig(60.0, 0.05, 1.0, 0.05, 0.05)
 
 
 def test_flight_collects_all_problems(flight_dir):
@@ -370,3 +370,11 @@ def test_property_calibration_mutations_via_file(tmp_path, data):
         p.write_text(yaml.safe_dump(d))
         return cfg.load_calibration(p)
     check_mutation(build, valid_calibration(), data)
+
+
+def test_removed_key_is_refused_with_why(flight_dir):
+    # processing.centroid_window_px never set anything: refused with the reason, not ignored
+    d = valid_flight()
+    d["processing"]["centroid_window_px"] = 15
+    with pytest.raises(InputError, match="processing.centroid_window_px.*never set anything"):
+        cfg.flight_from_dict(d, base_dir=flight_dir)

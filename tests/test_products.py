@@ -251,7 +251,7 @@ def test_a_flight_across_a_leap_second_is_refused():
     from types import SimpleNamespace
 
     from pipeline.errors import InputError
-    from pipeline.workflow.stages import check_time_base
+    from pipeline.products import check_time_base
 
     def plan(leap, from_table):
         return SimpleNamespace(gps_week=1929, leap_seconds=leap, sbet="raw/sbet.out",

@@ -37,9 +37,9 @@ TARGETS = {"rtf": 3.0, "wall_over_cat": 4.0, "compressed_over_read": 1.5, "disk_
 
 
 def _config(cfg: Path) -> dict:
-    import yaml
+    from pipeline.io.config import read_yaml
 
-    return yaml.safe_load(cfg.read_text())
+    return read_yaml(cfg, "flight config")
 
 
 def _bag_paths(cfg: Path) -> list[Path]:

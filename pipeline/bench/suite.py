@@ -90,11 +90,9 @@ def flight(out: Path, duration_s, rate_hz, encoding="mono8", log=print, fmt="ros
 
 
 def _plan(cfg: Path):
-    import yaml
+    from pipeline.workflow.plan import plan_from_file
 
-    from pipeline.workflow.plan import make_plan
-    with open(cfg, encoding="utf-8") as f:
-        return make_plan(yaml.safe_load(f), cfg)
+    return plan_from_file(cfg)
 
 
 # --------------------------------------------------------------------------- helpers
@@ -370,7 +368,7 @@ def bench_products(dag_out: Path, cfg: Path, n_pulses: int, reps: int, tmp: Path
     from pipeline.io.sbet import read_sbet
     from pipeline.products import PosInterpolator, baseline_blocks
     from pipeline.timebase import product_epoch
-    from pipeline.workflow.stages import load_track
+    from pipeline.workflow.steps.write_products import load_track
     plan = _plan(cfg)
     fl = plan.flight
     tr1, tr2 = load_track(dag_out / "work/ant1/frames.h5"), load_track(dag_out / "work/ant2/frames.h5")
@@ -403,9 +401,9 @@ def bench_products(dag_out: Path, cfg: Path, n_pulses: int, reps: int, tmp: Path
 
 def run_dag(cfg: Path, cores=2) -> dict:
     """Whole DAG from scratch in its own Snakemake directory; wall time and per-rule benchmarks."""
-    import yaml
-    with open(cfg, encoding="utf-8") as f:
-        out = Path(yaml.safe_load(f)["output_dir"])
+    from pipeline.io.config import read_yaml
+
+    out = Path(read_yaml(cfg, "flight config")["output_dir"])
     shutil.rmtree(out, ignore_errors=True)
     wd = out.parent / (out.name + ".smk")
     shutil.rmtree(wd, ignore_errors=True)
@@ -442,8 +440,9 @@ def rule_groups(d: dict) -> dict:
 
 
 def job_startup_s(reps=3) -> float:
-    """Median wall time of a do-nothing job: Python starting and importing the stage module."""
-    cmd = [sys.executable, "-c", "import pipeline.workflow.stages, snakemake.script"]
+    """Median wall time of a do-nothing job: Python starting and importing the heaviest step
+    (measure_frames) and the runner."""
+    cmd = [sys.executable, "-c", "import pipeline.workflow.runner, pipeline.workflow.steps.measure_frames, snakemake.script"]
     ts = []
     for _ in range(reps):
         t0 = time.perf_counter()

@@ -159,6 +159,12 @@ def read_yaml(path, what: str = "YAML") -> Any:
     return d
 
 
+def read_yaml_lenient(path, what: str = "YAML") -> Any:
+    """:func:`read_yaml` letting duplicate keys through (last wins), for `validate` to mine a
+    config that fails its checks for the input paths it gives (the duplicates are reported)."""
+    return _read_yaml(Path(path), what)[0]
+
+
 # --------------------------------------------------------------------------- schema
 
 
@@ -197,6 +203,13 @@ def _full_pattern(validator, pattern, instance, schema):
 _Validator = validators.extend(Draft202012Validator, {"pattern": _full_pattern})
 
 
+#: Keys of earlier versions that did nothing and were removed: why, and what to do.
+REMOVED_KEYS = {
+    "processing.centroid_window_px": "removed key: it never set anything (each LED's centring window "
+                                     "adapts to its spot, docs/leds.md); delete it from the flight config",
+}
+
+
 def _schema_problems(data: Any, schema: dict) -> list[Problem]:
     probs: list[Problem] = []
     for err in _Validator(schema).iter_errors(data):
@@ -209,7 +222,8 @@ def _schema_problems(data: Any, schema: dict) -> list[Problem]:
             allowed = sorted(err.schema.get("properties", {}))
             for key in err.instance:
                 if key not in allowed:
-                    probs.append((_fmt_path(parts + [key]), err.instance[key],
+                    why = REMOVED_KEYS.get(_fmt_path(parts + [key]))
+                    probs.append((_fmt_path(parts + [key]), err.instance[key], why if why else
                                   f"unknown key (allowed: {', '.join(allowed)})"))
         elif err.validator == "not":
             probs.append((_fmt_path(parts), err.instance, f"{err.instance!r} is not allowed"))
@@ -305,7 +319,6 @@ class ProcessingConfig:
 
     chunk_seconds: float
     max_gap_s: float
-    centroid_window_px: int
     track_reset_s: float
     pos_max_gap_s: float
     range_max_gap_s: float
@@ -556,7 +569,6 @@ def flight_from_dict(d: dict, *, file="<flight config>", base_dir=".",
         output_dir=_abs(repo_root, d["output_dir"]),
         processing=ProcessingConfig(chunk_seconds=float(proc["chunk_seconds"]),
                                     max_gap_s=float(proc["max_gap_s"]),
-                                    centroid_window_px=int(proc["centroid_window_px"]),
                                     track_reset_s=float(proc["track_reset_s"]),
                                     pos_max_gap_s=float(proc["pos_max_gap_s"]),
                                     range_max_gap_s=float(proc["range_max_gap_s"]),
@@ -763,11 +775,17 @@ def load_calibration(path) -> dict[str, SideCalibration]:
         is given), collinear LEDs. The beam-to-plate angle needs ``R_cam_tgt``: see
         `pipeline.calibration.check_beam_geometry`.
     """
+    return read_calibration(path)[1]
+
+
+def read_calibration(path) -> tuple[dict, dict[str, SideCalibration]]:
+    """`load_calibration` that also returns the mapping as read (for the run context and the
+    provenance: the calibration is parsed once per run, by this loader)."""
     path = Path(path)
     d, probs = _read_yaml(path, "calibration")
     if probs:
         _raise(path, probs + _calibration_problems(d))
-    return calibration_from_dict(d, file=path)
+    return d, calibration_from_dict(d, file=path)
 
 
 def _pose_dict(R: Rotation, t) -> dict:

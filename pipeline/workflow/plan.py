@@ -1,4 +1,5 @@
-"""The processing plan of one flight: validated config, time chunks, input files.
+"""The processing plan of one flight (its run context, :mod:`pipeline.workflow.context`):
+validated config and calibration, time chunks, input files, and the checks made before any job.
 
 Chunks partition the camera stamps into half-open windows ``[start_ns, stop_ns)`` on a grid of
 ``processing.chunk_seconds`` anchored at the Unix epoch, so the same frame always falls in the
@@ -9,17 +10,14 @@ not depend on where the chunks begin: a chunked run equals the unchunked run bit
 
 from __future__ import annotations
 
-import hashlib
 import os
-from dataclasses import dataclass
 from pathlib import Path
 
 from pipeline.errors import InputError
-from pipeline.io.config import OUTPUT_NAMES, config_dir, flight_from_dict, load_calibration, read_yaml
+from pipeline.io.config import OUTPUT_NAMES, config_dir, flight_from_dict, read_calibration, read_yaml
+from pipeline.workflow.context import BAG_DATA_SUFFIXES, RunContext, bag_files  # noqa: F401 (re-exported)
 
 NS = 1_000_000_000
-#: Suffixes of the files that hold a recording's messages (each hashed in a job of its own).
-BAG_DATA_SUFFIXES = (".bag", ".mcap", ".db3")
 #: Margin around the bags' receive-time span when planning chunks (receive time lags stamps).
 SPAN_MARGIN_NS = 2 * NS
 #: Most time chunks of one side (one measure_frames job each): far more jobs than any flight
@@ -27,74 +25,6 @@ SPAN_MARGIN_NS = 2 * NS
 MAX_CHUNKS = 10_000
 #: The lock file of a run in its output_dir (see `lock_output_dir`).
 LOCK_NAME = ".insar-baseline.lock"
-
-
-@dataclass(frozen=True)
-class Plan:
-    flight: object            # FlightConfig
-    chunks: tuple             # ((start_ns, stop_ns), ...)
-    input_files: dict         # {"bags": [...files...], "sbet": path, ...} for Snakemake inputs
-    unpack: tuple = ()        # indices into flight.bags of ROS 1 parts with compressed chunks
-
-    def unpacked_path(self, k: int) -> Path:
-        """The uncompressed copy of bag part ``k`` (rule ``unpack_bag``, deleted after use)."""
-        return Path(self.flight.output_dir) / "work" / "unpacked" / f"part_{k}.bag"
-
-    @property
-    def bag_data_files(self) -> list:
-        """The recording's data files (.bag, .mcap, .db3) hashed by a job each (``hash_bag_file``):
-        every file of the bags but the compressed ROS 1 parts, which ``unpack_bag`` hashes."""
-        packed = {str(self.flight.bags[k]) for k in self.unpack}
-        return [f for f in self.input_files["bags"] if Path(f).suffix in BAG_DATA_SUFFIXES and f not in packed]
-
-    @property
-    def small_input_files(self) -> list:
-        """The other input files, hashed together by ``hash_inputs``: the flight config, the
-        calibration, the SBET, the pulses and the bag folders' metadata."""
-        bags = [f for f in self.input_files["bags"] if Path(f).suffix not in BAG_DATA_SUFFIXES]
-        return [self.input_files["config"], *bags, self.input_files["sbet"], self.input_files["pulses"],
-                self.input_files["calibration"]]
-
-    @property
-    def read_bags(self) -> list:
-        """The bag parts every reading job reads: the recording, with each compressed ROS 1
-        part replaced by its uncompressed copy (decompressed once per run, docs/processing.md)."""
-        return [self.unpacked_path(k) if k in self.unpack else Path(b)
-                for k, b in enumerate(self.flight.bags)]
-
-    def as_params(self) -> dict:
-        """Plain data for Snakemake ``params`` (picklable, stable).
-
-        ``code`` is the hash of the package's source: Snakemake tracks a rule's script but not
-        the modules it imports, and a changed parameter makes it rerun the rule, so products are
-        never left from older code.
-        """
-        return {"config_path": str(self.flight.config_path), "config": self.flight.raw,
-                "chunks": [list(c) for c in self.chunks], "unpack": list(self.unpack),
-                "code": code_hash()}
-
-
-def code_hash() -> str:
-    """SHA-256 of every Python source file and schema of the package, in path order."""
-    root = Path(__file__).resolve().parent.parent
-    h = hashlib.sha256()
-    for p in sorted(root.rglob("*")):
-        if p.suffix in (".py", ".json") and "__pycache__" not in p.parts:
-            h.update(str(p.relative_to(root)).encode())
-            h.update(p.read_bytes())
-    return h.hexdigest()
-
-
-def bag_files(bags) -> list[str]:
-    """Every file of the bags (a ROS 2 bag is a folder), sorted, for inputs and provenance."""
-    out = []
-    for b in bags:
-        b = Path(b)
-        if b.is_dir():
-            out += sorted(str(p) for p in b.rglob("*") if p.is_file())
-        else:
-            out.append(str(b))
-    return out
 
 
 def bag_span_ns(bags) -> tuple[int, int]:
@@ -319,7 +249,7 @@ def check_leap_at(flight, config_path, stamp_ns: int) -> None:
                          "table is wrong, set processing.leap_seconds_override: true")
 
 
-def plan_from_file(config_path, snakemake_config: dict | None = None, repo_root=None) -> Plan:
+def plan_from_file(config_path, snakemake_config: dict | None = None, repo_root=None) -> RunContext:
     """The plan of a flight config file, read with the project's loader (YAML 1.2 floats,
     duplicate keys, alias bombs: `pipeline.io.config.read_yaml`).
 
@@ -343,15 +273,17 @@ def plan_from_file(config_path, snakemake_config: dict | None = None, repo_root=
     return make_plan(d, config_path, repo_root=repo_root)
 
 
-def make_plan(config: dict, config_path, repo_root=None) -> Plan:
-    """Validate the flight config (and its calibration) and plan the chunks.
+def make_plan(config: dict, config_path, repo_root=None) -> RunContext:
+    """Validate the flight config (and its calibration) and plan the chunks: the run context.
 
-    ``repo_root``: where a relative output_dir is (default: the current directory, as in the
-    Snakemake run)."""
+    ``config``: the flight config as read by :func:`pipeline.io.config.read_yaml` (use
+    :func:`plan_from_file`); ``repo_root``: where a relative output_dir is (default: the current
+    directory, as in the Snakemake run)."""
     config_path = Path(config_path)
+    repo_root = Path.cwd() if repo_root is None else Path(repo_root)
     flight = flight_from_dict(config, file=config_path, base_dir=config_dir(config_path),
                               repo_root=repo_root)
-    load_calibration(flight.calibration)  # fail now, before any job starts
+    calibration_raw, _ = read_calibration(flight.calibration)  # fail now, before any job starts
     check_output_dir(flight, config_path)
     check_output_links(flight, config_path)
     p = flight.processing
@@ -370,17 +302,7 @@ def make_plan(config: dict, config_path, repo_root=None) -> Plan:
                          f"cuts the {(span[1] - span[0]) / NS:.0f} s recording into {n_chunks} chunks "
                          f"per side, more than {MAX_CHUNKS}", "choose a longer chunk_seconds")
     chunks = chunk_grid(*span, chunk_ns)
-    files = {"bags": bag_files(flight.bags), "sbet": str(flight.sbet), "pulses": str(flight.pulses),
-             "calibration": str(flight.calibration), "config": str(config_path)}
     from pipeline.io.bags import compressed_ros1_parts
 
-    return Plan(flight, chunks, files, tuple(compressed_ros1_parts(flight.bags)))
-
-
-def from_params(params: dict) -> Plan:
-    """Rebuild the plan inside a job from :meth:`Plan.as_params` (no bag access)."""
-    path = Path(params["config_path"])
-    flight = flight_from_dict(params["config"], file=path, base_dir=config_dir(path))
-    files = {"bags": bag_files(flight.bags), "sbet": str(flight.sbet), "pulses": str(flight.pulses),
-             "calibration": str(flight.calibration), "config": str(path)}
-    return Plan(flight, tuple(tuple(c) for c in params["chunks"]), files, tuple(params.get("unpack", ())))
+    return RunContext(str(config_path), str(repo_root), flight.raw, calibration_raw, chunks,
+                      tuple(compressed_ros1_parts(flight.bags)))

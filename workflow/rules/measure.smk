@@ -8,9 +8,11 @@ rule check_inputs:
         sbet=INPUTS["sbet"],
         pulses=INPUTS["pulses"],
     output:
-        WORK / "inputs.h5",
+        inputs=WORK / "inputs.h5",
     params:
-        plan=PLAN.as_params(),
+        run_json=RUN_JSON,
+        uses=uses("check_inputs"),
+        code=code_of("check_inputs"),
     log:
         OUT / "logs" / "check_inputs.log",
     benchmark:
@@ -29,7 +31,9 @@ rule unpack_bag:
         unpacked=temp(WORK / "unpacked" / "part_{part}.bag"),
         hash=WORK / "hashes" / "part_{part}.json",
     params:
-        plan=PLAN.as_params(),
+        run_json=RUN_JSON,
+        uses=lambda wc: uses("unpack_bag", index=int(wc.part)),
+        code=code_of("unpack_bag"),
     log:
         OUT / "logs" / "unpack_bag_{part}.log",
     benchmark:
@@ -43,12 +47,13 @@ rule unpack_bag:
 rule decode_ranges:
     input:
         bags=READ_BAG_FILES,
-        calibration=INPUTS["calibration"],
         inputs=WORK / "inputs.h5",
     output:
-        WORK / "{side}" / "ranges.h5",
+        ranges=WORK / "{side}" / "ranges.h5",
     params:
-        plan=PLAN.as_params(),
+        run_json=RUN_JSON,
+        uses=lambda wc: uses("decode_ranges", side=wc.side),
+        code=code_of("decode_ranges"),
     log:
         OUT / "logs" / "decode_ranges_{side}.log",
     benchmark:
@@ -62,12 +67,13 @@ rule decode_ranges:
 rule estimate_nominal:
     input:
         bags=READ_BAG_FILES,
-        calibration=INPUTS["calibration"],
         ranges=WORK / "{side}" / "ranges.h5",
     output:
-        WORK / "{side}" / "nominal.h5",
+        nominal=WORK / "{side}" / "nominal.h5",
     params:
-        plan=PLAN.as_params(),
+        run_json=RUN_JSON,
+        uses=lambda wc: uses("estimate_nominal", side=wc.side),
+        code=code_of("estimate_nominal"),
     log:
         OUT / "logs" / "estimate_nominal_{side}.log",
     benchmark:
@@ -81,13 +87,14 @@ rule estimate_nominal:
 rule measure_frames:
     input:
         bags=READ_BAG_FILES,
-        calibration=INPUTS["calibration"],
         ranges=WORK / "{side}" / "ranges.h5",
         nominal=WORK / "{side}" / "nominal.h5",
     output:
-        WORK / "{side}" / "chunk_{chunk}.h5",
+        frames=WORK / "{side}" / "chunk_{chunk}.h5",
     params:
-        plan=PLAN.as_params(),
+        run_json=RUN_JSON,
+        uses=lambda wc: uses("measure_frames", side=wc.side, index=int(wc.chunk)),
+        code=code_of("measure_frames"),
     log:
         OUT / "logs" / "measure_frames_{side}_{chunk}.log",
     benchmark:
@@ -105,11 +112,12 @@ rule measure_frames:
 rule chain_frames:
     input:
         chunks=expand(WORK / "{{side}}" / "chunk_{chunk}.h5", chunk=CHUNKS),
-        calibration=INPUTS["calibration"],
     output:
-        WORK / "{side}" / "frames.h5",
+        frames=WORK / "{side}" / "frames.h5",
     params:
-        plan=PLAN.as_params(),
+        run_json=RUN_JSON,
+        uses=lambda wc: uses("chain_frames", side=wc.side),
+        code=code_of("chain_frames"),
     log:
         OUT / "logs" / "chain_frames_{side}.log",
     benchmark:

@@ -11,9 +11,11 @@ rule hash_inputs:
         files=PLAN.small_input_files,
         inputs=WORK / "inputs.h5",
     output:
-        WORK / "hashes" / "inputs.json",
+        hashes=WORK / "hashes" / "inputs.json",
     params:
-        plan=PLAN.as_params(),
+        run_json=RUN_JSON,
+        uses=uses("hash_inputs"),
+        code=code_of("hash_inputs"),
     log:
         OUT / "logs" / "hash_inputs.log",
     benchmark:
@@ -29,9 +31,11 @@ rule hash_bag_file:
         file=lambda wc: PLAN.bag_data_files[int(wc.i)],
         inputs=WORK / "inputs.h5",
     output:
-        WORK / "hashes" / "bag_{i}.json",
+        hashes=WORK / "hashes" / "bag_{i}.json",
     params:
-        plan=PLAN.as_params(),
+        run_json=RUN_JSON,
+        uses=lambda wc: uses("hash_bag_file", index=int(wc.i)),
+        code=code_of("hash_bag_file"),
     log:
         OUT / "logs" / "hash_bag_file_{i}.log",
     benchmark:
@@ -57,7 +61,9 @@ rule write_products:
         trajectories=WORK / "publish" / "trajectories.h5",
         done=WORK / "publish" / "products.json",
     params:
-        plan=PLAN.as_params(),
+        run_json=RUN_JSON,
+        uses=uses("write_products"),
+        code=code_of("write_products"),
     log:
         OUT / "logs" / "write_products.log",
     benchmark:
@@ -74,13 +80,13 @@ rule publish_products:
     # both complete products into output_dir: hard links renamed into place (milliseconds), in
     # the main Snakemake process (also with the SLURM executor). The input is the list that
     # write_products writes last, not the products: a hard link shares its source's time, and
-    # Snakemake touches the outputs when the job ends (pipeline.workflow.stages.publish_products)
+    # Snakemake touches the outputs when the job ends (pipeline.workflow.steps.publish_products)
     input:
-        WORK / "publish" / "products.json",
+        done=WORK / "publish" / "products.json",
     output:
         baseline=OUT / "baseline.h5",
         trajectories=OUT / "trajectories.h5",
     run:
-        from pipeline.workflow.stages import publish_products
+        from pipeline.workflow.steps import publish_products
 
-        publish_products(input[0], [output.baseline, output.trajectories])
+        publish_products.run(None, input, output, wildcards)

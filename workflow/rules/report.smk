@@ -9,14 +9,16 @@ rule write_report:
         ant1=WORK / "ant1" / "frames.h5",
         ant2=WORK / "ant2" / "frames.h5",
     output:
-        report(
+        report=report(
             directory(OUT / "report"),
             patterns=["{name}.png"],
             caption="../report/figure.rst",
             category="Quality control",
         ),
     params:
-        plan=PLAN.as_params(),
+        run_json=RUN_JSON,
+        uses=uses("write_report"),
+        code=code_of("write_report"),
     log:
         OUT / "logs" / "write_report.log",
     benchmark:

@@ -1,4 +1,5 @@
-# Thin Snakemake script: see pipeline.workflow.stages.
-from pipeline.workflow.stages import run
+# The rule's step: pipeline/workflow/steps/chain_frames.py (run through pipeline.workflow.runner).
+from pipeline.workflow.runner import main
+from pipeline.workflow.steps import chain_frames
 
-run(snakemake, "chain_frames")  # noqa: F821 (snakemake is injected by the script directive)
+main(snakemake, chain_frames)  # noqa: F821 (snakemake is injected by the script directive)

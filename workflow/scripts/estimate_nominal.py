@@ -1,4 +1,5 @@
-# Thin Snakemake script: see pipeline.workflow.stages.
-from pipeline.workflow.stages import run
+# The rule's step: pipeline/workflow/steps/estimate_nominal.py (run through pipeline.workflow.runner).
+from pipeline.workflow.runner import main
+from pipeline.workflow.steps import estimate_nominal
 
-run(snakemake, "estimate_nominal")  # noqa: F821 (snakemake is injected by the script directive)
+main(snakemake, estimate_nominal)  # noqa: F821 (snakemake is injected by the script directive)

@@ -1,4 +1,5 @@
-# Thin Snakemake script: see pipeline.workflow.stages.
-from pipeline.workflow.stages import run
+# The rule's step: pipeline/workflow/steps/unpack_bag.py (run through pipeline.workflow.runner).
+from pipeline.workflow.runner import main
+from pipeline.workflow.steps import unpack_bag
 
-run(snakemake, "unpack_bag")  # noqa: F821 (snakemake is injected by the script directive)
+main(snakemake, unpack_bag)  # noqa: F821 (snakemake is injected by the script directive)

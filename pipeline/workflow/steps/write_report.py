@@ -1,0 +1,12 @@
+"""Step ``write_report``: the QC report of the run, ``<output_dir>/report/index.html`` with its
+figures (docs/cli.md)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+
+def run(ctx, inputs, outputs, wildcards) -> None:
+    from pipeline.report import write_report
+
+    write_report(Path(outputs.report).parent)
