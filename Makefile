@@ -5,7 +5,7 @@ PY     := $(VENV)/bin/python
 CORES  ?= all
 FLIGHT ?= config/demo.yaml
 
-.PHONY: venv test demo run paper bench fuzz clean
+.PHONY: venv test demo run paper bench fuzz clean lint
 
 $(VENV)/.installed: requirements.lock pyproject.toml
 	@command -v $(PYTHON) >/dev/null || { echo "error: $(PYTHON) not found; install Python 3.11 or run make PYTHON=/path/to/python3.11"; exit 1; }
@@ -18,6 +18,14 @@ venv: $(VENV)/.installed
 
 test: venv
 	$(PY) -m pytest -q
+
+# ruff (lint and format check, pyproject.toml) and snakemake --lint (scripts/snakemake_lint.py:
+# which lints are accepted and why), on the demo flight config (simulated by make demo, or by
+# the lint's own small simulation when absent)
+lint: venv
+	$(VENV)/bin/ruff check pipeline tests workflow/scripts scripts
+	$(VENV)/bin/ruff format --check pipeline tests workflow/scripts scripts
+	$(PY) scripts/snakemake_lint.py
 
 # The fuzz tests of tests/test_fuzz.py with thousands of cases each (make test runs a few dozen).
 fuzz: venv

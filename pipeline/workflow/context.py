@@ -100,6 +100,13 @@ class RunContext:
         bags = [b for b in f["bags"] if Path(b).suffix not in BAG_DATA_SUFFIXES]
         return [f["config"], *bags, f["sbet"], f["pulses"], f["calibration"]]
 
+    @property
+    def all_input_files(self) -> list:
+        """Every input file, each once, in provenance order: the flight config, every file of the
+        bags, the SBET, the pulses, the calibration (their SHA-256 are in the products)."""
+        f = self.input_files
+        return [f["config"], *f["bags"], f["sbet"], f["pulses"], f["calibration"]]
+
     # ------------------------------------------------------------------ JSON
 
     def to_json(self) -> str:
@@ -217,12 +224,23 @@ def _module_file(name: str) -> Path | None:
     return None
 
 
-def _imports(path: Path, name: str) -> set[str]:
-    """The ``pipeline`` modules a module imports, at the top or inside functions (both may run)."""
+def _top_level(tree):
+    """The nodes a module runs when imported (not the bodies of its functions)."""
+    todo = list(tree.body)
+    while todo:
+        node = todo.pop()
+        yield node
+        if not isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef, ast.Lambda)):
+            todo += list(ast.iter_child_nodes(node))
+
+
+def _imports(path: Path, name: str, nested: bool = True) -> set[str]:
+    """The ``pipeline`` modules a module imports, at the top or (``nested``) also inside
+    functions (they may run)."""
     tree = ast.parse(path.read_text(encoding="utf-8"), filename=str(path))
     pkg = name if path.name == "__init__.py" else name.rpartition(".")[0]
     out = set()
-    for node in ast.walk(tree):
+    for node in (ast.walk(tree) if nested else _top_level(tree)):
         if isinstance(node, ast.Import):
             out |= {a.name for a in node.names if a.name.split(".")[0] == "pipeline"}
         elif isinstance(node, ast.ImportFrom):
@@ -245,9 +263,9 @@ def _imports(path: Path, name: str) -> set[str]:
     return out
 
 
-def module_closure(*names: str) -> list[str]:
-    """Every ``pipeline`` module that importing (and running) the modules ``names`` may import
-    (their parent packages included), sorted."""
+def module_closure(*names: str, nested: bool = True) -> list[str]:
+    """Every ``pipeline`` module that importing (and, ``nested``, running) the modules ``names``
+    may import (their parent packages included), sorted."""
     todo = list(names)
     for n in names:
         parts = n.split(".")
@@ -261,7 +279,7 @@ def module_closure(*names: str) -> list[str]:
         if f is None:
             continue
         seen.add(m)
-        todo += sorted(_imports(f, m) - seen)
+        todo += sorted(_imports(f, m, nested) - seen)
     return sorted(seen)
 
 

@@ -30,11 +30,6 @@ def sha256_file(path, on_block=None) -> str:
     return h.hexdigest()
 
 
-def _input_paths(ctx) -> list:
-    return [ctx.input_files["config"], *ctx.input_files["bags"], ctx.input_files["sbet"],
-            ctx.input_files["pulses"], ctx.input_files["calibration"]]
-
-
 def _rel(ctx, p) -> str:
     base = Path(ctx.config_path).parent
     try:
@@ -84,8 +79,8 @@ def provenance(ctx, hashes: dict | None = None) -> dict:
     and the SHA-256 of every input file (ICD section 5); ``hashes`` from the hashing jobs
     (computed here when None)."""
     if hashes is None:
-        hashes = {_rel(ctx, p): sha256_file(p) for p in _input_paths(ctx)}
-    missing = sorted({_rel(ctx, p) for p in _input_paths(ctx)} - set(hashes))
+        hashes = {_rel(ctx, p): sha256_file(p) for p in ctx.all_input_files}
+    missing = sorted({_rel(ctx, p) for p in ctx.all_input_files} - set(hashes))
     if missing:
         raise ValueError(f"provenance: no SHA-256 for {missing}")
     return {"flight_config": ctx.flight.raw, "calibration": ctx.calibration_raw, "sha256": dict(sorted(hashes.items()))}

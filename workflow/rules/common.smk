@@ -27,11 +27,10 @@ try:
         CTX = plan.plan_from_file(_flight_config_path(), dict(config))
     else:
         CTX = context.load(context.run_json_path(Path(config["output_dir"]).absolute()))
+    FLIGHT = CTX.flight
 except InputError as err:
     raise WorkflowError(f"invalid flight: {err}")
 PLAN = CTX
-
-FLIGHT = PLAN.flight
 OUT = Path(FLIGHT.output_dir)
 WORK = OUT / "work"
 SIDES = ["ant1", "ant2"]

@@ -86,7 +86,9 @@ rule publish_products:
     output:
         baseline=OUT / "baseline.h5",
         trajectories=OUT / "trajectories.h5",
+    log:
+        OUT / "logs" / "publish_products.log",
     run:
         from pipeline.workflow.steps import publish_products
 
-        publish_products.run(None, input, output, wildcards)
+        publish_products.run(None, input, output, wildcards, log[0])

@@ -9,8 +9,12 @@ import shutil
 from pathlib import Path
 
 
-def run(ctx, inputs, outputs, wildcards) -> None:
+def run(ctx, inputs, outputs, wildcards, log=None) -> None:
     publish(inputs.done, [outputs.baseline, outputs.trajectories])
+    if log:
+        from pipeline.io.files import write_text
+
+        write_text(log, "".join(f"published {p}\n" for p in (outputs.baseline, outputs.trajectories)))
 
 
 def publish(done_path, targets) -> None:
