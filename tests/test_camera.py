@@ -1,16 +1,21 @@
 """Camera and laser models: analytic Jacobians against finite differences, OpenCV agreement."""
 
+import dataclasses
+
 import cv2
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
 from pipeline.camera import (
-    Camera, Laser, Reflector, laser_range, perturb, project, project_jacobian, project_leds,
+    Laser, Reflector, laser_range, perturb, project, project_jacobian, project_leds,
 )
 
-CAM = Camera(1600, 1200, 7594.59, 7590.1, 874.32, 618.73, np.array([-0.12, 0.3, 1e-3, -2e-3, 0.5]))
-LEDS = np.array([[-0.4, -0.1, 0.0], [0.4, -0.1, 0.05], [0.0, 0.25, 0.2]])
+from pipeline.sim import geometry
+
+# the simulator's camera with a strong distortion and fy != fx, so that every term is exercised
+CAM = dataclasses.replace(geometry.camera(distortion=[-0.12, 0.3, 1e-3, -2e-3, 0.5]), fy=7590.1)
+LEDS = geometry.LEDS_TGT
 
 
 def _poses(n, seed):

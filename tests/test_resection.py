@@ -186,20 +186,31 @@ def test_wrong_root_with_identical_range_is_flagged_and_prior_resolves_it():
     assert (s.R_cam_tgt * R_true.inv()).magnitude().max() < 5e-3
 
 
-@pytest.mark.parametrize("gap_m", [2e-3, 4e-3])
-def test_wrong_root_with_range_mm_off(gap_m):
+def _laser_for_range_difference(geo, dr_m):
+    """:func:`_laser_for_range_gap` with the gap chosen so that the two roots' predicted ranges
+    differ by ``dr_m`` (the range difference is linear in the gap: two evaluations)."""
+    def dr(gap):
+        laser, (Rw, tw) = _laser_for_range_gap(geo, gap)
+        r_true = laser_range(laser, geo.reflector, geo.R_cam_tgt, geo.t_cam_tgt[None])[0][0]
+        return abs(r_true - laser_range(laser, geo.reflector, Rw, tw[None])[0][0])
+    g1 = 1e-3
+    return _laser_for_range_gap(geo, g1 * dr_m / dr(g1))
+
+
+@pytest.mark.parametrize("dr_m", [2.7e-3, 5.4e-3])
+def test_wrong_root_with_range_mm_off(dr_m):
     """A wrong root a few mm off in range: chi2 picks the right one, or the frame is flagged.
 
     The joint chi2 of the wrong root is about dr^2 / (sigma_r^2 + sigma_img_r^2), where the image-only
-    range prediction has sigma ~0.5 mm here, so 2.7 mm is only ~5 sigma: rare frames are AMBIGUOUS
+    range prediction has sigma ~0.4 mm here, so 2.7 mm is only ~6 sigma: rare frames are AMBIGUOUS
     (and the chosen root may be wrong there); 5.4 mm is never confused. A prior always resolves it.
     """
-    laser, (Rw, tw) = _laser_for_range_gap(GEO, gap_m)
+    laser, (Rw, tw) = _laser_for_range_difference(GEO, dr_m)
     geo = type(GEO)(GEO.camera, laser, GEO.reflector, GEO.leds_tgt, GEO.R_cam_tgt, GEO.t_cam_tgt,
                     GEO.sigma_px, GEO.sigma_range_m)
     r_true = laser_range(laser, geo.reflector, geo.R_cam_tgt, geo.t_cam_tgt[None])[0][0]
     r_wrong = laser_range(laser, geo.reflector, Rw, tw[None])[0][0]
-    assert 1e-3 < abs(r_true - r_wrong) < 6e-3  # "within a few millimetres"
+    assert abs(r_true - r_wrong) == pytest.approx(dr_m, rel=0.02)  # "within a few millimetres"
     n = 200
     uv, r = simulate(geo, n, np.random.default_rng(9))
     s = _solve(geo, uv, r)
@@ -207,7 +218,7 @@ def test_wrong_root_with_range_mm_off(gap_m):
     wrong = (s.R_cam_tgt * R_true.inv()).magnitude() > 5e-3
     amb = (s.status & PoseStatus.AMBIGUOUS) != 0
     assert not np.any(wrong & ~amb)  # never a silent wrong root
-    assert amb.mean() < (0.05 if gap_m < 3e-3 else 0.0 + 1e-9)
+    assert amb.mean() < (0.05 if dr_m < 3e-3 else 0.0 + 1e-9)
     assert np.all(s.status[~amb] == 0)
     prior = (Rotation.from_rotvec(np.full((n, 3), 3e-3)) * R_true, np.tile(geo.t_cam_tgt, (n, 1)) + 3e-3)
     s = _solve(geo, uv, r, prior=prior, max_iter_prior=1)  # force the full path: prior term decides
@@ -219,7 +230,13 @@ def test_bad_prior_falls_back_to_p3p():
     R, t = _truth(30, 10)
     uv, r = simulate(GEO, 30, np.random.default_rng(11), R, t)
     prior = (Rotation.from_rotvec(np.tile([0.6, 0.0, 0.0], (30, 1))) * R, t + [0.3, 0.0, 0.0])
+    # from 0.6 rad / 0.3 m Gauss-Newton may or may not converge in its 6 iterations (with this
+    # layout it mostly does): either way the pose is right
     s = _solve(GEO, uv, r, prior=prior, prior_sigma=(1.0, 1.0))
+    assert np.all(s.valid)
+    assert (s.R_cam_tgt * R.inv()).magnitude().max() < 5e-3
+    # where it does not (forced: one iteration), the P3P roots are enumerated and the right one kept
+    s = _solve(GEO, uv, r, prior=prior, prior_sigma=(1.0, 1.0), max_iter_prior=1)
     assert np.all(s.valid) and np.all(s.n_roots >= 1)
     assert (s.R_cam_tgt * R.inv()).magnitude().max() < 5e-3
     # prior rows with NaN: no prior for those frames

@@ -27,6 +27,7 @@ from pipeline.io.pulses import write_pulses
 from pipeline.io.sbet import write_sbet
 from pipeline.io.config import check_flight_id, dump_calibration
 from pipeline.render import PAPER_LIKE, render_spots
+from pipeline.sim import geometry
 from pipeline.sim.kinematics import Aircraft, Mode, Wing, R_ecef_body
 from pipeline.timebase import GPS_EPOCH_UNIX_S, SECONDS_PER_WEEK, gps_s_to_unix_ns, leap_seconds_for
 
@@ -49,8 +50,8 @@ DEFAULTS = {
     "radar": {"prf_hz": 2000.0, "wavelength": 0.056, "look_angle": 0.7853981634, "slant_range": 7071.0,
               "margin_s": 0.0},
     "camera": {
-        "width": 1600, "height": 1200, "fx": 7594.59, "fy": 7594.59, "cx": 874.32, "cy": 618.73,
-        "distortion": [0.0, 0.0, 0.0, 0.0, 0.0],
+        # intrinsics: the paper's camera (pipeline.sim.geometry.CAMERA)
+        **{k: (list(v) if k == "distortion" else v) for k, v in geometry.CAMERA.items()},
         "rate_hz": 100.0, "jitter_s": 2.0e-5,
         "psf_sigma_px": PAPER_LIKE["psf_sigma_px"], "flux_e": 6500.0,
         "background_e": PAPER_LIKE["background_e"], "read_noise_e": PAPER_LIKE["read_noise_e"],
@@ -60,12 +61,13 @@ DEFAULTS = {
     },
     "laser": {"rate_hz": 100.0, "sigma": 1.0e-4, "range_offset": 0.012, "min_range": 0.5,
               "max_range": 40.0, "invalid_prob": 0.0},
+    # the one LED layout, plate and antenna point of pipeline.sim.geometry (not mirror-symmetric:
+    # a symmetric layout has an exact mirror ambiguity, docs/solver.md)
     "target": {
-        "distance_m": 8.0,
-        # not mirror-symmetric: a symmetric layout has an exact mirror ambiguity (docs/solver.md)
-        "leds": [[-0.4, -0.15, 0.0], [0.45, -0.1, 0.0], [0.1, 0.25, -0.3]],
-        "reflector": {"normal": [0.0, 0.0, -1.0], "offset": 0.0},
-        "t_tgt_ant": [0.05, 0.35, 0.15],
+        "distance_m": geometry.TARGET_DISTANCE_M,
+        "leds": geometry.LEDS_TGT.tolist(),
+        "reflector": {"normal": geometry.REFLECTOR_NORMAL_TGT.tolist(), "offset": geometry.REFLECTOR_OFFSET_M},
+        "t_tgt_ant": geometry.T_TGT_ANT.tolist(),
     },
     "sides": {
         "ant1": {"camera_time_offset": 0.0012, "laser_time_offset": -0.0007, "camera_phase_s": 0.0,
@@ -121,16 +123,6 @@ class SimSide:
     R_cam_tgt0: Rotation
 
 
-def _camera_mount(side: str):
-    """Camera in the fuselage looking out along its wing; image down = body down."""
-    z = np.array([0.0, -1.0, 0.0]) if side == "ant1" else np.array([0.0, 1.0, 0.0])
-    y = np.array([0.0, 0.0, 1.0])
-    x = np.cross(y, z)
-    R_body_cam = Rotation.from_matrix(np.column_stack([x, y, z]))
-    t_body_cam = np.array([0.8, -0.3, 0.4]) if side == "ant1" else np.array([0.8, 0.3, 0.4])
-    return R_body_cam, t_body_cam
-
-
 def build_sides(sc: dict, rng: np.random.Generator) -> dict:
     cam_c, las_c, tgt_c = sc["camera"], sc["laser"], sc["target"]
     camera = Camera(int(cam_c["width"]), int(cam_c["height"]), float(cam_c["fx"]), float(cam_c["fy"]),
@@ -138,11 +130,10 @@ def build_sides(sc: dict, rng: np.random.Generator) -> dict:
     out = {}
     for side in SIDES:
         sd = sc["sides"][side]
-        R_body_cam, t_body_cam = _camera_mount(side)
+        R_body_cam, t_body_cam = geometry.camera_mount(side)
         R_cam_tgt0 = Rotation.from_rotvec(rng.normal(0, 0.01, 3))
         t_cam_tgt0 = np.array([rng.normal(0, 0.02), rng.normal(0, 0.02), float(tgt_c["distance_m"])])
-        beam = np.array([0.0, -0.004, 1.0])
-        laser = Laser(np.array([0.06, 0.02, 0.0]), beam / np.linalg.norm(beam),
+        laser = Laser(geometry.LASER_ORIGIN_CAM.copy(), geometry.LASER_DIRECTION_CAM.copy(),
                       float(las_c["range_offset"]), float(las_c["sigma"]))
         calib = SideCalibration(
             camera=camera, centroid_sigma_px=float(cam_c["centroid_sigma"]),

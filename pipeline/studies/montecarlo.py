@@ -6,7 +6,8 @@ Draws seeded Gaussian noise on the LED centres (0.03 px) and on the range (0.1 m
 camera at ~8 m, solves every trial with :func:`pipeline.resection.solve_poses` (no prior: full P3P
 path, root chosen by the joint chi2), and compares the RMSE of every pose parameter with the CRB
 (:mod:`pipeline.crb`), the NEES with chi2(6) and the chi2 with chi2(1). Also compares the CRB of a
-flat LED triangle facing the camera with the 3-D layout used here. Writes ``montecarlo.png`` and
+flat LED triangle facing the camera with the 3-D layout used here. The geometry is the
+simulator's (:mod:`pipeline.sim.geometry`: camera, LED layout, plate, laser origin). Writes ``montecarlo.png`` and
 ``montecarlo.md`` into ``--out``.
 """
 
@@ -24,16 +25,14 @@ from scipy.spatial.transform import Rotation
 from pipeline.camera import Camera, Laser, Reflector, laser_range, project_leds
 from pipeline.crb import crb_covariance, pose_sigmas
 from pipeline.resection import PoseStatus, solve_poses
+from pipeline.sim import geometry
 
 PARAMS = ("tx", "ty", "tz", "theta_x", "theta_y", "theta_z")
 
-# 3-D layout: LEDs 0 and 1 0.8 m apart on the plate plane z_tgt = 0, LED 2 0.55 m above them and
-# raised 0.25 m out of that plane towards the camera (tgt z points away from the camera). With all
-# three in one plane facing the camera the two tilts are observable only through the (tiny)
-# perspective foreshortening, see flat_vs_3d().
-LEDS_3D_TGT = np.array([[-0.4, -0.2, 0.0], [0.4, -0.2, 0.0], [0.0, 0.35, -0.25]])
-LEDS_FLAT_TGT = np.array([[-0.4, -0.2, 0.0], [0.4, -0.2, 0.0], [0.0, 0.35, 0.0]])
-
+# The layouts are the simulator's (pipeline.sim.geometry): LEDS_TGT, the 3-D layout of every
+# simulated flight, and LEDS_FLAT_TGT, the same triangle flattened onto the plate facing the
+# camera, whose two tilts are observable only through the (tiny) perspective foreshortening,
+# see flat_vs_3d().
 
 @dataclass(frozen=True)
 class Geometry:
@@ -49,19 +48,17 @@ class Geometry:
     sigma_range_m: float
 
 
-def default_geometry(leds_tgt: np.ndarray = LEDS_3D_TGT, *, distortion=None, sigma_px=0.03,
-                     sigma_range_m=1e-4, rotvec=(0.04, -0.06, 0.02), t=(0.08, -0.05, 8.0),
-                     aim_tgt=(0.0, 0.05, 0.0)) -> Geometry:
-    """Paper camera (fx = fy = 56.2 mm / 7.4 um), target at ~8 m, beam aimed at ``aim_tgt``."""
-    camera = Camera(1600, 1200, 56.2 / 0.0074, 56.2 / 0.0074, 874.32, 618.73,
-                    np.zeros(5) if distortion is None else np.asarray(distortion, float))
+def default_geometry(leds_tgt: np.ndarray = geometry.LEDS_TGT, *, distortion=None, sigma_px=0.03,
+                     sigma_range_m=1e-4, rotvec=(0.04, -0.06, 0.02),
+                     t=(0.08, -0.05, geometry.TARGET_DISTANCE_M), aim_tgt=(0.0, 0.05, 0.0)) -> Geometry:
+    """The simulator's camera, plate and laser (:mod:`pipeline.sim.geometry`), target at ~8 m,
+    beam from the simulator's laser origin aimed at ``aim_tgt``; the layout is the simulator's
+    unless ``leds_tgt`` is given (the same object: not copied)."""
     R = Rotation.from_rotvec(rotvec)
     t = np.asarray(t, float)
-    reflector = Reflector(np.array([0.0, 0.0, -1.0]), 0.0)  # plate z_tgt = 0, normal to the camera
-    origin = np.array([0.06, 0.0, 0.0])
-    d = R.apply(np.asarray(aim_tgt, float)) + t - origin
-    laser = Laser(origin, d / np.linalg.norm(d), 0.0, sigma_range_m)
-    return Geometry(camera, laser, reflector, np.asarray(leds_tgt, float), R, t, sigma_px, sigma_range_m)
+    laser = geometry.aimed_laser(R, t, aim_tgt, sigma_range_m)
+    return Geometry(geometry.camera(distortion), laser, geometry.reflector(), np.asarray(leds_tgt, float), R, t,
+                    sigma_px, sigma_range_m)
 
 
 def simulate(geo: Geometry, n: int, rng: np.random.Generator, R=None, t=None):
@@ -82,7 +79,7 @@ def pose_error(R_est: Rotation, t_est: np.ndarray, R_true: Rotation, t_true: np.
 def flat_vs_3d(sigma_px=0.03, sigma_range_m=1e-4) -> dict:
     """CRB one-sigma (6,) for the flat and the 3-D layout, near face-on pose, with/without range."""
     out = {}
-    for name, leds in (("flat", LEDS_FLAT_TGT), ("3d", LEDS_3D_TGT)):
+    for name, leds in (("flat", geometry.LEDS_FLAT_TGT), ("3d", geometry.LEDS_TGT)):
         g = default_geometry(leds, sigma_px=sigma_px, sigma_range_m=sigma_range_m)
         for use_range in (True, False):
             C = crb_covariance(g.camera, g.laser, g.reflector, g.leds_tgt, g.R_cam_tgt, g.t_cam_tgt[None],
@@ -164,9 +161,11 @@ def main(argv=None) -> int:
     lines = [
         "# Pose solver Monte-Carlo vs Cramér-Rao bound", "",
         f"Command: `{cmd}`", "",
-        "Geometry: paper camera (1600x1200, fx = fy = 7594.59 px, principal point 874.32/618.73), "
-        "target 8.0 m away, rotation vector (0.04, -0.06, 0.02) rad, 3-D LED layout "
-        f"`{LEDS_3D_TGT.tolist()}` m in tgt, reflector plate z_tgt = 0, beam from (0.06, 0, 0) m in cam. "
+        "Geometry (`pipeline.sim.geometry`, the simulator's): paper camera (1600x1200, fx = fy = "
+        "7594.59 px, principal point 874.32/618.73), target 8.0 m away, rotation vector (0.04, -0.06, "
+        f"0.02) rad, LED layout `geometry.LEDS_TGT` = `{geometry.LEDS_TGT.tolist()}` m in tgt "
+        "(the layout of every simulated flight), reflector plate z_tgt = 0, beam from "
+        f"{tuple(geometry.LASER_ORIGIN_CAM.tolist())} m in cam aimed at (0, 0.05, 0) m in tgt. "
         "Noise: 0.03 px per centre coordinate, 0.1 mm range. Errors in the solver's parameterisation "
         "(t_cam_tgt, left rotation vector in cam).", "",
     ]
@@ -182,7 +181,7 @@ def main(argv=None) -> int:
         lines += ["", f"NEES mean {r['nees'].mean():.3f} (chi2(6): 6 +- {np.sqrt(12 / n):.3f} one-sigma of the mean); "
                   f"chi2 mean {r['chi2'].mean():.3f} (chi2(1): 1 +- {np.sqrt(2 / len(r['chi2'])):.3f}).", ""]
     lines += ["## Flat vs 3-D LED layout (CRB one-sigma at the same pose)", "",
-              f"flat: `{LEDS_FLAT_TGT.tolist()}`; 3-D: `{LEDS_3D_TGT.tolist()}` (m, tgt).", "",
+              f"flat: `{geometry.LEDS_FLAT_TGT.tolist()}`; 3-D: `{geometry.LEDS_TGT.tolist()}` (m, tgt).", "",
               "| layout | range | tx um | ty um | tz um | thx urad | thy urad | thz urad |", "|---|---|---|---|---|---|---|---|"]
     for (name, use_range), s in fv.items():
         lines.append(f"| {name} | {'yes' if use_range else 'no'} | " + " | ".join(f"{v * 1e6:.2f}" for v in s) + " |")

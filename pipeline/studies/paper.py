@@ -44,9 +44,11 @@ the MAXIMUM perpendicular distance from that line, reported in the rail's plane 
 perpendicular to the line within the cam x-y plane, the plane of the 2-D rail motion) and in 3-D
 (including the line-of-sight component, dominated by the 0.1 mm range noise); RMS values too.
 
-LED layout (``LEDS_3D_TGT``): ~0.8 m apart in X as in the paper, one LED raised 0.40 m out of the
-plate plane towards the camera and no mirror symmetry (a layout symmetric about a plane through
-the camera has an exact mirror root of P3P). The flat layout ``LEDS_FLAT_TGT`` (same x, y, all
+LED layout (``pipeline.sim.geometry.PAPER_LEDS_TGT``, the paper-replication target, not the
+simulator's layout): ~0.8 m apart in X as in the paper, one LED raised 0.40 m out of the plate
+plane towards the camera; nearly isosceles (LED 0 0.808 / 0.813 m from LEDs 1 / 2), so close to
+mirror-symmetric, which at this study's pose is harmless (docs/paper.md). The flat layout
+``PAPER_LEDS_FLAT_TGT`` (same x, y, all
 z = 0: a triangle facing the camera) is kept for the comparison: its tilts (omega, kappa) are
 observable only through second-order foreshortening, the CRB is ~20x larger (``layout_crb``).
 
@@ -82,10 +84,12 @@ from pipeline.crb import crb_covariance, pose_sigmas
 from pipeline.leds import detect_spots
 from pipeline.render import centroid_crb_px, render_spots
 from pipeline.resection import PoseStatus, solve_poses
+from pipeline.sim import geometry
+from pipeline.sim.geometry import PAPER_LEDS_FLAT_TGT, PAPER_LEDS_TGT, PAPER_T_TGT_ANT
 from pipeline.studies.montecarlo import Geometry, default_geometry
 
 __all__ = [
-    "PAPER", "LEDS_3D_TGT", "LEDS_FLAT_TGT", "T_TGT_ANT", "Experiment", "paper_geometry",
+    "PAPER", "PAPER_LEDS_TGT", "PAPER_LEDS_FLAT_TGT", "PAPER_T_TGT_ANT", "Experiment", "paper_geometry",
     "experiments", "run_sequence", "measure_steps", "straightness", "crb_prediction",
     "layout_crb", "invert_sigma_px", "run_study", "main",
 ]
@@ -102,26 +106,25 @@ PAPER = {
     "straightness_mm": 0.17,
 }
 
-# LED centres in tgt [m] (x right, y down, z away from the camera; plate z = 0). LED 2 sits on a
-# 0.40 m post towards the camera; LED 1 is 0.05 m proud of the plate and 0.10 m lower than LED 0,
-# so no plane through the camera is a symmetry plane of the triangle.
-LEDS_3D_TGT = np.array([[-0.40, -0.20, 0.00], [0.40, -0.10, -0.05], [0.08, 0.32, -0.40]])
-LEDS_FLAT_TGT = LEDS_3D_TGT * np.array([1.0, 1.0, 0.0])
-# Antenna reference (phase-centre) point in tgt [m]: 0.15 m behind the plate, 0.05 m below its
-# origin (the antenna sits behind its LED plate).
-T_TGT_ANT = np.array([0.0, 0.05, 0.15])
+# The target is the paper-replication target of pipeline.sim.geometry, not the simulator's
+# layout: PAPER_LEDS_TGT (LED centres in tgt [m]: x right, y down, z away from the camera; plate
+# z = 0), LEDs 0 and 1 0.80 m apart in X as in the paper, LED 2 on a 0.40 m post towards the
+# camera, LED 1 0.05 m proud of the plate and 0.10 m lower than LED 0; nearly isosceles
+# (geometry.mirror_residual_m: 3.7 mm; docs/paper.md). Its flat counterpart PAPER_LEDS_FLAT_TGT,
+# the antenna reference (phase-centre) point PAPER_T_TGT_ANT: 0.15 m behind the plate, 0.05 m
+# below its origin (the antenna sits behind its LED plate).
 
 N_FRAMES = 21
 STEP_ANGLE_RAD = math.radians(0.25)
 STEP_M = 0.010
 ROTVEC_NOMINAL = (0.004, -0.006, 0.002)  # rad: near-normal photography
-T_NOMINAL = (0.0, 0.0, 8.0)  # m
+T_NOMINAL = (0.0, 0.0, geometry.TARGET_DISTANCE_M)  # m
 SIGMA_RANGE_M = 1e-4  # laser, paper section 4.1
 GATE_PX = 20.0  # rail step = 9.5 px per frame; constant-velocity prediction leaves ~0.1 px
 _AXES_CAM = {"omega": (1.0, 0.0, 0.0), "kappa": (0.0, -1.0, 0.0)}  # paper X, paper Z (up)
 _DIRS_CAM = {"X": (1.0, 0.0, 0.0), "Z": (0.0, -1.0, 0.0), "XZ": (1.0, -1.0, 0.0)}
 NAMES = ("omega", "kappa", "X", "Z", "XZ")
-LAYOUTS = {"3d": LEDS_3D_TGT, "flat": LEDS_FLAT_TGT}
+LAYOUTS = {"3d": PAPER_LEDS_TGT, "flat": PAPER_LEDS_FLAT_TGT}
 
 
 @dataclass(frozen=True)
@@ -143,13 +146,14 @@ class Experiment:
     nominal_step: float
 
 
-def paper_geometry(leds_tgt: np.ndarray = LEDS_3D_TGT) -> Geometry:
-    """Paper camera and laser at the nominal near-normal pose (``montecarlo.default_geometry``)."""
+def paper_geometry(leds_tgt: np.ndarray = PAPER_LEDS_TGT) -> Geometry:
+    """Paper camera and laser at the nominal near-normal pose (``montecarlo.default_geometry``:
+    the simulator's camera, plate and laser origin), with the paper-replication target."""
     return default_geometry(leds_tgt, sigma_px=centroid_crb_px(), sigma_range_m=SIGMA_RANGE_M,
                             rotvec=ROTVEC_NOMINAL, t=T_NOMINAL, aim_tgt=(0.0, 0.05, 0.0))
 
 
-def experiments(geo: Geometry, t_tgt_ant: np.ndarray = T_TGT_ANT, n_frames: int = N_FRAMES):
+def experiments(geo: Geometry, t_tgt_ant: np.ndarray = PAPER_T_TGT_ANT, n_frames: int = N_FRAMES):
     """The five runs of Tables 4 and 5 (true poses), centred on the geometry's nominal pose."""
     k = np.arange(n_frames) - (n_frames - 1) / 2.0
     R0, t0 = geo.R_cam_tgt, geo.t_cam_tgt
@@ -229,13 +233,13 @@ def run_sequence(geo: Geometry, exp: Experiment, rng: np.random.Generator, *, n_
                 n_spots=n_spots, ambiguous=ambiguous, assigned=assigned)
 
 
-def antenna_points(R_cam_tgt: Rotation, t_cam_tgt: np.ndarray, t_tgt_ant: np.ndarray = T_TGT_ANT):
+def antenna_points(R_cam_tgt: Rotation, t_cam_tgt: np.ndarray, t_tgt_ant: np.ndarray = PAPER_T_TGT_ANT):
     """``p_cam_ant = t_cam_tgt + R_cam_tgt t_tgt_ant`` (N, 3) m (ICD section 1)."""
     return np.asarray(t_cam_tgt, float) + R_cam_tgt.apply(np.asarray(t_tgt_ant, float))
 
 
 def measure_steps(exp: Experiment, R_cam_tgt: Rotation, t_cam_tgt: np.ndarray, valid: np.ndarray,
-                  t_tgt_ant: np.ndarray = T_TGT_ANT) -> np.ndarray:
+                  t_tgt_ant: np.ndarray = PAPER_T_TGT_ANT) -> np.ndarray:
     """Measured steps (N-1,) [rad or m] between consecutive frames; NaN unless both are valid."""
     valid = np.asarray(valid, bool)
     if exp.kind == "rotation":
@@ -296,7 +300,7 @@ def _job(args):
 # ------------------------------------------------------------------------------ CRB
 
 
-def _step_gradients(exp: Experiment, t_tgt_ant: np.ndarray = T_TGT_ANT) -> np.ndarray:
+def _step_gradients(exp: Experiment, t_tgt_ant: np.ndarray = PAPER_T_TGT_ANT) -> np.ndarray:
     """(N, 6) gradient of the stepped quantity w.r.t. the pose error x = (t, theta) of each frame."""
     n = len(exp.t_cam_tgt)
     if exp.kind == "rotation":
@@ -312,7 +316,7 @@ def _frame_crb(geo: Geometry, exp: Experiment, sigma_px: float) -> np.ndarray:
 
 
 def step_covariance(geo: Geometry, exp: Experiment, sigma_px: float,
-                    t_tgt_ant: np.ndarray = T_TGT_ANT) -> np.ndarray:
+                    t_tgt_ant: np.ndarray = PAPER_T_TGT_ANT) -> np.ndarray:
     """CRB covariance (N-1, N-1) of the step errors: tridiagonal, neighbours share a frame."""
     C = _frame_crb(geo, exp, sigma_px)
     g = _step_gradients(exp, t_tgt_ant)
@@ -354,7 +358,7 @@ def crb_prediction(geo: Geometry, exp: Experiment, sigma_px: float, n_repeats: i
     bias = 0.0
     if exp.kind == "translation":
         # |d| of a noisy step is biased by the perpendicular error: E|d| ~ L + tr(P_perp C_d) / (2 L)
-        Ra = exp.R_cam_tgt.apply(T_TGT_ANT)
+        Ra = exp.R_cam_tgt.apply(PAPER_T_TGT_ANT)
         G = np.concatenate([np.broadcast_to(np.eye(3), (len(C), 3, 3)), -_skew(Ra)], axis=-1)
         Cp = G @ C @ np.swapaxes(G, 1, 2)
         Cd = Cp[1:] + Cp[:-1]
@@ -375,7 +379,7 @@ def crb_prediction(geo: Geometry, exp: Experiment, sigma_px: float, n_repeats: i
 
 
 def crb_straightness(geo: Geometry, exp: Experiment, sigma_px: float, rng: np.random.Generator,
-                     n_samples: int = 4000, t_tgt_ant: np.ndarray = T_TGT_ANT) -> dict:
+                     n_samples: int = 4000, t_tgt_ant: np.ndarray = PAPER_T_TGT_ANT) -> dict:
     """Sampled straightness (mean and 2.5/50/97.5 % quantiles, m) with CRB antenna-point errors."""
     C = _frame_crb(geo, exp, sigma_px)
     n = len(C)
@@ -405,7 +409,7 @@ def layout_crb(sigma_px: float | None = None) -> dict:
                                g.t_cam_tgt[None], sigma_px=sigma_px,
                                sigma_range_m=g.sigma_range_m if use_range else None)[0]
             p, a = pose_sigmas(C)
-            Ra = g.R_cam_tgt.apply(T_TGT_ANT)
+            Ra = g.R_cam_tgt.apply(PAPER_T_TGT_ANT)
             G = np.concatenate([np.eye(3), -_skew(Ra)], axis=-1)
             out[name][use_range] = dict(pose=np.concatenate([p, a]),
                                         ant=np.sqrt(np.diag(G @ C @ G.T)))
@@ -413,7 +417,7 @@ def layout_crb(sigma_px: float | None = None) -> dict:
 
 
 def depth_sweep(depths_m=(0.0, 0.1, 0.2, 0.25, 0.3, 0.4, 0.5), sigma_px: float | None = None) -> list:
-    """LED 2 raised by each depth [m] out of the plate (other LEDs as in LEDS_3D_TGT).
+    """LED 2 raised by each depth [m] out of the plate (other LEDs as in PAPER_LEDS_TGT).
 
     Per depth: CRB step RMS of the five runs at ``sigma_px`` (arcsec / mm) and the centroid sigma
     that would give the paper's RMS. Shows which layout the paper's numbers imply.
@@ -421,7 +425,7 @@ def depth_sweep(depths_m=(0.0, 0.1, 0.2, 0.25, 0.3, 0.4, 0.5), sigma_px: float |
     sigma_px = centroid_crb_px() if sigma_px is None else sigma_px
     out = []
     for h in depths_m:
-        leds = LEDS_3D_TGT.copy()
+        leds = PAPER_LEDS_TGT.copy()
         leds[2, 2] = -h
         g = paper_geometry(leds)
         row = dict(depth_m=float(h), crb_rms={}, sigma_px_for_paper_rms={})
@@ -471,8 +475,8 @@ def run_study(repeats: int = 20, flat_repeats: int = 5, seed: int = 2024, jobs: 
     rng = np.random.default_rng([seed, 99])
     res = dict(config=dict(
         repeats=repeats, flat_repeats=flat_repeats, seed=seed, n_frames=N_FRAMES,
-        sigma_px_crb=sigma_px, sigma_range_m=SIGMA_RANGE_M, leds_3d_tgt_m=LEDS_3D_TGT.tolist(),
-        leds_flat_tgt_m=LEDS_FLAT_TGT.tolist(), t_tgt_ant_m=T_TGT_ANT.tolist(),
+        sigma_px_crb=sigma_px, sigma_range_m=SIGMA_RANGE_M, leds_3d_tgt_m=PAPER_LEDS_TGT.tolist(),
+        leds_flat_tgt_m=PAPER_LEDS_FLAT_TGT.tolist(), t_tgt_ant_m=PAPER_T_TGT_ANT.tolist(),
         rotvec_nominal_rad=list(ROTVEC_NOMINAL), t_nominal_m=list(T_NOMINAL),
         step_angle_deg=0.25, step_mm=10.0), experiments={}, layouts={})
     geos = {lay: paper_geometry(leds) for lay, leds in LAYOUTS.items()}

@@ -2,7 +2,8 @@
 
     python -m pipeline.studies.vibration --out docs/figures [--rate 100] [--freqs 1 2 5 10 15 20 30]
 
-For each frequency, a flight with the paper's camera (demo scenario) and one wing mode per side
+For each frequency, a flight with the paper's camera (demo scenario: the geometry of
+:mod:`pipeline.sim.geometry`, LED layout ``LEDS_TGT``) and one wing mode per side
 at that frequency (amplitude ``--amp-mm``, both sides, random phases) is simulated and processed
 through the whole DAG; the per-pulse errors against the truth are compared with the reported
 sigmas. Interpolating a sinusoid of frequency f sampled at rate r with a cubic spline leaves an
