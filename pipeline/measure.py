@@ -1,17 +1,30 @@
-"""Per-frame measurement of one side: LED centres, correspondence, resection with the range.
+"""The measurement engine of one side: frames in, a :class:`FrameTable` out.
 
-Frames are processed in *track segments* of ``track_reset_s`` (aligned to the Unix epoch, see
-:mod:`pipeline.workflow.plan`). In each segment:
+:func:`measure_frames` is the one per-frame loop of the project: the DAG's ``measure_frames``
+step, the benchmarks (:mod:`pipeline.bench.suite`) and the paper study
+(:mod:`pipeline.studies.paper`) all call it, and the ``estimate_nominal`` step uses its pieces
+(:func:`frame_ranges`, :func:`match_spots`, :func:`check_image_size`). It owns
+
+* the size check of every image against the calibration (:func:`check_image_size`);
+* the grouping of the frames into *track segments* of ``track_reset_s`` (aligned to the Unix
+  epoch, see :mod:`pipeline.workflow.plan`; :func:`track_segments`);
+* the stamp-to-GPS conversion with the sensor's time offset (:func:`gps_times`; for the laser
+  readings :func:`range_table`, the content of ``ranges.h5``) and the laser range at each frame
+  (:func:`range_at`, :func:`frame_ranges`);
+* the prior: the nominal mounting pose (:func:`nominal_pose`) as the loose prior of every
+  segment start, the segment's first pose as the prior of its frames.
+
+In each segment:
 
 1. the first frame is searched whole (:func:`pipeline.leds.detect_spots`), its spots are
-   matched to the LEDs without a prior (:func:`pipeline.correspond.match_leds`, using the
-   target geometry and the range);
+   matched to the LEDs without a prior (:func:`pipeline.correspond.assign_without_prior`, using
+   the target geometry, the range and the nominal orientation; :func:`match_spots`);
 2. every later frame is measured only in small windows around the previous frame's LED centres
    (:func:`pipeline.leds.detect_in_windows`), so window k is LED k; a frame in which a window
-   loses its spot is searched whole again and matched with the last good pose as the prior
-   (counted as ``full_searches``);
-3. all frames of the segment are solved in one batched call
-   (:func:`pipeline.resection.solve_poses`) with the segment's first pose as the prior.
+   loses its spot is searched whole again and matched with the segment's first pose as the
+   prior (counted as ``full_searches``);
+3. all frames of all segments are solved in one batched call (:func:`solve_segments`,
+   :func:`pipeline.resection.solve_poses`), each with its segment's first pose as the prior.
 """
 
 from __future__ import annotations
@@ -27,6 +40,7 @@ from pipeline.errors import InputError
 from pipeline.interp import SegmentInterpolator
 from pipeline.leds import Spots, detect_in_windows_batch, detect_spots
 from pipeline.resection import PoseStatus, solve_poses
+from pipeline.timebase import unix_ns_to_gps_s
 
 log = logging.getLogger(__name__)
 
@@ -104,6 +118,40 @@ def _take(spots: Spots, idx) -> tuple:
     return uv, peak, size, sat
 
 
+def _check_shape(image, cam) -> None:
+    if image.shape != (cam.height, cam.width):
+        raise ValueError(f"image: expected shape {(cam.height, cam.width)}, got {image.shape}")
+
+
+def match_spots(image, side, range_m: float, range_sigma_m: float, *, prior=None, nominal=None,
+                prior_gate_m: float = 0.06, nominal_gate_m: float = 0.15):
+    """A full search of one frame: its spots (:func:`pipeline.leds.detect_spots`) and which of
+    them are LEDs 0, 1, 2 (:mod:`pipeline.correspond`).
+
+    With a ``prior`` pose (the segment's first pose): gated assignment around it, the gate
+    ``prior_gate_m`` at the target. Without: the triple search with the range (and the nominal
+    orientation when a ``nominal`` pose is given); without a range either, gated assignment
+    around the nominal pose (gate ``nominal_gate_m``). ``prior``, ``nominal``: ``(Rotation, t)``.
+
+    Returns
+    -------
+    (Spots, pipeline.correspond.Correspondence)
+    """
+    cam, leds = side.camera, side.leds_tgt
+    sp = detect_spots(image)
+    if prior is None and (nominal is None or np.isfinite(range_m)):
+        m = assign_without_prior(cam, side.laser, side.reflector, leds, sp.uv_px, range_m,
+                                 sigma_px=side.centroid_sigma_px, sigma_range_m=range_sigma_m,
+                                 nominal_R_cam_tgt=None if nominal is None else nominal[0])
+    elif prior is None:  # no range: gate around the nominal pose instead
+        gate_px = max(cam.fx, cam.fy) * nominal_gate_m / float(np.linalg.norm(nominal[1]))
+        m = assign_with_prior(cam, leds, sp.uv_px, nominal[0], nominal[1], gate_px=gate_px)
+    else:
+        gate_px = max(cam.fx, cam.fy) * prior_gate_m / float(np.linalg.norm(prior[1]))
+        m = assign_with_prior(cam, leds, sp.uv_px, prior[0], prior[1], gate_px=gate_px)
+    return sp, m
+
+
 def track_windows(images, prev_uv, window_half_px: int):
     """One tracking step of :func:`measure_segment` over a batch of frames.
 
@@ -166,8 +214,7 @@ def measure_segment(frames, t_gps_s, range_m, range_sigma_m, side, *, nominal=No
     i = 0
     while i < n:
         image = frames[i][1]
-        if image.shape != (cam.height, cam.width):
-            raise ValueError(f"image: expected shape {(cam.height, cam.width)}, got {image.shape}")
+        _check_shape(image, cam)
         got = None
         if prev_uv is not None:
             # the windows of up to track_batch frames around the centres of the frame before
@@ -177,8 +224,7 @@ def measure_segment(frames, t_gps_s, range_m, range_sigma_m, side, *, nominal=No
             j1 = min(i + max(int(track_batch), 1), n)
             imgs = [frames[j][1] for j in range(i, j1)]
             for im in imgs:
-                if im.shape != (cam.height, cam.width):
-                    raise ValueError(f"image: expected shape {(cam.height, cam.width)}, got {im.shape}")
+                _check_shape(im, cam)
             lead, sp, b_uv, found = track_windows(imgs, prev_uv, window_half_px)
             if lead:
                 r = slice(0, 3 * lead)
@@ -192,17 +238,8 @@ def measure_segment(frames, t_gps_s, range_m, range_sigma_m, side, *, nominal=No
             if found[0]:  # frame i, windows around frame i-1: the per-frame criterion
                 got = (b_uv[0], sp.peak_dn[:3], sp.size_px[:3], sp.saturated[:3])  # row k is LED k
         if got is None:
-            sp = detect_spots(image)
-            if last_pose is None and (nominal is None or np.isfinite(range_m[i])):
-                m = assign_without_prior(cam, side.laser, side.reflector, leds, sp.uv_px, range_m[i],
-                                         sigma_px=side.centroid_sigma_px, sigma_range_m=range_sigma_m[i],
-                                         nominal_R_cam_tgt=None if nominal is None else nominal[0])
-            elif last_pose is None:  # no range: gate around the nominal pose instead
-                gate_px = max(cam.fx, cam.fy) * nominal_gate_m / float(np.linalg.norm(nominal[1]))
-                m = assign_with_prior(cam, leds, sp.uv_px, nominal[0], nominal[1], gate_px=gate_px)
-            else:
-                gate_px = max(cam.fx, cam.fy) * prior_gate_m / float(np.linalg.norm(last_pose[1]))
-                m = assign_with_prior(cam, leds, sp.uv_px, last_pose[0], last_pose[1], gate_px=gate_px)
+            sp, m = match_spots(image, side, range_m[i], range_sigma_m[i], prior=last_pose, nominal=nominal,
+                                prior_gate_m=prior_gate_m, nominal_gate_m=nominal_gate_m)
             got = _take(sp, m.index)
             full[i] = True
             n_spots[i] = len(sp)
@@ -445,6 +482,8 @@ def nominal_pose(frames, range_m, range_sigma_m, side, *, cluster_rad: float = 0
     P3P roots and glint triples far from the mounting orientation (``nominal_tol_rad`` in
     :func:`pipeline.correspond.assign_without_prior`), independently of where chunks begin.
 
+    ``range_m``, ``range_sigma_m``: the range at each frame (:func:`frame_ranges`).
+
     Returns
     -------
     (Rotation, t (3,)) or None, and a dict of diagnostics
@@ -452,9 +491,7 @@ def nominal_pose(frames, range_m, range_sigma_m, side, *, cluster_rad: float = 0
     cam = side.camera
     uv, rng, rs = [], [], []
     for i, (_, image) in enumerate(frames):
-        sp = detect_spots(image)
-        m = assign_without_prior(cam, side.laser, side.reflector, side.leds_tgt, sp.uv_px, range_m[i],
-                                 sigma_px=side.centroid_sigma_px, sigma_range_m=range_sigma_m[i])
+        _, m = match_spots(image, side, range_m[i], range_sigma_m[i])  # no prior, no nominal
         if np.all(m.index >= 0) and not m.ambiguous:
             uv.append(m.uv_px)
             rng.append(range_m[i])
@@ -594,3 +631,112 @@ def check_image_size(bags, topic, stamp_ns, image, cal, calibration_file) -> Non
                          f"differs from the calibration {calibration_file} "
                          f"(camera.width x camera.height = {cal.camera.width} x {cal.camera.height})",
                          "check the calibration file and the image topic of this side")
+
+
+# ------------------------------------------------------------------ the engine: times, ranges, segments
+
+def gps_times(stamp_ns, gps_week: int, leap_seconds: int, offset_s: float) -> np.ndarray:
+    """Measurement times, GPS seconds of week: header stamps (Unix ns) converted with the flight's
+    GPS week and leap seconds, plus the sensor's calibrated ``time_offset`` (ICD section 3)."""
+    return unix_ns_to_gps_s(np.asarray(stamp_ns, np.int64), gps_week, leap_seconds) + offset_s
+
+
+def range_table(stamp_ns, range_m, valid, side, *, gps_week: int, leap_seconds: int, max_gap_s: float) -> dict:
+    """The laser readings of one side as :func:`range_at` takes them (the content of ``ranges.h5``,
+    step ``decode_ranges``): ``/stamp_ns``, ``/t_gps_s`` (:func:`gps_times` with the laser's
+    time offset), ``/range_m``, ``/valid`` and ``/outlier`` (:func:`range_outliers`, spikes
+    rejected before the readings are interpolated to the frame times)."""
+    stamp_ns = np.asarray(stamp_ns, np.int64)
+    t = gps_times(stamp_ns, gps_week, leap_seconds, side.laser_time_offset_s)
+    outlier = range_outliers(t, range_m, valid, side.laser.sigma, max_gap_s)
+    return {"/stamp_ns": stamp_ns, "/t_gps_s": t, "/range_m": np.asarray(range_m, float),
+            "/valid": np.asarray(valid, bool), "/outlier": outlier}
+
+
+def frame_ranges(stamp_ns, side, ranges: dict, *, gps_week: int, leap_seconds: int, max_gap_s: float):
+    """Times of frames (:func:`gps_times` with the camera's time offset) and the laser range and
+    its sigma at each (:func:`range_at`). Returns ``(t_gps_s, range_m, range_sigma_m)``."""
+    t = gps_times(stamp_ns, gps_week, leap_seconds, side.camera_time_offset_s)
+    r, rs = range_at(ranges, t, side.laser.sigma, max_gap_s)
+    return t, r, rs
+
+
+def nominal_arrays(pose):
+    """``(q_cam_tgt (4,), t_cam_tgt (3,))`` of a nominal pose, NaN for None (``nominal.h5``)."""
+    if pose is None:
+        return np.full(4, np.nan), np.full(3, np.nan)
+    return pose[0].as_quat(), np.asarray(pose[1], float)
+
+
+def nominal_from_arrays(q_cam_tgt, t_cam_tgt):
+    """The nominal pose ``(Rotation, t)`` of :func:`nominal_arrays`' arrays, or None."""
+    if not np.all(np.isfinite(q_cam_tgt)):
+        return None
+    return Rotation.from_quat(q_cam_tgt), np.asarray(t_cam_tgt, float)
+
+
+def track_segments(frames, reset_ns: int, check=None):
+    """The frames ``(stamp_ns, image)``, in stamp order, grouped into track segments: lists of
+    the frames with the same ``stamp_ns // reset_ns`` (a grid aligned to the Unix epoch, so a
+    frame's segment does not depend on where a chunk begins). ``check(stamp_ns, image)`` sees
+    every frame as it is read (the size check)."""
+    seg, key = [], None
+    for stamp_ns, image in frames:
+        if check is not None:
+            check(stamp_ns, image)
+        k = int(stamp_ns) // int(reset_ns)
+        if k != key and seg:
+            yield seg
+            seg = []
+        key = k
+        seg.append((stamp_ns, image))
+    if seg:
+        yield seg
+
+
+def detect_frames(frames, side, ranges: dict, *, gps_week: int, leap_seconds: int, reset_ns: int,
+                  range_max_gap_s: float, nominal=None, check_size=None, progress=None) -> list:
+    """LED centres of every frame, per track segment, before the pose solve (:func:`measure_frames`
+    without its last step). Returns a list of :class:`DetectedSegment`."""
+    if check_size is None:
+        def check_size(stamp_ns, image):
+            check_image_size(["<frames>"], "<image topic>", stamp_ns, image, side, "<calibration>")
+    out, n_done = [], 0
+    for seg in track_segments(frames, reset_ns, check_size):
+        t, r, rs = frame_ranges(np.array([f[0] for f in seg], np.int64), side, ranges, gps_week=gps_week,
+                                leap_seconds=leap_seconds, max_gap_s=range_max_gap_s)
+        out.append(measure_segment(seg, t, r, rs, side, nominal=nominal, solve=False))
+        n_done += len(seg)
+        if progress is not None:
+            progress(n_done)
+    return out
+
+
+def measure_frames(frames, side, ranges: dict, *, gps_week: int, leap_seconds: int, reset_ns: int,
+                   range_max_gap_s: float, nominal=None, check_size=None, progress=None) -> FrameTable:
+    """The measurement engine: every frame of one side measured, in one table.
+
+    Parameters
+    ----------
+    frames : iterable of ``(stamp_ns, image)`` in stamp order (e.g. :func:`pipeline.io.bags.
+        iter_images`; consumed once: an exception it raises, such as ``ReorderOverflow``,
+        passes through, and the caller may read the frames again and call this again)
+    side : SideCalibration
+    ranges : the side's laser readings (:func:`range_table`, ``ranges.h5`` as read)
+    gps_week, leap_seconds : the flight's time base (stamps are Unix ns)
+    reset_ns : length of a track segment, ns (``processing.track_reset_s``)
+    range_max_gap_s : the range is not interpolated across larger gaps between readings
+    nominal : ``(Rotation, t)`` rough mounting pose (:func:`nominal_pose`) or None
+    check_size : ``check(stamp_ns, image)`` of every frame; default :func:`check_image_size`
+        with placeholder names (the DAG passes one naming the bags, topic and calibration file)
+    progress : optional ``progress(n_frames_done)``, called after each segment's detection
+
+    Returns
+    -------
+    FrameTable, frames in the order given; every segment's frames solved in one batched call
+    (the same poses as one call per segment, :func:`solve_segments`).
+    """
+    segs = detect_frames(frames, side, ranges, gps_week=gps_week, leap_seconds=leap_seconds, reset_ns=reset_ns,
+                         range_max_gap_s=range_max_gap_s, nominal=nominal, check_size=check_size,
+                         progress=progress)
+    return FrameTable.concat(solve_segments(segs, side))

@@ -8,8 +8,7 @@ import logging
 
 from pipeline.io.bags import read_ranges
 from pipeline.io.h5 import write_h5
-from pipeline.measure import range_outliers
-from pipeline.timebase import unix_ns_to_gps_s
+from pipeline.measure import range_table
 
 log = logging.getLogger("pipeline")
 
@@ -20,7 +19,10 @@ def run(ctx, inputs, outputs, wildcards) -> None:
     cal = ctx.calibration[side]
     stats = {}
     rs = read_ranges(ctx.read_bags, fl.topics[side].range, stats=stats)
-    t = unix_ns_to_gps_s(rs.stamp_ns, fl.gps_week, fl.leap_seconds) + cal.laser_time_offset_s
+    # GPS time with the laser's time offset; spikes marked here, before the readings are
+    # interpolated to the frame times
+    table = range_table(rs.stamp_ns, rs.range_m, rs.valid, cal, gps_week=fl.gps_week,
+                        leap_seconds=fl.leap_seconds, max_gap_s=fl.processing.range_max_gap_s)
     log.info("%s %s: %s", side, fl.topics[side].range, json.dumps(stats, sort_keys=True))
     if stats.get("out_of_order") or stats.get("duplicates"):
         log.warning("%s: %d range messages out of stamp order, %d duplicates dropped",
@@ -28,13 +30,11 @@ def run(ctx, inputs, outputs, wildcards) -> None:
     if stats.get("invalid"):
         log.warning("%s: %d range readings invalid (NaN, inf or outside [min_range, max_range])",
                     side, stats["invalid"])
-    # spikes are rejected here, before the readings are interpolated to the frame times
-    outlier = range_outliers(t, rs.range_m, rs.valid, cal.laser.sigma, fl.processing.range_max_gap_s)
+    outlier = table["/outlier"]
     stats["outliers"] = int(outlier.sum())
     if stats["outliers"]:
         log.warning("%s: %d range readings rejected as outliers (inconsistent with their neighbours, "
                     "pipeline.measure.range_outliers) at stamps %s", side, stats["outliers"],
                     rs.stamp_ns[outlier][:20].tolist())
-    write_h5(outputs.ranges, {"/stamp_ns": (rs.stamp_ns, {}), "/t_gps_s": (t, {}), "/range_m": (rs.range_m, {}),
-                              "/valid": (rs.valid, {}), "/outlier": (outlier, {})},
+    write_h5(outputs.ranges, {k: (table[k], {}) for k in ("/stamp_ns", "/t_gps_s", "/range_m", "/valid", "/outlier")},
              {"stats": json.dumps(stats, sort_keys=True)})

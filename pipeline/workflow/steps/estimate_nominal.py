@@ -16,8 +16,7 @@ from pipeline.errors import InputError
 from pipeline.io.bags import RECEIVE_MARGIN_NS, iter_images, open_bags
 from pipeline.io.h5 import read_h5, write_h5
 from pipeline.leds import detect_spots
-from pipeline.measure import check_image_size, nominal_pose, range_at
-from pipeline.timebase import unix_ns_to_gps_s
+from pipeline.measure import check_image_size, frame_ranges, nominal_arrays, nominal_pose
 from pipeline.workflow.plan import bag_span_ns
 
 log = logging.getLogger("pipeline")
@@ -46,9 +45,8 @@ def run(ctx, inputs, outputs, wildcards) -> None:
                 break
     for stamp_ns, image in frames[:1]:  # the first job that reads images: fail early
         check_image_size(fl.bags, fl.topics[side].image, stamp_ns, image, cal, fl.calibration)
-    st = np.array([f[0] for f in frames], np.int64)
-    t = unix_ns_to_gps_s(st, fl.gps_week, fl.leap_seconds) + cal.camera_time_offset_s
-    r, rs = range_at(ranges, t, cal.laser.sigma, fl.processing.range_max_gap_s)
+    _, r, rs = frame_ranges(np.array([f[0] for f in frames], np.int64), cal, ranges, gps_week=fl.gps_week,
+                            leap_seconds=fl.leap_seconds, max_gap_s=fl.processing.range_max_gap_s)
     pose, info = nominal_pose(frames, r, rs, cal)
     if pose is not None:  # the beam must not graze the plate (needs the plate's orientation)
         check_beam_geometry(cal, pose[0], name=side, file=fl.calibration)
@@ -78,12 +76,11 @@ def run(ctx, inputs, outputs, wildcards) -> None:
                     fl.topics[side].range, "LEDs identified by the plate facing the beam" if pose is not None
                     else "the LEDs could not be identified from the images alone",
                     "ANT" + side[-1])
+    q, tt = nominal_arrays(pose)
     if pose is None:
         log.warning("%s: no nominal pose (no frame with 3 LEDs and a range matched); segment starts "
                     "will be matched without it", side)
-        q, tt = np.full(4, np.nan), np.full(3, np.nan)
     else:
-        q, tt = pose[0].as_quat(), pose[1]
         log.info("%s nominal t_cam_tgt = %s m, rotation %.4f rad from identity", side,
                  np.array2string(tt, precision=4), pose[0].magnitude())
     write_h5(outputs.nominal, {"/q_cam_tgt": (q, {}), "/t_cam_tgt": (tt, {})}, {"info": json.dumps(info, sort_keys=True)})
