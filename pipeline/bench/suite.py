@@ -5,16 +5,18 @@ the PNG row) and cached under ``<out>/data/<key>``, the key naming the scenario 
 
 Rows (ours vs baseline, ratio = ours / baseline throughput unless said otherwise):
 
-* raw mono8, decode + LED centres: :func:`pipeline.io.bags.iter_images` + the tracking loop of
-  :func:`pipeline.measure.measure_segment` (windows around the previous centres, full search at
-  each track segment start or when a spot is lost) vs iterating the same messages' raw bytes
-  with rosbags (no deserialization, no decode): the I/O limit;
+* raw mono8, decode + LED centres: :func:`pipeline.io.bags.iter_images` + the measurement
+  engine's detection, :func:`pipeline.measure.detect_frames` (the DAG's measure_frames without
+  its pose solve: track segments, windows around the previous centres, full search with the
+  correspondence at each segment start or when a spot is lost, the range at each frame) vs
+  iterating the same messages' raw bytes with rosbags (no deserialization, no decode): the I/O
+  limit;
 * the same vs naive OpenCV on the full frame (raw read, ``cv2.threshold``,
   ``cv2.connectedComponentsWithStats``, centroids of the components);
 * PNG frames, decode + LED centres vs raw read + ``cv2.imdecode`` alone;
-* pose solve: one batched :func:`pipeline.resection.solve_poses` per 10 s chunk, each frame with
-  its 1 s segment's first pose as the prior (as measure_chunk does through
-  :func:`pipeline.measure.solve_segments`; one call per segment is reported too) vs per frame
+* pose solve: the engine's :func:`pipeline.measure.solve_segments` (one batched
+  :func:`pipeline.resection.solve_poses` per 10 s chunk, each frame with its 1 s segment's first
+  pose as the prior, as the measure_frames step does; one call per segment is reported too) vs per frame
   ``cv2.solveP3P``, root
   chosen by the predicted laser range, ``cv2.solvePnPRefineLM``; same noisy inputs; the pose
   errors of both against the truth are reported;
@@ -132,46 +134,40 @@ def _naive_centres(img):
     return cen[1:][keep]
 
 
-def _track(frames_iter, n, reset_ns=1_000_000_000, window_half_px=12, batch=8):
-    """LED centres as measure_segment finds them: the windows of up to ``batch`` frames around
-    the centres of the frame before them in one call (leading frames found and moved by at most
-    half a window taken), full search at track segment starts or when a spot is lost."""
-    from pipeline.leds import detect_spots
-    from pipeline.measure import track_windows
-    k = n_full = 0
-    seg_frames: list = []
-    seg = None
+def _engine_inputs(cfg: Path, side="ant1", dag_out: Path | None = None):
+    """What the DAG's measure_frames step gives the engine for one side of a flight: the
+    calibration, the laser readings (:func:`pipeline.measure.range_table` of the recording, as
+    the decode_ranges step makes them), the nominal pose of the DAG's run of the same flight
+    (``dag_out``; None without one) and the keyword settings of :func:`pipeline.measure.measure_frames`."""
+    from pipeline.io.bags import read_ranges
+    from pipeline.measure import range_table
+    from pipeline.workflow.steps.measure_frames import load_nominal
 
-    def run(frames):
-        nonlocal n_full
-        prev, i = None, 0
-        while i < len(frames):
-            got = None
-            if prev is not None:
-                lead, _, b_uv, found = track_windows(frames[i:i + batch], prev, window_half_px)
-                if lead:
-                    i += lead
-                    prev = b_uv[lead - 1]
-                    continue
-                if found[0]:
-                    got = b_uv[0]
-            if got is None:
-                sp = detect_spots(frames[i])
-                n_full += 1
-                got = sp.uv_px[:3] if len(sp) >= 3 else None
-            prev = got if got is not None and np.isfinite(got).all() else None
-            i += 1
+    plan = _plan(cfg)
+    fl = plan.flight
+    cal = plan.calibration[side]
+    rs = read_ranges(fl.bags, fl.topics[side].range)
+    ranges = range_table(rs.stamp_ns, rs.range_m, rs.valid, cal, gps_week=fl.gps_week,
+                         leap_seconds=fl.leap_seconds, max_gap_s=fl.processing.range_max_gap_s)
+    nominal = None
+    if dag_out is not None and (Path(dag_out) / "work" / side / "nominal.h5").exists():
+        nominal = load_nominal(Path(dag_out) / "work" / side / "nominal.h5")
+    kw = dict(gps_week=fl.gps_week, leap_seconds=fl.leap_seconds,
+              reset_ns=int(round(fl.processing.track_reset_s * 1e9)),
+              range_max_gap_s=fl.processing.range_max_gap_s, nominal=nominal)
+    return cal, ranges, kw
 
-    for stamp_ns, image in frames_iter:
-        if stamp_ns // reset_ns != seg:  # a new 1 s track segment (measure_chunk's grouping)
-            run(seg_frames)
-            seg, seg_frames = stamp_ns // reset_ns, []
-        seg_frames.append(image)
-        k += 1
-        if k == n:
-            break
-    run(seg_frames)
-    return k, n_full
+
+def _centres(frames_iter, n, cal, ranges, kw):
+    """LED centres of the first n frames as the DAG measures them: the engine
+    (:func:`pipeline.measure.detect_frames`: track segments, windows around the previous centres,
+    a full search with the correspondence at each segment start or when a spot is lost), without
+    the pose solve. Returns (frames, full searches)."""
+    from itertools import islice
+
+    from pipeline.measure import detect_frames
+    segs = detect_frames(islice(frames_iter, n), cal, ranges, **kw)
+    return sum(len(s) for s in segs), int(sum(int(s.full_search.sum()) for s in segs))
 
 
 def _timed(fn):
@@ -200,17 +196,19 @@ def _med_ratio(a_runs, b_runs, n_a, n_b):
 
 # --------------------------------------------------------------------------- rows
 
-def bench_frames(cfg: Path, n: int, reps: int, log=print) -> dict:
-    """Rows 1 and 2 (raw mono8): ours vs the I/O limit and vs naive OpenCV."""
+def bench_frames(cfg: Path, n: int, reps: int, log=print, dag_out: Path | None = None) -> dict:
+    """Rows 1 and 2 (raw mono8): ours (the engine's detection) vs the I/O limit and vs naive
+    OpenCV; ``dag_out`` the DAG's run of the same flight (its nominal pose)."""
     from pipeline.io.bags import iter_images
     plan = _plan(cfg)
     bags, topic = plan.flight.bags, plan.flight.topics["ant1"].image
+    cal, ranges, kw = _engine_inputs(cfg, "ant1", dag_out)
     n_naive = max(n // 4, 20)
     for _ in range(2):  # warm the page cache and the code paths
         _raw_read(bags, topic, n)
     runs = _interleave({
         "io": lambda: _raw_read(bags, topic, n),
-        "ours": lambda: _track(iter_images(bags, topic), n),
+        "ours": lambda: _centres(iter_images(bags, topic), n, cal, ranges, kw),
         "naive": lambda: _raw_then(bags, topic, n_naive,
                                    lambda m: _naive_centres(np.frombuffer(m.data, np.uint8).reshape(
                                        m.height, m.width))),
@@ -232,11 +230,12 @@ def bench_png(cfg: Path, n: int, reps: int, log=print) -> dict:
     from pipeline.io.bags import iter_images
     plan = _plan(cfg)
     bags, topic = plan.flight.bags, plan.flight.topics["ant1"].image
+    cal, ranges, kw = _engine_inputs(cfg, "ant1")
     _raw_read(bags, topic, n)
     runs = _interleave({
         "imdecode": lambda: _raw_then(bags, topic, n, lambda m: cv2.imdecode(
             np.frombuffer(m.data, np.uint8), cv2.IMREAD_UNCHANGED)),
-        "ours": lambda: _track(iter_images(bags, topic), n),
+        "ours": lambda: _centres(iter_images(bags, topic), n, cal, ranges, kw),
     }, reps)
     res = {"frames": n, "reps": reps, "imdecode_fps": _med_rate(runs["imdecode"], n),
            "ours_fps": _med_rate(runs["ours"], n),
@@ -265,33 +264,32 @@ def _pose_inputs(cfg: Path, side="ant1", seed=5):
     return cal, R, t, t_gps, uv, r
 
 
-def _segment_priors(cal, uv, r, seg):
-    """Prior of each segment: its first frame solved without a prior (as in measure_segment)."""
-    from scipy.spatial.transform import Rotation
-
+def _segments(cal, uv, r, t_gps, seg):
+    """The noisy measurements as the engine's detected track segments
+    (:class:`pipeline.measure.DetectedSegment`, one per 1 s segment), each with its prior: its
+    first frame solved without a prior, as :func:`pipeline.measure.measure_segment` does
+    without a nominal pose."""
+    from pipeline.measure import DetectedSegment
     from pipeline.resection import solve_poses
-    priors = []
+    segs = []
     for a, b in seg:
         one = solve_poses(cal.camera, cal.laser, cal.reflector, cal.leds_tgt, uv[a:a + 1], r[a:a + 1],
                           sigma_px=cal.centroid_sigma_px, sigma_range_m=cal.laser.sigma, n_threads=1)
         n = b - a
-        priors.append((Rotation.from_quat(np.tile(one.R_cam_tgt[0].as_quat(), (n, 1))),
-                       np.repeat(one.t_cam_tgt[:1], n, 0)))
-    return priors
+        segs.append(DetectedSegment(
+            stamp_ns=np.arange(a, b, dtype=np.int64), t_gps_s=t_gps[a:b], uv_px=uv[a:b],
+            peak_dn=np.full((n, 3), np.nan), size_px=np.full((n, 3), np.nan), saturated=np.zeros((n, 3), bool),
+            n_spots=np.full(n, -1, np.int64), n_rejected=np.zeros(n, np.int64), full_search=np.zeros(n, bool),
+            range_m=r[a:b], range_sigma_m=np.full(n, cal.laser.sigma), prior=(one.R_cam_tgt[0], one.t_cam_tgt[0])))
+    return segs
 
 
-def _ours_pose(cal, uv, r, seg, priors):
-    """measure_segment's solve: one batched call per segment with the segment's prior."""
-    from pipeline.resection import solve_poses
-    Rs, ts, st = [], [], []
-    for (a, b), prior in zip(seg, priors):
-        sol = solve_poses(cal.camera, cal.laser, cal.reflector, cal.leds_tgt, uv[a:b], r[a:b],
-                          sigma_px=cal.centroid_sigma_px, sigma_range_m=cal.laser.sigma, prior=prior,
-                          n_threads=1)
-        Rs.append(sol.R_cam_tgt.as_quat())
-        ts.append(sol.t_cam_tgt)
-        st.append(sol.valid)
-    return np.concatenate(Rs), np.concatenate(ts), np.concatenate(st)
+def _ours_pose(cal, groups):
+    """The engine's solve (:func:`pipeline.measure.solve_segments`): one batched call per group
+    of segments, each frame with its segment's prior. Returns (q, t, valid) of all frames."""
+    from pipeline.measure import FrameTable, solve_segments
+    tab = FrameTable.concat(t for g in groups for t in solve_segments(g, cal))
+    return tab.q_cam_tgt, tab.t_cam_tgt, np.isfinite(tab.t_cam_tgt).all(axis=1)
 
 
 def _cv2_pose(cal, uv, r):
@@ -339,14 +337,12 @@ def bench_pose(cfg: Path, reps: int, log=print) -> dict:
     edges = np.flatnonzero(np.diff(sec)) + 1
     seg = list(zip(np.r_[0, edges], np.r_[edges, N]))
     n_ref = min(N, 300)
-    priors = _segment_priors(cal, uv, r, seg)
-    from scipy.spatial.transform import Rotation
-    prior_all = (Rotation.concatenate([p[0] for p in priors]), np.concatenate([p[1] for p in priors]))
-    # ours: one call for the chunk, each frame with its segment's prior (measure_chunk ->
-    # solve_segments); per_segment: one call per 1 s segment (before: measure_segment's own call)
-    runs = _interleave({"ours": lambda: _ours_pose(cal, uv, r, [(0, N)], [prior_all]),
+    segs = _segments(cal, uv, r, t_gps, seg)
+    # ours: one call for the chunk, each frame with its segment's prior (the measure_frames step
+    # -> solve_segments); per_segment: one call per 1 s segment (before: measure_segment's own call)
+    runs = _interleave({"ours": lambda: _ours_pose(cal, [segs]),
                         "cv2": lambda: _cv2_pose(cal, uv[:n_ref], r[:n_ref]),
-                        "per_segment": lambda: _ours_pose(cal, uv, r, seg, priors)}, reps)
+                        "per_segment": lambda: _ours_pose(cal, [[sg] for sg in segs])}, reps)
     q1, t1, _ = runs["ours"][0][1]
     q3, t3, _ = runs["per_segment"][0][1]
     same = bool(np.array_equal(q1, q3, equal_nan=True) and np.array_equal(t1, t3, equal_nan=True))
@@ -596,7 +592,7 @@ def main(argv=None) -> None:
     r["job_startup_s"] = job_startup_s()
     r["rule_groups_10"], r["rule_groups_60"] = rule_groups(r["dag_25hz_10s"]), rule_groups(r["dag_25hz_60s"])
     log("micro-benchmarks ...")
-    r["frames_raw"] = bench_frames(raw100, a.frames, a.reps, log)
+    r["frames_raw"] = bench_frames(raw100, a.frames, a.reps, log, dag_out=Path(r["dag_100hz_10s"]["output_dir"]))
     r["frames_png"] = bench_png(png, 150, a.reps, log)
     r["pose"] = bench_pose(raw100, a.reps, log)
     r["products"] = bench_products(Path(r["dag_100hz_10s"]["output_dir"]), raw100, 500_000, 3, out, log)

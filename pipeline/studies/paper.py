@@ -79,18 +79,18 @@ from scipy.optimize import brentq
 from scipy.spatial.transform import Rotation
 
 from pipeline.camera import _skew, laser_range, project_leds
-from pipeline.correspond import assign_with_prior, assign_without_prior
+from pipeline.calibration import SideCalibration
 from pipeline.crb import crb_covariance, pose_sigmas
-from pipeline.leds import detect_spots
+from pipeline.measure import FrameTable, gps_times, measure_frames
 from pipeline.render import centroid_crb_px, render_spots
-from pipeline.resection import PoseStatus, solve_poses
+from pipeline.resection import PoseStatus
 from pipeline.sim import geometry
 from pipeline.sim.geometry import PAPER_LEDS_FLAT_TGT, PAPER_LEDS_TGT, PAPER_T_TGT_ANT
 from pipeline.studies.montecarlo import Geometry, default_geometry
 
 __all__ = [
     "PAPER", "PAPER_LEDS_TGT", "PAPER_LEDS_FLAT_TGT", "PAPER_T_TGT_ANT", "Experiment", "paper_geometry",
-    "experiments", "run_sequence", "measure_steps", "straightness", "crb_prediction",
+    "experiments", "study_calibration", "measure_run", "run_sequence", "measure_steps", "straightness", "crb_prediction",
     "layout_crb", "invert_sigma_px", "run_study", "main",
 ]
 
@@ -120,7 +120,13 @@ STEP_M = 0.010
 ROTVEC_NOMINAL = (0.004, -0.006, 0.002)  # rad: near-normal photography
 T_NOMINAL = (0.0, 0.0, geometry.TARGET_DISTANCE_M)  # m
 SIGMA_RANGE_M = 1e-4  # laser, paper section 4.1
-GATE_PX = 20.0  # rail step = 9.5 px per frame; constant-velocity prediction leaves ~0.1 px
+# The frames of a run as the engine reads them: a 100 Hz camera from a whole second (so one track
+# segment of 1 s holds the run), in a fixed GPS week; the range interpolated within 50 ms.
+STAMP0_NS = 1_717_236_000 * 1_000_000_000  # 2024-06-01T10:00:00 UTC
+FRAME_DT_NS = 10_000_000
+RESET_NS = 1_000_000_000
+GPS_WEEK, LEAP_SECONDS = 2316, 18
+RANGE_MAX_GAP_S = 0.05
 _AXES_CAM = {"omega": (1.0, 0.0, 0.0), "kappa": (0.0, -1.0, 0.0)}  # paper X, paper Z (up)
 _DIRS_CAM = {"X": (1.0, 0.0, 0.0), "Z": (0.0, -1.0, 0.0), "XZ": (1.0, -1.0, 0.0)}
 NAMES = ("omega", "kappa", "X", "Z", "XZ")
@@ -175,62 +181,58 @@ def experiments(geo: Geometry, t_tgt_ant: np.ndarray = PAPER_T_TGT_ANT, n_frames
 # ------------------------------------------------------------------------------ image path
 
 
-def _predict(poses):
-    """Constant-velocity prediction from the last two valid (frame, R, t); else the last one."""
-    if len(poses) >= 2 and poses[-1][0] - poses[-2][0] == 1:
-        (_, Ra, ta), (_, Rb, tb) = poses[-2], poses[-1]
-        return (Rb * Ra.inv()) * Rb, 2.0 * tb - ta
-    return poses[-1][1], poses[-1][2]
+def study_calibration(geo: Geometry, t_tgt_ant: np.ndarray = PAPER_T_TGT_ANT) -> SideCalibration:
+    """The geometry as the calibration of one side, as the measurement engine takes it: centroid
+    sigma and laser sigma the study's, no time offsets, camera at the body origin."""
+    return SideCalibration(
+        camera=geo.camera, centroid_sigma_px=float(geo.sigma_px), camera_time_offset_s=0.0,
+        R_body_cam=Rotation.identity(), t_body_cam=np.zeros(3), laser=geo.laser, laser_time_offset_s=0.0,
+        leds_tgt=geo.leds_tgt, reflector=geo.reflector, R_tgt_ant=Rotation.identity(),
+        t_tgt_ant=np.asarray(t_tgt_ant, float))
 
 
-def run_sequence(geo: Geometry, exp: Experiment, rng: np.random.Generator, *, n_threads: int = 1):
-    """Render, detect, assign and solve the frames of one run.
+def measure_run(frames, cal: SideCalibration, ranges: dict, nominal) -> FrameTable:
+    """The frames of one run through the measurement engine (:func:`pipeline.measure.measure_frames`),
+    the one the DAG uses: one track segment per run (stamps within one :data:`RESET_NS`)."""
+    return measure_frames(frames, cal, ranges, gps_week=GPS_WEEK, leap_seconds=LEAP_SECONDS, reset_ns=RESET_NS,
+                          range_max_gap_s=RANGE_MAX_GAP_S, nominal=nominal)
+
+
+def run_sequence(geo: Geometry, exp: Experiment, rng: np.random.Generator):
+    """Render the frames of one run and measure them with the DAG's engine.
+
+    The frames are stamped :data:`FRAME_DT_NS` apart from :data:`STAMP0_NS` (a 100 Hz camera, one
+    track segment), the laser read at each frame's time (true range + N(0, sigma)); the engine
+    interpolates the readings to the frames (at the readings' own times: the readings), tracks
+    the LEDs in windows from frame to frame after a full search of the first frame (triple
+    search with the range and the nominal orientation), and solves every frame with the first
+    pose as the prior. The nominal pose is the run's centre pose (the mounting pose the DAG's
+    ``estimate_nominal`` would find).
 
     Returns
     -------
     dict: R_cam_tgt Rotation (N) (identity where no pose), t_cam_tgt (N, 3) m (NaN where no pose),
-    valid (N,) bool, status (N,) uint8, n_spots (N,), ambiguous (N,) bool (solver or
-    correspondence flag), assigned (N,) bool (3 LEDs assigned).
+    valid (N,) bool, status (N,) uint8, n_spots (N,) (spots of a full search; -1 for a frame
+    measured in its tracking windows), full_search (N,) bool, ambiguous (N,) bool (solver flag),
+    assigned (N,) bool (3 LEDs found), table (the FrameTable).
     """
     cam, leds = geo.camera, geo.leds_tgt
     n = len(exp.t_cam_tgt)
     uv_true, _ = project_leds(cam, exp.R_cam_tgt, exp.t_cam_tgt, leds)
     r_true, _ = laser_range(geo.laser, geo.reflector, exp.R_cam_tgt, exp.t_cam_tgt)
     range_m = r_true + rng.normal(0.0, geo.sigma_range_m, n)
-    R_est = np.tile(np.eye(3), (n, 1, 1))
-    t_est = np.full((n, 3), np.nan)
-    status = np.zeros(n, np.uint8)
-    valid = np.zeros(n, bool)
-    n_spots = np.zeros(n, int)
-    ambiguous = np.zeros(n, bool)
-    assigned = np.zeros(n, bool)
-    poses = []  # (frame, R, t) of valid frames
-    for k in range(n):
-        img = render_spots(uv_true[k], (cam.height, cam.width), rng=rng)
-        spots = detect_spots(img, max_spots=8)
-        n_spots[k] = len(spots)
-        prior = None
-        if not poses:
-            corr = assign_without_prior(cam, geo.laser, geo.reflector, leds, spots.uv_px, range_m[k],
-                                        sigma_px=geo.sigma_px, sigma_range_m=geo.sigma_range_m,
-                                        nominal_R_cam_tgt=geo.R_cam_tgt)
-        else:
-            R_pred, t_pred = _predict(poses)
-            corr = assign_with_prior(cam, leds, spots.uv_px, R_pred, t_pred, gate_px=GATE_PX)
-            prior = (Rotation.from_matrix(R_pred.as_matrix().reshape(1, 3, 3)), t_pred.reshape(1, 3))
-        assigned[k] = bool(np.all(corr.index >= 0))
-        sol = solve_poses(cam, geo.laser, geo.reflector, leds, corr.uv_px[None], range_m[k:k + 1],
-                          sigma_px=geo.sigma_px, sigma_range_m=geo.sigma_range_m, prior=prior,
-                          n_threads=n_threads)
-        status[k] = sol.status[0]
-        ambiguous[k] = bool(sol.status[0] & PoseStatus.AMBIGUOUS) or corr.ambiguous
-        if sol.valid[0]:
-            valid[k] = True
-            R_est[k] = sol.R_cam_tgt.as_matrix().reshape(3, 3)
-            t_est[k] = sol.t_cam_tgt[0]
-            poses.append((k, Rotation.from_matrix(R_est[k]), t_est[k]))
-    return dict(R_cam_tgt=Rotation.from_matrix(R_est), t_cam_tgt=t_est, valid=valid, status=status,
-                n_spots=n_spots, ambiguous=ambiguous, assigned=assigned)
+    stamps = STAMP0_NS + FRAME_DT_NS * np.arange(n, dtype=np.int64)
+    ranges = {"/t_gps_s": gps_times(stamps, GPS_WEEK, LEAP_SECONDS, 0.0), "/range_m": range_m,
+              "/valid": np.ones(n, bool), "/outlier": np.zeros(n, bool)}
+    # rendered one at a time as the engine reads them (noise drawn in frame order)
+    frames = ((int(stamps[k]), render_spots(uv_true[k], (cam.height, cam.width), rng=rng)) for k in range(n))
+    table = measure_run(frames, study_calibration(geo), ranges, (geo.R_cam_tgt, geo.t_cam_tgt))
+    valid = np.all(np.isfinite(table.q_cam_tgt), axis=1)
+    R_est = Rotation.from_quat(np.where(valid[:, None], table.q_cam_tgt, [0.0, 0.0, 0.0, 1.0]))
+    return dict(R_cam_tgt=R_est, t_cam_tgt=table.t_cam_tgt, valid=valid, status=table.status,
+                n_spots=table.n_spots, full_search=table.full_search,
+                ambiguous=(table.status & int(PoseStatus.AMBIGUOUS)) != 0,
+                assigned=np.all(np.isfinite(table.uv_px), axis=(1, 2)), table=table)
 
 
 def antenna_points(R_cam_tgt: Rotation, t_cam_tgt: np.ndarray, t_tgt_ant: np.ndarray = PAPER_T_TGT_ANT):
@@ -289,7 +291,7 @@ def _job(args):
     steps = measure_steps(exp, res["R_cam_tgt"], res["t_cam_tgt"], res["valid"])
     out = dict(layout=layout, name=exp.name, repeat=repeat, steps=steps,
                n_valid=int(res["valid"].sum()), n_ambiguous=int(res["ambiguous"].sum()),
-               n_unassigned=int((~res["assigned"]).sum()),
+               n_unassigned=int((~res["assigned"]).sum()), n_full_search=int(res["full_search"].sum()),
                n_extra_spots=int(np.sum(np.maximum(res["n_spots"] - 3, 0))))
     if exp.kind == "translation":
         p = antenna_points(res["R_cam_tgt"], res["t_cam_tgt"])
@@ -518,6 +520,7 @@ def run_study(repeats: int = 20, flat_repeats: int = 5, seed: int = 2024, jobs: 
                     n_frames_invalid=int(sum(N_FRAMES - r["n_valid"] for r in mine)),
                     n_frames_ambiguous=int(sum(r["n_ambiguous"] for r in mine)),
                     n_frames_unassigned=int(sum(r["n_unassigned"] for r in mine)),
+                    n_frames_full_search=int(sum(r["n_full_search"] for r in mine)),
                 )
                 if exp.kind == "translation":
                     st = {k: np.array([r["straightness"][k] for r in mine]) * 1e3
