@@ -5,10 +5,14 @@
 
 Every frame goes through the production chain: true pose -> LED pixels (:func:`pipeline.camera.
 project_leds`) -> noisy 1600x1200 8-bit frame (:func:`pipeline.render.render_spots`, paper-like
-spots, ``PAPER_LIKE``) -> spot centres (:func:`pipeline.leds.detect_spots`) -> LED identities
-(:mod:`pipeline.correspond`: triple search on the first frame, gated Hungarian with a
-constant-velocity prediction afterwards) -> pose from 3 LEDs + 1 laser range
-(:func:`pipeline.resection.solve_poses`). The laser range is the true range plus N(0, 0.1 mm).
+spots, ``PAPER_LIKE``) -> the DAG's measurement engine (:func:`pipeline.measure.measure_frames`,
+the same call as the ``measure_frames`` step): the frames of a run form one track segment of a
+100 Hz camera; the first is searched whole (:func:`pipeline.leds.detect_spots`) and its LEDs
+identified by the triple search with the range and the nominal orientation
+(:mod:`pipeline.correspond`), every later frame is measured in windows around the previous
+frame's LED centres (:func:`pipeline.leds.detect_in_windows`), and all are solved from 3 LEDs +
+1 laser range (:func:`pipeline.resection.solve_poses`) with the first pose as the prior. The
+laser is read at each frame's time: the true range plus N(0, 0.1 mm).
 
 Setup (paper section 4.1, Table 3): camera 1600x1200 px, 7.4 um pixels, 56.2 mm lens
 (fx = fy = 56.2/0.0074 = 7594.6 px), principal point (874.32, 618.73), no distortion; target
@@ -561,11 +565,13 @@ def report_markdown(res: dict, command: str) -> str:
     sig = cfg["sigma_px_crb"]
     L = ["# Paper section 4 ground experiments, simulated through the image path", "",
          f"Command: `{command}` ({res['runtime_s']:.0f} s)", "",
-         f"Paper camera (1600x1200, fx = fy = 7594.6 px, principal point 874.32/618.73), target at "
+         f"Paper camera (1600x1200, fx = fy = 7594.59 px, principal point 874.32/618.73), target at "
          f"8.0 m, near-normal pose (rotation vector {cfg['rotvec_nominal_rad']} rad), laser sigma 0.1 mm. "
-         f"Frames rendered with `render_spots` (PAPER_LIKE: centroid CRB {sig:.4f} px), centres by "
-         f"`detect_spots`, LEDs assigned by `pipeline.correspond`, poses by `solve_poses` (3 LEDs + range). "
-         f"3-D LED layout `{cfg['leds_3d_tgt_m']}` m (tgt), antenna reference point t_tgt_ant = "
+         f"Frames rendered with `render_spots` (PAPER_LIKE: centroid CRB {sig:.4f} px) and measured by the "
+         f"DAG's engine, `pipeline.measure.measure_frames` (one track segment per run: a full search and "
+         f"the triple search on the first frame, tracking windows afterwards, `solve_poses` with 3 LEDs + "
+         f"range). Paper-replication LED layout `geometry.PAPER_LEDS_TGT` = `{cfg['leds_3d_tgt_m']}` m "
+         f"(tgt), antenna reference point t_tgt_ant = "
          f"`{cfg['t_tgt_ant_m']}` m. {cfg['repeats']} repeats of every 21-frame run "
          f"(flat layout: {cfg['flat_repeats']} repeats).", "",
          "\"RMS\" = sqrt(mean((step - nominal)^2)) over the 20 steps of one run; ours = mean +- sd over the "
