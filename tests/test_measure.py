@@ -74,8 +74,8 @@ def test_dag_bench_and_study_paths_give_identical_frame_tables(small):
     sim, out, ctx = small
     side = "ant1"
     fl, cal = ctx.flight, ctx.calibration[side]
-    dag = FrameTable.concat(FrameTable.from_dict({k[1:]: v for k, v in read_h5(out / f"work/{side}/chunk_{k}.h5").items()})
-                            for k in range(len(ctx.chunks)))
+    chunks = [read_h5(out / f"work/{side}/chunk_{i}.h5") for i in range(len(ctx.chunks))]
+    dag = FrameTable.concat(FrameTable.from_dict({k[1:]: v for k, v in c.items()}) for c in chunks)
     assert len(dag) > 100
     ranges = read_h5(out / f"work/{side}/ranges.h5")
     nominal = load_nominal(out / f"work/{side}/nominal.h5")
@@ -104,8 +104,9 @@ def test_engine_against_truth(small):
     fl, cal = ctx.flight, ctx.calibration[side]
     from pipeline.workflow.steps.measure_frames import load_nominal
 
-    tab = measure_frames(iter_images(ctx.read_bags, fl.topics[side].image), cal, read_h5(out / f"work/{side}/ranges.h5"),
-                         gps_week=fl.gps_week, leap_seconds=fl.leap_seconds, reset_ns=1_000_000_000,
+    ranges = read_h5(out / f"work/{side}/ranges.h5")
+    tab = measure_frames(iter_images(ctx.read_bags, fl.topics[side].image), cal, ranges, gps_week=fl.gps_week,
+                         leap_seconds=fl.leap_seconds, reset_ns=1_000_000_000,
                          range_max_gap_s=fl.processing.range_max_gap_s,
                          nominal=load_nominal(out / f"work/{side}/nominal.h5"))
     truth = read_h5(sim / "truth.h5")
@@ -122,7 +123,7 @@ def test_engine_against_truth(small):
     n_seg = len(np.unique(tab.stamp_ns // 1_000_000_000))
     assert int(tab.full_search.sum()) == n_seg
     # the range at each frame is the engine's interpolation of the readings at the frame times
-    _, r, rs = frame_ranges(tab.stamp_ns, cal, read_h5(out / f"work/{side}/ranges.h5"), gps_week=fl.gps_week,
-                            leap_seconds=fl.leap_seconds, max_gap_s=fl.processing.range_max_gap_s)
+    _, r, rs = frame_ranges(tab.stamp_ns, cal, ranges, gps_week=fl.gps_week, leap_seconds=fl.leap_seconds,
+                            max_gap_s=fl.processing.range_max_gap_s)
     np.testing.assert_array_equal(r, tab.range_m)
     np.testing.assert_array_equal(rs, tab.range_sigma_m)

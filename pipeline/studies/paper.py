@@ -94,8 +94,8 @@ from pipeline.studies.montecarlo import Geometry, default_geometry
 
 __all__ = [
     "PAPER", "PAPER_LEDS_TGT", "PAPER_LEDS_FLAT_TGT", "PAPER_T_TGT_ANT", "Experiment", "paper_geometry",
-    "experiments", "study_calibration", "measure_run", "run_sequence", "measure_steps", "straightness", "crb_prediction",
-    "layout_crb", "invert_sigma_px", "run_study", "main",
+    "experiments", "study_calibration", "measure_run", "run_sequence", "measure_steps", "straightness",
+    "crb_prediction", "layout_crb", "invert_sigma_px", "run_study", "main",
 ]
 
 ARCSEC_PER_RAD = 180.0 / math.pi * 3600.0
