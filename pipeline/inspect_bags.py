@@ -2,7 +2,7 @@
 
 One cheap pass over the bag(s): for topics whose messages start with ``std_msgs/Header``
 the ``header.stamp`` is parsed from the first bytes of the serialized message
-(`pipeline.io.bags._raw_stamp_ns`, no deserialization, no image decoding). Topics
+(`pipeline.io.messages.raw_stamp_ns`, no deserialization, no image decoding). Topics
 without a header are counted and timed by the bag receive time (marked as such), since
 they have no measurement time.
 
@@ -30,7 +30,7 @@ import datetime as _dt
 
 import numpy as np
 
-from pipeline.io.bags import (RECEIVE_MARGIN_NS, _as_paths, _open, _raw_stamp_ns, mcap_storage,
+from pipeline.io.bags import (RECEIVE_MARGIN_NS, as_paths, mcap_storage, open_bags, raw_stamp_ns,
                                read_messages)
 from pipeline.timebase import (GPS_EPOCH_UNIX_S, SECONDS_PER_WEEK, leap_seconds_for,
                                unix_ns_to_gps_s)
@@ -117,8 +117,8 @@ def inspect(paths, gps_week: int | None = None, leap_seconds: int | None = None)
     pipeline.errors.InputError
         Missing or unreadable bag.
     """
-    paths = _as_paths(paths)
-    with _open(paths) as reader:
+    paths = as_paths(paths)
+    with open_bags(paths) as reader:
         is2 = reader.is2
         ts = reader.typestore
         topics = {name: info.msgtype for name, info in reader.topics.items()}
@@ -130,7 +130,7 @@ def inspect(paths, gps_week: int | None = None, leap_seconds: int | None = None)
             t = by_conn[conn.id]
             if header[conn.id]:
                 try:
-                    s = _raw_stamp_ns(raw, is2)
+                    s = raw_stamp_ns(raw, is2)
                 except Exception:  # struct.error on a truncated message: fall back
                     s = int(recv)
                     src[t] = "receive time"

@@ -92,27 +92,27 @@ def _lenient_paths(path: Path) -> dict:
 
 def _stamps_and_first(reader, conns, is2):
     """Header stamps (storage order) and receive times of some connections; the first raw."""
-    from pipeline.io.bags import _raw_stamp_ns, read_messages
+    from pipeline.io.bags import raw_stamp_ns, read_messages
 
     st, rv, first = [], [], None
     for conn, recv, raw in read_messages(reader, conns, small=True):
         if first is None:
             first = (conn, raw)
-        st.append(_raw_stamp_ns(raw, is2))
+        st.append(raw_stamp_ns(raw, is2))
         rv.append(int(recv))
     return np.array(st, np.int64), np.array(rv, np.int64), first
 
 
 def _check_bags(msgs, bags, topics, calib, gps_week, leap, flight=None) -> dict:
     """Bag checks; returns ``{side: t_gps_s of the images}`` where they could be read."""
-    from pipeline.io.bags import RECEIVE_MARGIN_NS, _open, decode_image, read_ranges
+    from pipeline.io.bags import RECEIVE_MARGIN_NS, decode_image, open_bags, read_ranges
     from pipeline.timebase import leap_seconds_for, unix_ns_to_gps_s
     from pipeline.workflow import plan
 
     spans = {}
     label = ", ".join(str(b) for b in bags)
     try:
-        ctx = _open(list(bags))
+        ctx = open_bags(bags)
         reader = ctx.__enter__()
     except InputError as err:
         _err(msgs, str(err))

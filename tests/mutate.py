@@ -2,7 +2,7 @@
 
 A flight's bag is loaded once into plain records (decoded images and ranges, with their
 stamps and receive times, in storage order); a fault edits a copy of the records and writes
-a new bag with :class:`pipeline.io.bags.BagWriter`. Unchanged inputs are not copied: the
+a new bag with :class:`pipeline.sim.bagwriter.BagWriter`. Unchanged inputs are not copied: the
 variant's flight config names them by absolute path.
 """
 
@@ -16,7 +16,8 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from pipeline.io.bags import BagWriter, decode_image
+from pipeline.io.images import decode_image
+from pipeline.sim.bagwriter import BagWriter
 from pipeline.io.sbet import RECORD_BYTES
 
 

@@ -13,7 +13,7 @@ import yaml
 
 from pipeline.cli import EXIT_FAILED, EXIT_INPUT, EXIT_OK, EXIT_USAGE, REPO, main
 from pipeline.inspect_bags import format_inspection, inspect
-from pipeline.io.bags import BagWriter
+from pipeline.sim.bagwriter import BagWriter
 from pipeline.io.h5 import read_h5
 from pipeline.validate import errors_in, validate
 from conftest import with_processing

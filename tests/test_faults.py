@@ -197,7 +197,8 @@ def test_bag_damaged_pixels_fail_the_chunk_checksum(base, tmp_path):
     ("image", "/empty/image", ["topic has no messages"]),
 ])
 def test_topic_missing_empty_or_wrong_type_is_error_before_any_job(base, tmp_path, key, value, words):
-    from pipeline.io.bags import IMAGE_TYPE, BagWriter
+    from pipeline.io.messages import IMAGE_TYPE
+    from pipeline.sim.bagwriter import BagWriter
     bags = None
     if value == "/empty/image":  # a connection without messages
         recs = [r for r in base.records if r.stamp_ns < base.records[0].stamp_ns + 200_000_000]
@@ -220,7 +221,8 @@ def test_topic_missing_empty_or_wrong_type_is_error_before_any_job(base, tmp_pat
 @pytest.mark.parametrize("encoding", ["rgb8", "bayer_rggb8", "jpeg"])
 def test_wrong_encoding_is_error(base, tmp_path, encoding):
     import cv2
-    from pipeline.io.bags import COMPRESSED_IMAGE_TYPE, BagWriter
+    from pipeline.io.messages import COMPRESSED_IMAGE_TYPE
+    from pipeline.sim.bagwriter import BagWriter
     t_end = base.records[0].stamp_ns + 300_000_000
     with BagWriter(tmp_path / "bag", "ros2-sqlite3") as w:
         for r in base.records:

@@ -19,7 +19,8 @@ from hypothesis import strategies as st
 from conftest import FUZZ
 from pipeline.errors import InputError
 from pipeline.io import config as cfg
-from pipeline.io.bags import BagWriter, iter_images, list_topics, read_ranges
+from pipeline.io.bags import iter_images, list_topics, read_ranges
+from pipeline.sim.bagwriter import BagWriter
 from pipeline.io.pulses import read_pulses
 from pipeline.io.sbet import RECORD_BYTES, read_sbet, write_sbet
 from pipeline.leds import detect_in_windows, detect_spots

@@ -5,7 +5,9 @@ import pytest
 
 from pipeline.errors import InputError
 from pipeline.io import bags
-from pipeline.io.bags import BagWriter, iter_images, list_topics, read_ranges
+from pipeline.io.bags import iter_images, list_topics, read_ranges
+from pipeline.io.mcap import mcap_parts
+from pipeline.sim.bagwriter import BagWriter
 
 T0 = 1_700_000_000 * 10**9 + 123_456_789  # a stamp with non-zero nanoseconds
 DT = 50_000_000  # 20 Hz
@@ -276,13 +278,13 @@ def test_zero_copy_mcap_messages_equal_rosbags(tmp_path, monkeypatch, compressed
             return real_open(self)
         monkeypatch.setattr(Writer2, "open", open_compressed)
     w = _disordered_two_parts(bag_path(tmp_path, "ros2-mcap"), "ros2-mcap")
-    with bags._open(w.paths) as reader:
-        assert bags._mcap_storages(reader) is not None
-        chunks = [c for _, files in bags._mcap_storages(reader) for st in files for c in st.chunks]
+    with bags.open_bags(w.paths) as reader:
+        assert mcap_parts(reader) is not None
+        chunks = [c for _, files in mcap_parts(reader) for st in files for c in st.chunks]
         assert {c.compression for c in chunks} == ({"zstd"} if compressed else {""})
         for topics, lo, hi in ((("/c", "/r"), None, None), (("/c",), T0 + 3 * DT, T0 + 8 * DT)):
             conns = [c for c in reader.connections if c.topic in topics]
-            ours = [(c.topic, t, bytes(raw)) for c, t, raw in bags._messages(reader, conns, lo, hi)]
+            ours = [(c.topic, t, bytes(raw)) for c, t, raw in bags.read_messages(reader, conns, lo, hi)]
             ref = [(c.topic, t, bytes(raw)) for c, t, raw in reader.messages(connections=conns, start=lo, stop=hi)]
             assert ours == ref and len(ours) > 0
     # images from the zero-copy path are views of the file, equal to what was written
@@ -343,7 +345,7 @@ def test_image_stamp_span_from_the_ends_of_an_mcap(tmp_path):
             for j, k in enumerate(order):
                 w.add_image("/c", T0 + k * DT, frame(k % 7), receive_ns=T0 + j * DT + 1_500_000_000)
                 w.add_range("/r", T0 + k * DT, 1.0, 0.1, 100.0, receive_ns=T0 + j * DT)
-        with bags._open(w.paths) as r:
+        with bags.open_bags(w.paths) as r:
             span = (int(r.start_time), int(r.end_time))
         got = bags.image_stamp_span_ns(w.paths, ["/c"], span)
         assert got == ((T0, T0 + 201 * DT) if kind != "ros2-sqlite3" else None)
@@ -368,14 +370,14 @@ def test_ros1_messages_equal_rosbags(tmp_path, monkeypatch, compression):
     monkeypatch.undo()  # the copies below are written by the plain writer
     stamp_order = DISORDER
     assert len(w.paths) == 2
-    with bags._open(w.paths) as reader:
+    with bags.open_bags(w.paths) as reader:
         from rosbags.rosbag1.reader import decompressors
         assert {c.decompressor for rd in reader.readers for c in rd.chunks.values()} == {decompressors[compression]}
         assert sum(len(rd.chunks) for rd in reader.readers) > 4
         for topics, lo, hi in ((("/c", "/r"), None, None), (("/r",), None, None),
                                (("/c",), T0 + 3 * DT, T0 + 8 * DT)):
             conns = [c for c in reader.connections if c.topic in topics]
-            ours = [(c.topic, t, bytes(raw)) for c, t, raw in bags._messages(reader, conns, lo, hi)]
+            ours = [(c.topic, t, bytes(raw)) for c, t, raw in bags.read_messages(reader, conns, lo, hi)]
             ref = [(c.topic, t, bytes(raw)) for c, t, raw in reader.messages(connections=conns, start=lo, stop=hi)]
             assert ours == ref and len(ours) > 0
     got = list(iter_images(w.paths, "/c"))
@@ -388,7 +390,7 @@ def test_ros1_messages_equal_rosbags(tmp_path, monkeypatch, compression):
     for p, c in zip(w.paths, copies):
         bags.unpack_ros1(p, c)
     assert bags.compressed_ros1_parts(copies) == []
-    with bags._open(w.paths) as ref_reader, bags._open(copies) as copy_reader:
+    with bags.open_bags(w.paths) as ref_reader, bags.open_bags(copies) as copy_reader:
         for topics in (("/c", "/r"), ("/r",)):
             ref = [(c.topic, t, bytes(raw)) for c, t, raw in
                    ref_reader.messages(connections=[c for c in ref_reader.connections if c.topic in topics])]

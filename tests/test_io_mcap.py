@@ -14,7 +14,8 @@ import numpy as np
 import pytest
 
 from pipeline.io import bags
-from pipeline.io.bags import BagWriter, iter_images, read_ranges
+from pipeline.io.bags import iter_images, read_ranges
+from pipeline.sim.bagwriter import BagWriter
 
 mcap_writer = pytest.importorskip("mcap.writer")
 from mcap.reader import make_reader  # noqa: E402

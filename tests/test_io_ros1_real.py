@@ -19,7 +19,8 @@ import numpy as np
 import pytest
 
 from pipeline.io import bags
-from pipeline.io.bags import BagWriter, iter_images, read_ranges
+from pipeline.io.bags import iter_images, read_ranges
+from pipeline.sim.bagwriter import BagWriter
 
 SYSTEM_PY = "/usr/bin/python3"
 T0 = 1_700_000_000_000_000_000

@@ -101,9 +101,9 @@ def _plan(cfg: Path):
 
 def _raw_read(bags, topic, n):
     """The I/O limit: the raw bytes of the first n messages of the topic (no deserialization)."""
-    from pipeline.io.bags import _as_paths, _open
+    from pipeline.io.bags import open_bags
     k = 0
-    with _open(_as_paths(bags)) as reader:
+    with open_bags(bags) as reader:
         conns = [c for c in reader.connections if c.topic == topic]
         for _, _, raw in reader.messages(connections=conns):
             k += 1
@@ -114,9 +114,9 @@ def _raw_read(bags, topic, n):
 
 def _raw_then(bags, topic, n, fn):
     """Raw messages, deserialized by rosbags' generated code and handed to fn(msg)."""
-    from pipeline.io.bags import _as_paths, _open
+    from pipeline.io.bags import open_bags
     k = 0
-    with _open(_as_paths(bags)) as reader:
+    with open_bags(bags) as reader:
         conns = [c for c in reader.connections if c.topic == topic]
         for conn, _, raw in reader.messages(connections=conns):
             fn(reader.deserialize(raw, conn.msgtype))

@@ -213,7 +213,7 @@ def simulate(sc: dict, outdir, *, output_dir=None, progress=None) -> Path:
     Layout: ``outdir/raw/`` (bags, sbet.out, pulses.csv, calibration.yaml), ``outdir/flight.yaml``
     and ``outdir/truth.h5``.
     """
-    from pipeline.io.bags import BagWriter  # rosbags is imported only when writing bags
+    from pipeline.sim.bagwriter import BagWriter  # rosbags is imported only when writing bags
 
     outdir = Path(outdir)
     check_flight_id(sc["flight_id"], "<scenario>")
