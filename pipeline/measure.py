@@ -23,6 +23,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from pipeline.correspond import assign_with_prior, assign_without_prior
+from pipeline.io.images import check_image_size
 from pipeline.leds import Spots, detect_in_windows_batch, detect_spots
 from pipeline.resection import PoseStatus, solve_poses
 
@@ -164,8 +165,7 @@ def measure_segment(frames, t_gps_s, range_m, range_sigma_m, side, *, nominal=No
     i = 0
     while i < n:
         image = frames[i][1]
-        if image.shape != (cam.height, cam.width):
-            raise ValueError(f"image: expected shape {(cam.height, cam.width)}, got {image.shape}")
+        check_image_size(None, None, frames[i][0], image, side)
         got = None
         if prev_uv is not None:
             # the windows of up to track_batch frames around the centres of the frame before
@@ -174,9 +174,8 @@ def measure_segment(frames, t_gps_s, range_m, range_sigma_m, side, *, nominal=No
             # again as the first of the next batch (windows around its own previous frame)
             j1 = min(i + max(int(track_batch), 1), n)
             imgs = [frames[j][1] for j in range(i, j1)]
-            for im in imgs:
-                if im.shape != (cam.height, cam.width):
-                    raise ValueError(f"image: expected shape {(cam.height, cam.width)}, got {im.shape}")
+            for j in range(i, j1):
+                check_image_size(None, None, frames[j][0], frames[j][1], side)
             lead, sp, b_uv, found = track_windows(imgs, prev_uv, window_half_px)
             if lead:
                 r = slice(0, 3 * lead)

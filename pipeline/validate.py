@@ -11,9 +11,10 @@ Checks
 - flight config: `pipeline.io.config.check_flight` (schema, paths exist, ...);
 - calibration: `pipeline.io.config.check_calibration`;
 - SBET: `pipeline.io.sbet.read_sbet`; pulses: `pipeline.io.pulses.read_pulses`;
-- bags: readable; each configured topic present, with messages and of the ICD type
-  (image: ``sensor_msgs/msg/Image`` or ``CompressedImage``; range: ``sensor_msgs/msg/Range``);
-  the first image of each image topic decodes and has the calibration's width x height;
+- bags: readable; each configured topic present, of the ICD type and with messages
+  (`pipeline.io.checks.topic_problem`, the rule of the plan and the readers; the four topics
+  distinct: `pipeline.io.checks.topic_problems`); the first image of each image topic decodes
+  and has the calibration's width x height (`pipeline.io.images.check_image_size`);
 - run checks: output_dir writable, no symbolic link where the run writes
   (`pipeline.workflow.plan`); a configured leap_seconds that differs from the table at the
   first stamp is an error, as in the run (unless ``processing.leap_seconds_override``);
@@ -36,10 +37,7 @@ import yaml
 
 from pipeline.errors import InputError
 
-__all__ = ["validate", "errors_in", "IMAGE_TYPES", "RANGE_TYPES"]
-
-IMAGE_TYPES = ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage")
-RANGE_TYPES = ("sensor_msgs/msg/Range",)
+__all__ = ["validate", "errors_in"]
 
 
 def errors_in(messages: list[str]) -> list[str]:
@@ -103,14 +101,16 @@ def _stamps_and_first(reader, conns, is2):
     return np.array(st, np.int64), np.array(rv, np.int64), first
 
 
-def _check_bags(msgs, bags, topics, calib, gps_week, leap, flight=None) -> dict:
+def _check_bags(msgs, bags, topics, calib, gps_week, leap, flight=None, calib_path=None) -> dict:
     """Bag checks; returns ``{side: t_gps_s of the images}`` where they could be read."""
-    from pipeline.io.bags import RECEIVE_MARGIN_NS, decode_image, open_bags, read_ranges
+    from pipeline.io.bags import (RECEIVE_MARGIN_NS, check_image_size, decode_image, open_bags, read_ranges,
+                                  recording_error, stamp_ns, topics_of)
+    from pipeline.io.checks import recording_label, topic_problem
     from pipeline.timebase import leap_seconds_for, unix_ns_to_gps_s
     from pipeline.workflow import plan
 
     spans = {}
-    label = ", ".join(str(b) for b in bags)
+    label = recording_label(bags)
     try:
         ctx = open_bags(bags)
         reader = ctx.__enter__()
@@ -118,32 +118,23 @@ def _check_bags(msgs, bags, topics, calib, gps_week, leap, flight=None) -> dict:
         _err(msgs, str(err))
         return spans
     try:
-        avail = {name: (info.msgtype, int(info.msgcount)) for name, info in reader.topics.items()}
-        avail_txt = ", ".join(f"{t} [{m}, {n}]" for t, (m, n) in sorted(avail.items())) or "none"
+        avail = topics_of(reader)
         checked_leap = False
         for side in ("ant1", "ant2"):
-            for kind, allowed in (("image", IMAGE_TYPES), ("range", RANGE_TYPES)):
+            for kind in ("image", "range"):
                 topic = topics.get(side, {}).get(kind)
                 if topic is None:
                     continue
                 key = f"topics.{side}.{kind}"
-                if topic not in avail:
-                    _err(msgs, f"{label}: {key} = {topic!r}: topic not in the bag; available: {avail_txt}")
-                    continue
-                mtype, count = avail[topic]
-                if mtype not in allowed:
-                    _err(msgs, f"{label}: {key} = {topic!r}: message type {mtype}, expected "
-                               f"{' or '.join(allowed)}")
-                    continue
-                if count == 0:
-                    _err(msgs, f"{label}: {key} = {topic!r}: topic has no messages")
+                problem = topic_problem(avail, topic, kind)  # the rule of the plan and the readers
+                if problem is not None:
+                    _err(msgs, str(InputError(label, key, topic, *problem)))
                     continue
                 conns = [c for c in reader.connections if c.topic == topic]
                 try:
                     st, rv, (conn, raw) = _stamps_and_first(reader, conns, reader.is2)
                 except Exception as err:  # truncated or corrupt message data
-                    _err(msgs, f"{label}: {key} = {topic!r}: cannot read the messages: "
-                               f"{type(err).__name__}: {err}")
+                    _err(msgs, str(recording_error(bags, key, topic, err)))
                     continue
                 lag = np.abs(rv - st)
                 n_far = int(np.sum(lag > RECEIVE_MARGIN_NS))
@@ -168,19 +159,12 @@ def _check_bags(msgs, bags, topics, calib, gps_week, leap, flight=None) -> dict:
                     try:
                         msg = reader.deserialize(raw, conn.msgtype)
                         img = decode_image(msg, conn.msgtype, bag=label, topic=topic)
+                        if calib is not None:
+                            check_image_size(bags, topic, stamp_ns(msg), img, calib[side], calib_path)
                     except InputError as err:
                         _err(msgs, str(err))
-                    except Exception as err:
-                        _err(msgs, f"{label}: {topic}: first image cannot be decoded: "
-                                   f"{type(err).__name__}: {err}")
-                    else:
-                        if calib is not None:
-                            cam = calib[side].camera
-                            h, w = img.shape
-                            if (w, h) != (cam.width, cam.height):
-                                _err(msgs, f"{label}: {topic}: first image is {w} x {h} px, but the "
-                                           f"calibration {side}.camera says width {cam.width}, "
-                                           f"height {cam.height}")
+                    except Exception as err:  # a message that does not deserialize
+                        _err(msgs, str(recording_error(bags, f"topic {topic}", "first message", err)))
                     if gps_week is not None and leap is not None and st.size:
                         off = calib[side].camera_time_offset_s if calib is not None else 0.0
                         spans[side] = unix_ns_to_gps_s(st, gps_week, leap) + off
@@ -272,7 +256,7 @@ def validate(flight_path, repo_root=None) -> list[str]:
         pos_max_gap_s = fl.processing.pos_max_gap_s
     else:
         inputs = _lenient_paths(path)
-    from pipeline.workflow.plan import topic_problems
+    from pipeline.io.checks import topic_problems
 
     for keys, value, problem, fix in topic_problems(inputs.get("topics", {})):
         _err(msgs, str(InputError(path, keys, value, problem, fix)))
@@ -298,7 +282,7 @@ def validate(flight_path, repo_root=None) -> list[str]:
     spans = {}
     if inputs.get("bags") and all(b.exists() for b in inputs["bags"]):
         spans = _check_bags(msgs, inputs["bags"], inputs.get("topics", {}), calib,
-                            inputs.get("gps_week"), inputs.get("leap_seconds"), fl)
+                            inputs.get("gps_week"), inputs.get("leap_seconds"), fl, inputs.get("calibration"))
     if t_pulse is not None:
         _coverage(msgs, t_pulse, sbet, spans, pos_max_gap_s)
     if not probs and sbet is not None and t_pulse is not None:

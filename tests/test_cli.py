@@ -99,9 +99,9 @@ def test_validate_lists_every_problem(small_flight, tmp_path, capsys):
     msgs = validate(flight)
     errs = errors_in(msgs)
     text = "\n".join(errs)
-    assert "/lrf9/range" in text and "topic not in the bag" in text
-    assert "topics.ant1.range" in text and "message type sensor_msgs/msg/Image" in text
-    assert "320 x 240 px" in text and "width 640" in text
+    assert "/lrf9/range" in text and "topic not in the recording" in text
+    assert "topics.ant1.range" in text and "wrong message type sensor_msgs/msg/Image" in text
+    assert "image size (width, height) = (320, 240)" in text and "640 x 240" in text
     assert "sbet.out" in text
     assert len(errs) >= 4
     assert main(["validate", str(flight)]) == EXIT_INPUT

@@ -76,24 +76,27 @@ def decode_image(msg, msgtype: str, *, bag="<bag>", topic="<topic>") -> np.ndarr
     raise InputError(bag, f"topic {topic}", msgtype, "not an image message type")
 
 
-def check_image_size(image, cal, *, bags="<recording>", topic="<image topic>", stamp_ns=None,
-                     calibration_file=None) -> None:
+def check_image_size(bags, topic, stamp_ns, image, cal, calibration_file=None) -> None:
     """InputError when an image's size differs from the calibration's width x height.
 
     Parameters
     ----------
+    bags : path-like or sequence of path-like, or None
+        The recording's parts, named as the file of the error.
+    topic : str or None
+        The image topic; ``stamp_ns``: the image's stamp (int, or None).
     image : (H, W) array
     cal : a side's calibration (``cal.camera.width``, ``cal.camera.height``)
-    bags, topic, stamp_ns, calibration_file : optional
-        Named in the error: the recording's parts, the image topic, the image's stamp and the
-        calibration file.
+    calibration_file : path-like, optional
+        Named in the problem.
     """
     cam = cal.camera
     if tuple(image.shape) != (cam.height, cam.width):
-        where = f"topic {topic}" + ("" if stamp_ns is None else f" stamp {int(stamp_ns)}")
+        where = f"topic {'<image topic>' if topic is None else topic}"
+        where += "" if stamp_ns is None else f" stamp {int(stamp_ns)}"
         of = "" if calibration_file is None else f" {calibration_file}"
-        raise InputError(recording_label(bags), f"{where} image size (width, height)",
-                         tuple(image.shape[::-1]),
+        raise InputError("<recording>" if bags is None else recording_label(bags),
+                         f"{where} image size (width, height)", tuple(image.shape[::-1]),
                          f"differs from the calibration{of} "
                          f"(camera.width x camera.height = {cam.width} x {cam.height})",
                          "check the calibration file and the image topic of this side")

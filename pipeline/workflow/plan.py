@@ -15,6 +15,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from pipeline.errors import InputError
+from pipeline.io.checks import TOPIC_TYPES, check_topics, recording_error, topic_problems  # noqa: F401 (plan.*)
 from pipeline.io.config import OUTPUT_NAMES, config_dir, flight_from_dict, load_calibration, read_yaml
 
 NS = 1_000_000_000
@@ -105,11 +106,7 @@ def bag_span_ns(bags) -> tuple[int, int]:
         with AnyReader([Path(b) for b in bags]) as reader:
             return int(reader.start_time), int(reader.end_time)
     except Exception as err:  # rosbags raises its own error types for unreadable bags
-        raise InputError(", ".join(str(b) for b in bags), "bags", [str(b) for b in bags],
-                         f"cannot open the recording: {type(err).__name__}: {err}",
-                         "check that every part of the recording is present and readable; a truncated "
-                         "or damaged bag must be copied again or reindexed (rosbag reindex / "
-                         "ros2 bag reindex)") from None
+        raise recording_error(bags, "bags", [str(b) for b in bags], err, "open") from None
 
 
 def frame_span_ns(flight, receive_span_ns) -> tuple[int, int]:
@@ -229,67 +226,6 @@ def lock_output_dir(flight, config_path, owner: str) -> None:
     f.write(owner + "\n")
     f.flush()
     _HELD.append(f)
-
-
-#: Message types a configured topic may carry (ICD section 4).
-TOPIC_TYPES = {"image": ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage"),
-               "range": ("sensor_msgs/msg/Range",)}
-
-
-def topic_problems(topics) -> list[tuple[str, object, str, str]]:
-    """The four topics of a flight config must be distinct: one camera and one laser per side.
-
-    ``topics``: ``{side: {"image": ..., "range": ...}}`` (or ``SideTopics``). A topic given twice
-    (``ant2``'s topics copied from ``ant1``, an image topic as both sides' image) would measure
-    one antenna twice and call it both. Returns ``(keys, value, problem, fix)`` per repeated
-    topic; used at parse time (:func:`check_topics`) and by ``insar-baseline validate``/``run``.
-    """
-    seen: dict = {}
-    for side in sorted(topics or {}):
-        t = topics[side]
-        for kind in ("image", "range"):
-            v = t.get(kind) if isinstance(t, dict) else getattr(t, kind, None)
-            if isinstance(v, str):
-                seen.setdefault(v, []).append(f"topics.{side}.{kind}")
-    out = []
-    for v, keys in seen.items():
-        if len(keys) > 1:
-            out.append((", ".join(keys), v,
-                        f"the same topic for {len(keys)} sensors: every side needs its own camera and laser "
-                        "topic (ICD section 4; antenna 1 is on the left wing, camera 1 looks along it)",
-                        "give each of topics.ant1.image, topics.ant1.range, topics.ant2.image, "
-                        "topics.ant2.range its own topic (insar-baseline inspect lists them)"))
-    return out
-
-
-def check_topics(flight, config_path) -> None:
-    """Every topic of the flight config is distinct and in the recording, with messages of an
-    ICD type.
-
-    Bag metadata only (no message is read), so it runs at parse time, before any job.
-    """
-    from pipeline.io.bags import list_topics
-
-    topics = list_topics(flight.bags)
-    avail = ", ".join(f"{t} [{m}, {n}]" for t, (m, n) in sorted(topics.items())) or "none"
-    for side in sorted(flight.topics):
-        for kind in ("image", "range"):
-            topic = getattr(flight.topics[side], kind)
-            key = f"topics.{side}.{kind}"
-            if topic not in topics:
-                raise InputError(config_path, key, topic, f"topic not in the recording; available: {avail}",
-                                 "check the topics in the flight config")
-            msgtype, count = topics[topic]
-            if msgtype not in TOPIC_TYPES[kind]:
-                raise InputError(config_path, key, topic, f"wrong message type {msgtype}, expected "
-                                 f"{' or '.join(TOPIC_TYPES[kind])}", "check the topics in the flight config")
-            if count == 0:
-                raise InputError(config_path, key, topic, f"topic has no messages; available: {avail}",
-                                 "check the topics in the flight config and that the recorder ran")
-    # each in the recording with its type (the more specific message above comes first), and
-    # all four distinct
-    for keys, value, problem, fix in topic_problems(flight.topics):
-        raise InputError(config_path, keys, value, problem, fix)
 
 
 def chunk_grid(start_ns: int, stop_ns: int, chunk_ns: int) -> tuple:

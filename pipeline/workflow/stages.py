@@ -29,6 +29,7 @@ from pipeline.io.bags import (RECEIVE_MARGIN_NS, REORDER_BUFFER, ChunkCrcCheck, 
                                open_bags, read_ranges, unpack_ros1)
 from pipeline.io.config import load_calibration
 from pipeline.io.h5 import read_h5, write_h5
+from pipeline.io.images import check_image_size
 from pipeline.io.product import root_attributes, write_baseline_blocks, write_trajectories
 from pipeline.io.pulses import read_pulses
 from pipeline.io.sbet import read_sbet
@@ -153,16 +154,6 @@ def estimate_nominal(plan: Plan, side: str, ranges_path, out_path) -> None:
     write_h5(out_path, {"/q_cam_tgt": (q, {}), "/t_cam_tgt": (tt, {})}, {"info": json.dumps(info, sort_keys=True)})
 
 
-def check_image_size(bags, topic, stamp_ns, image, cal, calibration_file) -> None:
-    """InputError when an image's size differs from the calibration's width x height."""
-    if image.shape != (cal.camera.height, cal.camera.width):
-        raise InputError(", ".join(map(str, bags)), f"topic {topic} stamp {stamp_ns} image size (width, height)",
-                         tuple(image.shape[::-1]),
-                         f"differs from the calibration {calibration_file} "
-                         f"(camera.width x camera.height = {cal.camera.width} x {cal.camera.height})",
-                         "check the calibration file and the image topic of this side")
-
-
 def load_nominal(path):
     d = read_h5(path)
     if not np.all(np.isfinite(d["/q_cam_tgt"])):
@@ -202,10 +193,7 @@ def measure_chunk(plan: Plan, side: str, chunk: int, ranges_path, nominal_path, 
         tables, seg_frames, seg_key, n_done = [], [], None, 0
         for stamp_ns, image in iter_images(plan.read_bags, topic, start_ns, stop_ns, stats=stats,
                                            reorder_buffer=reorder_buffer):
-            if image.shape != (cal.camera.height, cal.camera.width):
-                raise InputError(", ".join(map(str, fl.bags)), f"{topic} image size", image.shape[::-1],
-                                 f"differs from the calibration ({cal.camera.width} x {cal.camera.height})",
-                                 "check the calibration file and the topic")
+            check_image_size(fl.bags, topic, stamp_ns, image, cal, fl.calibration)
             key = stamp_ns // reset_ns
             if key != seg_key:
                 flush()
