@@ -53,7 +53,7 @@ class Reflector:
     offset: float
 
 
-def _skew(v: np.ndarray) -> np.ndarray:
+def skew(v: np.ndarray) -> np.ndarray:
     """Batched cross-product matrices: (..., 3) -> (..., 3, 3) with ``skew(a) @ b = a x b``."""
     z = np.zeros(v.shape[:-1])
     return np.stack(
@@ -133,7 +133,7 @@ def project_leds(camera: Camera, R_cam_tgt: Rotation, t_cam_tgt: np.ndarray, led
     Rp = np.einsum("nij,kj->nki", R, np.asarray(leds_tgt, float))  # (N, K, 3) = R_cam_tgt @ p_tgt
     p_cam = Rp + t_cam_tgt[:, None, :]
     uv, dp = project_jacobian(camera, p_cam)  # (N,K,2), (N,K,2,3)
-    dp_dx = np.concatenate([np.broadcast_to(np.eye(3), Rp.shape + (3,)), -_skew(Rp)], -1)
+    dp_dx = np.concatenate([np.broadcast_to(np.eye(3), Rp.shape + (3,)), -skew(Rp)], -1)
     return uv, dp @ dp_dx
 
 

@@ -17,7 +17,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from pipeline.camera import _skew
+from pipeline.camera import skew
 
 
 def chain_to_body(R_body_cam: Rotation, t_body_cam, R_cam_tgt: Rotation, t_cam_tgt,
@@ -48,7 +48,7 @@ def chain_to_body(R_body_cam: Rotation, t_body_cam, R_cam_tgt: Rotation, t_cam_t
     n = len(t_cam_tgt)
     J = np.zeros((n, 6, 6))
     J[:, :3, :3] = M
-    J[:, :3, 3:] = -M @ _skew(r_cam)          # d p / d theta: M @ (theta x r_cam)
+    J[:, :3, 3:] = -M @ skew(r_cam)          # d p / d theta: M @ (theta x r_cam)
     J[:, 3:, 3:] = M                          # phi_body = R_body_cam @ theta_cam
     cov = J @ np.asarray(cov_cam_tgt, float) @ J.transpose(0, 2, 1)
     return p_body_ant, R_body_ant, cov

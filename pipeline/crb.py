@@ -12,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from pipeline.camera import Camera, Laser, Reflector, _skew, laser_range, project_leds
+from pipeline.camera import Camera, Laser, Reflector, laser_range, project_leds, skew
 
 __all__ = ["fisher_information", "crb_covariance", "pose_sigmas", "antenna_point_covariance"]
 
@@ -82,6 +82,6 @@ def antenna_point_covariance(
     """
     t_cam_tgt = np.atleast_2d(np.asarray(t_cam_tgt, float))
     Ra = R_cam_tgt.apply(np.asarray(t_tgt_ant, float)).reshape(-1, 3)
-    G = np.concatenate([np.broadcast_to(np.eye(3), (len(Ra), 3, 3)), -_skew(Ra)], axis=-1)  # (N,3,6)
+    G = np.concatenate([np.broadcast_to(np.eye(3), (len(Ra), 3, 3)), -skew(Ra)], axis=-1)  # (N,3,6)
     cov = np.asarray(cov, float).reshape(-1, 6, 6)
     return t_cam_tgt + Ra, G @ cov @ np.swapaxes(G, -1, -2)

@@ -505,7 +505,7 @@ def image_only_candidate(spots_uv_px, side):
     """
     import itertools
 
-    from pipeline.resection import _p3p_roots
+    from pipeline.resection import p3p_roots
 
     spots = np.asarray(spots_uv_px, float).reshape(-1, 2)
     spots = spots[np.all(np.isfinite(spots), axis=1)][:8]
@@ -513,7 +513,7 @@ def image_only_candidate(spots_uv_px, side):
         return None
     trip = np.array(list(itertools.permutations(range(len(spots)), 3)), int)
     uv = spots[trip]
-    R, t, valid = _p3p_roots(side.camera, side.leds_tgt, uv)
+    R, t, valid = p3p_roots(side.camera, side.leds_tgt, uv)
     n_cam = np.einsum("nrij,j->nri", R, np.asarray(side.reflector.normal, float))
     d = np.asarray(side.laser.direction, float)
     cos = np.einsum("nri,i->nr", n_cam, d)

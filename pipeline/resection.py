@@ -334,7 +334,7 @@ def _gauss_newton(model, R, t, z, w, max_iter, tol, prior=None, prior_scale=(1.0
 # ----------------------------------------------------------------------------- P3P enumeration
 
 
-def _p3p_roots(camera: Camera, leds_tgt: np.ndarray, uv_px: np.ndarray):
+def p3p_roots(camera: Camera, leds_tgt: np.ndarray, uv_px: np.ndarray):
     """All P3P roots for n frames: (R (n, 4, 3, 3), t (n, 4, 3), valid (n, 4)).
 
     Points are undistorted in one vectorised cv2 call; cv2.solveP3P (Ding et al. 2023) runs per
@@ -500,7 +500,7 @@ def _full_path(camera, leds_tgt, uv_px, full, ctx, out):
     """P3P enumeration, batched refinement and root choice for frames ``full`` (fills ``out``)."""
     model, z, w, tol, gate = ctx["model"], ctx["z"], ctx["w"], ctx["tol"], ctx["gate"]
     status = out["status"]
-    R0, t0, valid = _p3p_roots(camera, leds_tgt, uv_px[full])
+    R0, t0, valid = p3p_roots(camera, leds_tgt, uv_px[full])
     nf = full.size
     status[full[~valid.any(axis=1)]] |= np.uint8(PoseStatus.DEGENERATE)
     fi, ri = np.nonzero(valid)  # one entry per root: frame index into `full`, root index

@@ -79,11 +79,10 @@ def _lenient_paths(path: Path) -> dict:
             if isinstance(s, dict):
                 t[side] = {k: s[k] for k in ("image", "range") if isinstance(s.get(k), str)}
         out["topics"] = t
-    from pipeline.io.config import _schema, _schema_problems
+    from pipeline.io.config import flight_key_problems
 
-    props = _schema("flight.schema.json")["properties"]
     for k in ("gps_week", "leap_seconds"):  # only values in range: they enter the time conversion
-        if k in d and not _schema_problems(d[k], props[k]):
+        if k in d and not flight_key_problems(k, d[k]):
             out[k] = d[k]
     return out
 

@@ -3,7 +3,7 @@
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from pipeline.camera import _skew
+from pipeline.camera import skew
 from pipeline.crb import antenna_point_covariance, crb_covariance, fisher_information, pose_sigmas
 from pipeline.studies.montecarlo import LEDS_FLAT_TGT, default_geometry, flat_vs_3d
 
@@ -56,7 +56,7 @@ def test_antenna_point_propagation_matches_finite_difference():
         dx[k] = h
         Rp = Rotation.from_rotvec(dx[3:]) * R
         G[:, k] = ((t[0] + dx[:3] + Rp.apply(a)) - p[0]) / h
-    np.testing.assert_allclose(G, np.hstack([np.eye(3), -_skew(R.apply(a))]), atol=1e-6)
+    np.testing.assert_allclose(G, np.hstack([np.eye(3), -skew(R.apply(a))]), atol=1e-6)
     np.testing.assert_allclose(Cp[0], G @ C @ G.T, rtol=1e-5, atol=1e-18)
     # lever arm: the antenna point is worse than the target origin
     assert np.trace(Cp[0]) > np.trace(C[:3, :3])

@@ -6,7 +6,7 @@ from scipy.spatial.transform import Rotation
 
 from pipeline.camera import Laser, laser_range, project_leds
 from pipeline.crb import crb_covariance
-from pipeline.resection import PoseStatus, _model_soa, _p3p_roots, solve_poses
+from pipeline.resection import PoseStatus, _model_soa, p3p_roots, solve_poses
 from pipeline.studies.montecarlo import default_geometry, pose_error, simulate
 
 GEO = default_geometry()
@@ -142,7 +142,7 @@ def _laser_for_range_gap(geo, gap_m):
     by about gap_m / (n2 . d): gap 0 makes the wrong root reproduce image AND range exactly.
     """
     uv, _ = _exact(geo, geo.R_cam_tgt, geo.t_cam_tgt[None])
-    R0, t0, valid = _p3p_roots(geo.camera, geo.leds_tgt, uv)
+    R0, t0, valid = p3p_roots(geo.camera, geo.leds_tgt, uv)
     R0, t0 = R0[0, valid[0]], t0[0, valid[0]]
     Rt = geo.R_cam_tgt.as_matrix()
     dist = [np.linalg.norm(Rotation.from_matrix(Ri @ Rt.T).as_rotvec()) for Ri in R0]

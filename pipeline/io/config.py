@@ -36,6 +36,7 @@ from pipeline.timebase import gps_week_start_iso, leap_seconds_for
 __all__ = [
     "FlightConfig", "SideTopics", "RadarConfig", "ProcessingConfig",
     "load_flight", "check_flight", "flight_from_dict", "config_dir", "read_yaml", "check_flight_id",
+    "flight_key_problems",
     "load_calibration", "check_calibration", "calibration_from_dict", "dump_calibration",
     "SCHEMA_DIR", "UNIT_TOL",
 ]
@@ -468,6 +469,12 @@ def config_dir(path) -> Path:
     of its target when the config is reached through a symbolic link (the same folder for
     `validate`, `run` and Snakemake, which is given the resolved path)."""
     return Path(os.path.realpath(path)).parent
+
+
+def flight_key_problems(key: str, value) -> list[Problem]:
+    """The schema's problems with the value of one top-level key of a flight config (empty when
+    it is valid): ``insar-baseline validate`` salvages such values from a config that fails."""
+    return _schema_problems(value, _schema("flight.schema.json")["properties"][key])
 
 
 def check_flight_id(value, file) -> None:

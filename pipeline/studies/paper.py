@@ -76,7 +76,7 @@ import numpy as np
 from scipy.optimize import brentq
 from scipy.spatial.transform import Rotation
 
-from pipeline.camera import _skew, laser_range, project_leds
+from pipeline.camera import laser_range, project_leds, skew
 from pipeline.correspond import assign_with_prior, assign_without_prior
 from pipeline.crb import crb_covariance, pose_sigmas
 from pipeline.leds import detect_spots
@@ -302,7 +302,7 @@ def _step_gradients(exp: Experiment, t_tgt_ant: np.ndarray = T_TGT_ANT) -> np.nd
     if exp.kind == "rotation":
         return np.concatenate([np.zeros((n, 3)), np.tile(exp.direction_cam, (n, 1))], axis=1)
     Ra = exp.R_cam_tgt.apply(np.asarray(t_tgt_ant, float))
-    G = np.concatenate([np.broadcast_to(np.eye(3), (n, 3, 3)), -_skew(Ra)], axis=-1)  # (N, 3, 6)
+    G = np.concatenate([np.broadcast_to(np.eye(3), (n, 3, 3)), -skew(Ra)], axis=-1)  # (N, 3, 6)
     return np.einsum("i,nij->nj", exp.direction_cam, G)
 
 
@@ -355,7 +355,7 @@ def crb_prediction(geo: Geometry, exp: Experiment, sigma_px: float, n_repeats: i
     if exp.kind == "translation":
         # |d| of a noisy step is biased by the perpendicular error: E|d| ~ L + tr(P_perp C_d) / (2 L)
         Ra = exp.R_cam_tgt.apply(T_TGT_ANT)
-        G = np.concatenate([np.broadcast_to(np.eye(3), (len(C), 3, 3)), -_skew(Ra)], axis=-1)
+        G = np.concatenate([np.broadcast_to(np.eye(3), (len(C), 3, 3)), -skew(Ra)], axis=-1)
         Cp = G @ C @ np.swapaxes(G, 1, 2)
         Cd = Cp[1:] + Cp[:-1]
         u = exp.direction_cam
@@ -380,7 +380,7 @@ def crb_straightness(geo: Geometry, exp: Experiment, sigma_px: float, rng: np.ra
     C = _frame_crb(geo, exp, sigma_px)
     n = len(C)
     Ra = exp.R_cam_tgt.apply(t_tgt_ant)
-    G = np.concatenate([np.broadcast_to(np.eye(3), (n, 3, 3)), -_skew(Ra)], axis=-1)
+    G = np.concatenate([np.broadcast_to(np.eye(3), (n, 3, 3)), -skew(Ra)], axis=-1)
     Cp = G @ C @ np.swapaxes(G, 1, 2)
     Lp = np.linalg.cholesky(Cp)  # (N, 3, 3)
     e = np.einsum("nij,snj->sni", Lp, rng.standard_normal((n_samples, n, 3)))
@@ -406,7 +406,7 @@ def layout_crb(sigma_px: float | None = None) -> dict:
                                sigma_range_m=g.sigma_range_m if use_range else None)[0]
             p, a = pose_sigmas(C)
             Ra = g.R_cam_tgt.apply(T_TGT_ANT)
-            G = np.concatenate([np.eye(3), -_skew(Ra)], axis=-1)
+            G = np.concatenate([np.eye(3), -skew(Ra)], axis=-1)
             out[name][use_range] = dict(pose=np.concatenate([p, a]),
                                         ant=np.sqrt(np.diag(G @ C @ G.T)))
     return out
