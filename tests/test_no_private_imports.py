@@ -21,7 +21,7 @@ def _resolve(node: ast.ImportFrom, here: str, is_pkg: bool) -> str:
         return node.module or ""
     base = here.split(".")
     base = base if is_pkg else base[:-1]
-    base = base[:len(base) - (node.level - 1)]
+    base = base[: len(base) - (node.level - 1)]
     return ".".join(base + ([node.module] if node.module else []))
 
 
@@ -52,16 +52,23 @@ def private_uses(path: Path) -> list[str]:
                     if a.asname:
                         modules[a.asname] = a.name
     for node in ast.walk(tree):
-        if (isinstance(node, ast.Attribute) and _private(node.attr) and isinstance(node.value, ast.Name)
-                and node.value.id in modules and modules[node.value.id] != here):
+        if (
+            isinstance(node, ast.Attribute)
+            and _private(node.attr)
+            and isinstance(node.value, ast.Name)
+            and node.value.id in modules
+            and modules[node.value.id] != here
+        ):
             out.append(f"{path.relative_to(PKG.parent)}:{node.lineno}: {node.value.id}.{node.attr}")
     return out
 
 
 def test_no_module_of_pipeline_uses_another_modules_private_names():
     found = [u for p in sorted(PKG.rglob("*.py")) for u in private_uses(p)]
-    assert not found, ("underscore names of another pipeline module used (make them public in the "
-                       "module that owns them):\n" + "\n".join(found))
+    assert not found, (
+        "underscore names of another pipeline module used (make them public in the "
+        "module that owns them):\n" + "\n".join(found)
+    )
 
 
 def test_the_check_finds_a_private_import(tmp_path):
@@ -69,10 +76,15 @@ def test_the_check_finds_a_private_import(tmp_path):
     p = PKG / "_probe_for_test_no_private_imports.py"
     assert not p.exists()
     try:
-        p.write_text("from pipeline.io.bags import _nope\nfrom pipeline.io import bags\nbags._x()\n"
-                     "from . import camera\nfrom .camera import _skew\n")
+        p.write_text(
+            "from pipeline.io.bags import _nope\nfrom pipeline.io import bags\nbags._x()\n"
+            "from . import camera\nfrom .camera import _skew\n"
+        )
         got = private_uses(p)
     finally:
         p.unlink()
-    assert [g.split(": ", 1)[1] for g in got] == ["from pipeline.io.bags import _nope",
-                                                   "from pipeline.camera import _skew", "bags._x"], got
+    assert [g.split(": ", 1)[1] for g in got] == [
+        "from pipeline.io.bags import _nope",
+        "from pipeline.camera import _skew",
+        "bags._x",
+    ], got

@@ -64,16 +64,46 @@ from pipeline.errors import InputError
 from pipeline.io.checks import DAMAGED_FIX, check_topic, recording_error, recording_label
 from pipeline.io.images import check_image_size, decode_image
 from pipeline.io.mcap import ChunkCrcCheck, mcap_chunk_crcs, mcap_messages, mcap_parts, mcap_storage
-from pipeline.io.messages import (BAG_KINDS, COMPRESSED_IMAGE_TYPE, IMAGE_TYPE, RANGE_TYPE, TOPIC_TYPES,
-                                  raw_stamp_ns, stamp_ns)
+from pipeline.io.messages import (
+    BAG_KINDS,
+    COMPRESSED_IMAGE_TYPE,
+    IMAGE_TYPE,
+    RANGE_TYPE,
+    TOPIC_TYPES,
+    raw_stamp_ns,
+    stamp_ns,
+)
 from pipeline.io.ros1 import has_bz2_chunks, has_compressed_chunks, ros1_messages, unpack_ros1
 
 __all__ = [
-    "RECEIVE_MARGIN_NS", "IMAGE_TYPE", "COMPRESSED_IMAGE_TYPE", "RANGE_TYPE", "TOPIC_TYPES", "BAG_KINDS",
-    "DAMAGED_FIX", "RangeSeries", "as_paths", "open_bags", "topics_of", "list_topics", "iter_images",
-    "read_ranges", "read_messages", "image_stamp_span_ns", "raw_stamp_ns", "stamp_ns", "decode_image",
-    "check_image_size", "recording_error", "REORDER_BUFFER", "ReorderOverflow", "ChunkCrcCheck",
-    "mcap_chunk_crcs", "mcap_storage", "compressed_ros1_parts", "unpack_ros1", "BagWriter",
+    "RECEIVE_MARGIN_NS",
+    "IMAGE_TYPE",
+    "COMPRESSED_IMAGE_TYPE",
+    "RANGE_TYPE",
+    "TOPIC_TYPES",
+    "BAG_KINDS",
+    "DAMAGED_FIX",
+    "RangeSeries",
+    "as_paths",
+    "open_bags",
+    "topics_of",
+    "list_topics",
+    "iter_images",
+    "read_ranges",
+    "read_messages",
+    "image_stamp_span_ns",
+    "raw_stamp_ns",
+    "stamp_ns",
+    "decode_image",
+    "check_image_size",
+    "recording_error",
+    "REORDER_BUFFER",
+    "ReorderOverflow",
+    "ChunkCrcCheck",
+    "mcap_chunk_crcs",
+    "mcap_storage",
+    "compressed_ros1_parts",
+    "unpack_ros1",
 ]
 
 #: Margin by which the receive-time prefilter is widened around [start_ns, stop_ns), ns.
@@ -87,6 +117,7 @@ def __getattr__(name):
     # the callers that import it from the facade, without importing the writer on every read.
     if name == "BagWriter":
         from pipeline.sim.bagwriter import BagWriter
+
         return BagWriter
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
@@ -113,8 +144,7 @@ def open_bags(paths) -> Iterator[AnyReader]:
     label = recording_label(paths)
     is2 = any(p.suffix != ".bag" for p in paths)
     if is2 and any(p.suffix == ".bag" for p in paths):
-        raise InputError(label, "bags", [str(p) for p in paths],
-                         "mixes ROS 1 .bag files and ROS 2 bag folders")
+        raise InputError(label, "bags", [str(p) for p in paths], "mixes ROS 1 .bag files and ROS 2 bag folders")
     missing = [str(p) for p in paths if not p.exists()]
     if missing:
         raise InputError(label, "bags", missing, "bag does not exist")
@@ -195,8 +225,9 @@ def image_stamp_span_ns(paths, topics, receive_span_ns) -> tuple[int, int] | Non
             return None
         is2 = reader.is2
         lo = [raw_stamp_ns(raw, is2) for _, _, raw in read_messages(reader, conns, start, start + w, True)]
-        hi = [raw_stamp_ns(raw, is2) for _, _, raw in read_messages(reader, conns, max(stop - w, start), stop + 1,
-                                                                 True)]
+        hi = [
+            raw_stamp_ns(raw, is2) for _, _, raw in read_messages(reader, conns, max(stop - w, start), stop + 1, True)
+        ]
     if not lo or not hi:
         return None
     return min(lo), max(hi)
@@ -253,16 +284,26 @@ def _index(reader, conns, is2, start_ns, stop_ns, stats, margin=(RECEIVE_MARGIN_
     first = np.ones(st_in.size, bool)
     first[1:] = st_in[1:] != st_in[:-1]
     if stats is not None:
-        stats.update(messages=int(st.size), outside_window=int((~inside).sum()),
-                     out_of_order=int(n_ooo), duplicates=int((~first).sum()),
-                     kept=int(first.sum()))
+        stats.update(
+            messages=int(st.size),
+            outside_window=int((~inside).sum()),
+            out_of_order=int(n_ooo),
+            duplicates=int((~first).sum()),
+            kept=int(first.sum()),
+        )
     return pos_in[first], st_in[first], lo, hi
 
 
-def iter_images(paths, topic: str, start_ns: int | None = None, stop_ns: int | None = None,
-                stats: dict | None = None, reorder_buffer: int | None = REORDER_BUFFER,
-                receive_margin_ns: tuple[int, int] = (RECEIVE_MARGIN_NS, RECEIVE_MARGIN_NS),
-                reader=None) -> Iterator[tuple[int, np.ndarray]]:
+def iter_images(
+    paths,
+    topic: str,
+    start_ns: int | None = None,
+    stop_ns: int | None = None,
+    stats: dict | None = None,
+    reorder_buffer: int | None = REORDER_BUFFER,
+    receive_margin_ns: tuple[int, int] = (RECEIVE_MARGIN_NS, RECEIVE_MARGIN_NS),
+    reader=None,
+) -> Iterator[tuple[int, np.ndarray]]:
     """Images of one topic in stamp order, duplicates dropped.
 
     Parameters
@@ -316,7 +357,7 @@ def iter_images(paths, topic: str, start_ns: int | None = None, stop_ns: int | N
     if k_max < 1:
         raise ValueError(f"reorder_buffer: expected an integer >= 1 or None, got {reorder_buffer!r}")
     label = recording_label(paths)
-    with (open_bags(paths) if reader is None else nullcontext(reader)) as reader:
+    with open_bags(paths) if reader is None else nullcontext(reader) as reader:
         conns = _connections(reader, paths, topic, "image")
         is2 = reader.is2
         lo = None if start_ns is None else int(start_ns) - before
@@ -341,8 +382,9 @@ def iter_images(paths, topic: str, start_ns: int | None = None, stop_ns: int | N
             msg = reader.deserialize(memoryview(raw), conn.msgtype)
             return s, decode_image(msg, conn.msgtype, bag=label, topic=topic)
 
-        for pos, (conn, _, raw) in enumerate(_guarded(read_messages(reader, conns, lo, hi), paths, topic,
-                                                      lambda: last)):
+        for pos, (conn, _, raw) in enumerate(
+            _guarded(read_messages(reader, conns, lo, hi), paths, topic, lambda: last)
+        ):
             s = raw_stamp_ns(raw, is2)
             n_msg += 1
             if latest is not None and s < latest:
@@ -355,10 +397,14 @@ def iter_images(paths, topic: str, start_ns: int | None = None, stop_ns: int | N
                 if s == last:  # the first in storage order was yielded already
                     n_dup += 1
                     continue
-                raise ReorderOverflow(label, f"topic {topic} message {pos}", s,
-                                      f"stored after the image of stamp {last} was yielded, more "
-                                      f"than the reorder buffer ({k_max} messages) allows",
-                                      fix="read with reorder_buffer=None (two passes)")
+                raise ReorderOverflow(
+                    label,
+                    f"topic {topic} message {pos}",
+                    s,
+                    f"stored after the image of stamp {last} was yielded, more "
+                    f"than the reorder buffer ({k_max} messages) allows",
+                    fix="read with reorder_buffer=None (two passes)",
+                )
             heapq.heappush(heap, (s, pos, conn, raw))
             if len(heap) > k_max and (frame := release()) is not None:
                 yield frame
@@ -366,8 +412,7 @@ def iter_images(paths, topic: str, start_ns: int | None = None, stop_ns: int | N
             if (frame := release()) is not None:
                 yield frame
     if stats is not None:
-        stats.update(messages=n_msg, outside_window=n_out, out_of_order=n_ooo, duplicates=n_dup,
-                     kept=n_kept)
+        stats.update(messages=n_msg, outside_window=n_out, out_of_order=n_ooo, duplicates=n_dup, kept=n_kept)
 
 
 def _guarded(messages, paths, topic, last_stamp):
@@ -419,8 +464,13 @@ def _iter_two_pass(paths, topic, start_ns, stop_ns, stats, margin=(RECEIVE_MARGI
             except Exception as err:
                 raise recording_error(paths, f"topic {topic}", f"message with stamp {int(keep_st[r])}", err) from None
             if s != int(keep_st[r]):  # the two passes must see the same messages
-                raise InputError(label, f"topic {topic}", s, f"message {pos} changed between two "
-                                 f"reads (stamp {int(keep_st[r])} before)", fix=DAMAGED_FIX)
+                raise InputError(
+                    label,
+                    f"topic {topic}",
+                    s,
+                    f"message {pos} changed between two reads (stamp {int(keep_st[r])} before)",
+                    fix=DAMAGED_FIX,
+                )
             last = s
             pending[r] = (s, decode_image(msg, conn.msgtype, bag=label, topic=topic))
             while nxt in pending:
@@ -500,7 +550,11 @@ def read_ranges(paths, topic: str, stats: dict | None = None) -> RangeSeries:
     with np.errstate(invalid="ignore"):
         valid = np.isfinite(r) & (r >= lo) & (r <= hi)
     if stats is not None:
-        stats.update(messages=len(rows), out_of_order=n_ooo, duplicates=int((~first).sum()),
-                     kept=int(st.size), invalid=int((~valid).sum()))
-    return RangeSeries(stamp_ns=st, range_m=r.copy(), valid=valid, min_range=lo.copy(),
-                       max_range=hi.copy())
+        stats.update(
+            messages=len(rows),
+            out_of_order=n_ooo,
+            duplicates=int((~first).sum()),
+            kept=int(st.size),
+            invalid=int((~valid).sum()),
+        )
+    return RangeSeries(stamp_ns=st, range_m=r.copy(), valid=valid, min_range=lo.copy(), max_range=hi.copy())

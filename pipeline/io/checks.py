@@ -27,12 +27,23 @@ from pathlib import Path
 from pipeline.errors import InputError
 from pipeline.io.messages import TOPIC_TYPES
 
-__all__ = ["DAMAGED_FIX", "TOPIC_TYPES", "recording_label", "recording_error", "format_topics",
-           "topic_problem", "check_topic", "topic_problems", "check_topics"]
+__all__ = [
+    "DAMAGED_FIX",
+    "TOPIC_TYPES",
+    "recording_label",
+    "recording_error",
+    "format_topics",
+    "topic_problem",
+    "check_topic",
+    "topic_problems",
+    "check_topics",
+]
 
 #: The fix named when a recording cannot be opened or read to the end.
-DAMAGED_FIX = ("the recording is truncated or damaged: copy it again from the recorder, or "
-               "repair its index (ROS 1: rosbag reindex; ROS 2: ros2 bag reindex)")
+DAMAGED_FIX = (
+    "the recording is truncated or damaged: copy it again from the recorder, or "
+    "repair its index (ROS 1: rosbag reindex; ROS 2: ros2 bag reindex)"
+)
 _TOPIC_FIX = "check the topics in the flight config"
 
 
@@ -48,8 +59,13 @@ def recording_error(paths, field, value, err: BaseException, action: str = "read
     any rosbags, sqlite3, MCAP, CDR or zero-copy reader error (truncated file, corrupt chunk or
     record, damaged index). ``field`` and ``value`` say where: ``"bags"`` and the parts, or
     ``"topic <name>"`` and the last stamp read."""
-    return InputError(recording_label(paths), field, value,
-                      f"cannot {action} the recording: {type(err).__name__}: {err}", fix=DAMAGED_FIX)
+    return InputError(
+        recording_label(paths),
+        field,
+        value,
+        f"cannot {action} the recording: {type(err).__name__}: {err}",
+        fix=DAMAGED_FIX,
+    )
 
 
 def format_topics(available: dict) -> str:
@@ -70,13 +86,17 @@ def topic_problem(available: dict, topic: str, kind: str) -> tuple[str, str] | N
         return f"topic not in the recording; available: {format_topics(available)}", _TOPIC_FIX
     msgtype, count = available[topic]
     if msgtype is None:
-        return (f"the message type differs between the parts of the recording, expected "
-                f"{' or '.join(allowed)}", _TOPIC_FIX)
+        return (
+            f"the message type differs between the parts of the recording, expected {' or '.join(allowed)}",
+            _TOPIC_FIX,
+        )
     if msgtype not in allowed:
         return f"wrong message type {msgtype}, expected {' or '.join(allowed)}", _TOPIC_FIX
     if int(count) == 0:
-        return (f"topic has no messages; available: {format_topics(available)}",
-                "check the topics in the flight config and that the recorder ran")
+        return (
+            f"topic has no messages; available: {format_topics(available)}",
+            "check the topics in the flight config and that the recorder ran",
+        )
     return None
 
 
@@ -105,11 +125,16 @@ def topic_problems(topics) -> list[tuple[str, object, str, str]]:
     out = []
     for v, keys in seen.items():
         if len(keys) > 1:
-            out.append((", ".join(keys), v,
-                        f"the same topic for {len(keys)} sensors: every side needs its own camera and laser "
-                        "topic (ICD section 4; antenna 1 is on the left wing, camera 1 looks along it)",
-                        "give each of topics.ant1.image, topics.ant1.range, topics.ant2.image, "
-                        "topics.ant2.range its own topic (insar-baseline inspect lists them)"))
+            out.append(
+                (
+                    ", ".join(keys),
+                    v,
+                    f"the same topic for {len(keys)} sensors: every side needs its own camera and laser "
+                    "topic (ICD section 4; antenna 1 is on the left wing, camera 1 looks along it)",
+                    "give each of topics.ant1.image, topics.ant1.range, topics.ant2.image, "
+                    "topics.ant2.range its own topic (insar-baseline inspect lists them)",
+                )
+            )
     return out
 
 
@@ -124,8 +149,7 @@ def check_topics(flight, config_path) -> None:
     available = list_topics(flight.bags)
     for side in sorted(flight.topics):
         for kind in ("image", "range"):
-            check_topic(available, getattr(flight.topics[side], kind), kind, config_path,
-                        f"topics.{side}.{kind}")
+            check_topic(available, getattr(flight.topics[side], kind), kind, config_path, f"topics.{side}.{kind}")
     # each in the recording with its type (the more specific message above comes first), and
     # all four distinct
     for keys, value, problem, fix in topic_problems(flight.topics):

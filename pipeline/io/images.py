@@ -56,9 +56,12 @@ def decode_image(msg, msgtype: str, *, bag="<bag>", topic="<topic>") -> np.ndarr
         h, w, step = int(msg.height), int(msg.width), int(msg.step)
         data = np.frombuffer(msg.data, dtype=np.uint8)
         if step < w * bpp or data.size < step * h:
-            raise InputError(bag, where, {"width": w, "height": h, "step": step,
-                                          "data bytes": int(data.size)},
-                             "image size inconsistent with step")
+            raise InputError(
+                bag,
+                where,
+                {"width": w, "height": h, "step": step, "data bytes": int(data.size)},
+                "image size inconsistent with step",
+            )
         rows = data[: step * h].reshape(h, step)[:, : w * bpp]
         img = np.ascontiguousarray(rows).view(dt)
         return img if bpp == 1 else img.astype(np.uint16, copy=False)
@@ -70,8 +73,9 @@ def decode_image(msg, msgtype: str, *, bag="<bag>", topic="<topic>") -> np.ndarr
         if img is None:
             raise InputError(bag, where, fmt, "PNG data cannot be decoded")
         if img.ndim != 2 or img.dtype not in (np.uint8, np.uint16):
-            raise InputError(bag, where, f"{fmt} {img.dtype} {img.shape}",
-                             "PNG is not a single-channel 8- or 16-bit image")
+            raise InputError(
+                bag, where, f"{fmt} {img.dtype} {img.shape}", "PNG is not a single-channel 8- or 16-bit image"
+            )
         return img
     raise InputError(bag, f"topic {topic}", msgtype, "not an image message type")
 
@@ -95,8 +99,10 @@ def check_image_size(bags, topic, stamp_ns, image, cal, calibration_file=None) -
         where = f"topic {'<image topic>' if topic is None else topic}"
         where += "" if stamp_ns is None else f" stamp {int(stamp_ns)}"
         of = "" if calibration_file is None else f" {calibration_file}"
-        raise InputError("<recording>" if bags is None else recording_label(bags),
-                         f"{where} image size (width, height)", tuple(image.shape[::-1]),
-                         f"differs from the calibration{of} "
-                         f"(camera.width x camera.height = {cam.width} x {cam.height})",
-                         "check the calibration file and the image topic of this side")
+        raise InputError(
+            "<recording>" if bags is None else recording_label(bags),
+            f"{where} image size (width, height)",
+            tuple(image.shape[::-1]),
+            f"differs from the calibration{of} (camera.width x camera.height = {cam.width} x {cam.height})",
+            "check the calibration file and the image topic of this side",
+        )

@@ -41,9 +41,19 @@ import numpy as np
 from pipeline.errors import InputError
 from pipeline.io.checks import DAMAGED_FIX
 
-__all__ = ["mcap_parts", "mcap_messages", "chunk_table", "mcap_chunk_crcs", "mcap_storage",
-           "ChunkCrcCheck", "RECORD_HEAD", "CHUNK_CRC_AT", "CHUNK_RECORDS_AT", "MESSAGE_DATA_AT",
-           "MESSAGE_INDEX_RECORDS_AT"]
+__all__ = [
+    "mcap_parts",
+    "mcap_messages",
+    "chunk_table",
+    "mcap_chunk_crcs",
+    "mcap_storage",
+    "ChunkCrcCheck",
+    "RECORD_HEAD",
+    "CHUNK_CRC_AT",
+    "CHUNK_RECORDS_AT",
+    "MESSAGE_DATA_AT",
+    "MESSAGE_INDEX_RECORDS_AT",
+]
 
 # Byte offsets of the MCAP format (https://mcap.dev/spec), from the start of a record.
 #: Every record: opcode (uint8), then the length of its content (uint64).
@@ -80,8 +90,7 @@ def mcap_parts(reader):
         if not isinstance(d, DirectoryReader) or d.metadata.compression_mode == "message":
             return None
         files = list(d.storages)
-        if not files or not all(isinstance(st, McapReader) and st.chunks and st.bio is not None
-                                for st in files):
+        if not files or not all(isinstance(st, McapReader) and st.chunks and st.bio is not None for st in files):
             return None
         out.append((d, files))
     return out
@@ -113,8 +122,7 @@ def _chunk_views(st, chunk, channel_map, start, stop, small=False):
         if mm[off] != _OP_MESSAGE_INDEX:
             raise ValueError(f"MCAP message index at offset {off}: opcode {mm[off]}, expected 7")
         (n_bytes,) = struct.unpack_from("<I", mm, off + RECORD_HEAD + 2)
-        pairs = np.frombuffer(mm, dtype="<u8", count=n_bytes // 8,
-                              offset=off + MESSAGE_INDEX_RECORDS_AT).reshape(-1, 2)
+        pairs = np.frombuffer(mm, dtype="<u8", count=n_bytes // 8, offset=off + MESSAGE_INDEX_RECORDS_AT).reshape(-1, 2)
         for log_time, rec in pairs.tolist():
             if start <= log_time < stop:
                 entries.append((log_time, rec, cid, conn))
@@ -123,10 +131,16 @@ def _chunk_views(st, chunk, channel_map, start, stop, small=False):
         at = base + rec
         op, length, channel, _, lt, _ = _MSG_HEAD.unpack_from(mm, at)
         if op != _OP_MESSAGE or channel != cid or lt != log_time or at + RECORD_HEAD + length > len(mm):
-            raise ValueError(f"MCAP message record at offset {a0 + at} does not match its index "
-                             f"(opcode {op}, channel {channel}, log time {lt})")
-        yield (log_time, chunk.chunk_start_offset, conn,
-               memoryview(mm)[at + MESSAGE_DATA_AT:at + RECORD_HEAD + length])
+            raise ValueError(
+                f"MCAP message record at offset {a0 + at} does not match its index "
+                f"(opcode {op}, channel {channel}, log time {lt})"
+            )
+        yield (
+            log_time,
+            chunk.chunk_start_offset,
+            conn,
+            memoryview(mm)[at + MESSAGE_DATA_AT : at + RECORD_HEAD + length],
+        )
 
 
 def _scan_chunk_views(mm, base, chunk, channel_map, start, stop):
@@ -147,7 +161,7 @@ def _scan_chunk_views(mm, base, chunk, channel_map, start, stop):
         pos += RECORD_HEAD + length
     entries.sort(key=lambda e: (e[0], e[1]))
     for log_time, at, conn, stop_at in entries:
-        yield (log_time, chunk.chunk_start_offset, conn, memoryview(mm)[at + MESSAGE_DATA_AT:stop_at])
+        yield (log_time, chunk.chunk_start_offset, conn, memoryview(mm)[at + MESSAGE_DATA_AT : stop_at])
 
 
 def _storage_messages(st, channel_map, start, stop, small=False):
@@ -158,9 +172,11 @@ def _storage_messages(st, channel_map, start, stop, small=False):
     srcs = []
     for chunk in st.chunks:
         # a chunk without message index records has no channel counts: it may hold anything
-        if not (start < chunk.message_end_time + 1 and chunk.message_start_time < stop
-                and (not chunk.message_index_offsets
-                     or any(chunk.channel_count.get(cid, 0) for cid in channel_map))):
+        if not (
+            start < chunk.message_end_time + 1
+            and chunk.message_start_time < stop
+            and (not chunk.message_index_offsets or any(chunk.channel_count.get(cid, 0) for cid in channel_map))
+        ):
             continue
         if chunk.compression == "":
             srcs.append(_chunk_views(st, chunk, channel_map, start, stop, small))
@@ -183,10 +199,10 @@ def mcap_messages(parts, conns, start=None, stop=None, small=False):
 
         def part_messages(files=files, mine=mine):
             for st in files:
-                cmap = {x.id: c for x in st.connections for c in mine
-                        if x.topic == c.topic and x.msgtype == c.msgtype}
+                cmap = {x.id: c for x in st.connections for c in mine if x.topic == c.topic and x.msgtype == c.msgtype}
                 if cmap:
                     yield from _storage_messages(st, cmap, start, stop, small)
+
         gens.append(part_messages())
     yield from heapq.merge(*gens, key=lambda x: x[1])
 
@@ -204,8 +220,9 @@ def chunk_table(path) -> tuple[list[tuple[int, int, int, str]], bool]:
             st.bio.seek(c.chunk_start_offset + CHUNK_CRC_AT)
             (crc,) = struct.unpack("<I", st.bio.read(4))
             start = c.chunk_start_offset + CHUNK_RECORDS_AT + len(c.compression)
-            out.append((start, start + (c.compressed_size if c.compression else c.uncompressed_size),
-                        crc, c.compression))
+            out.append(
+                (start, start + (c.compressed_size if c.compression else c.uncompressed_size), crc, c.compression)
+            )
         return sorted(out), all(c.message_index_offsets for c in st.chunks)
     finally:
         st.close()
@@ -224,8 +241,12 @@ def mcap_storage(path) -> dict:
     CRC: damage there cannot be detected) and ``message_index`` (False when written with
     rosbag2's ``noMessageIndex``: read from the chunk records themselves)."""
     chunks, indexed = chunk_table(path)
-    return {"chunks": len(chunks), "compression": sorted({c[3] for c in chunks}),
-            "without_crc": sum(1 for c in chunks if not c[2]), "message_index": indexed}
+    return {
+        "chunks": len(chunks),
+        "compression": sorted({c[3] for c in chunks}),
+        "without_crc": sum(1 for c in chunks if not c[2]),
+        "message_index": indexed,
+    }
 
 
 class ChunkCrcCheck:
@@ -262,14 +283,17 @@ class ChunkCrcCheck:
                 return
             lo, hi = max(a, offset), min(b, end)
             if hi > lo:
-                self._crc = zlib.crc32(mv[lo - offset:hi - offset], self._crc)
+                self._crc = zlib.crc32(mv[lo - offset : hi - offset], self._crc)
             if b > end:
                 return
             if self._crc != want:
-                raise InputError(str(self.path), f"MCAP chunk at byte {a - CHUNK_RECORDS_AT}",
-                                 f"crc32 {self._crc:#010x}",
-                                 f"chunk checksum mismatch (stored {want:#010x}): the recording is damaged",
-                                 fix=DAMAGED_FIX)
+                raise InputError(
+                    str(self.path),
+                    f"MCAP chunk at byte {a - CHUNK_RECORDS_AT}",
+                    f"crc32 {self._crc:#010x}",
+                    f"chunk checksum mismatch (stored {want:#010x}): the recording is damaged",
+                    fix=DAMAGED_FIX,
+                )
             self.checked += 1
             self._k += 1
             self._crc = 0

@@ -9,8 +9,16 @@ from __future__ import annotations
 
 import struct
 
-__all__ = ["NS", "IMAGE_TYPE", "COMPRESSED_IMAGE_TYPE", "RANGE_TYPE", "TOPIC_TYPES", "BAG_KINDS",
-           "stamp_ns", "raw_stamp_ns"]
+__all__ = [
+    "NS",
+    "IMAGE_TYPE",
+    "COMPRESSED_IMAGE_TYPE",
+    "RANGE_TYPE",
+    "TOPIC_TYPES",
+    "BAG_KINDS",
+    "stamp_ns",
+    "raw_stamp_ns",
+]
 
 NS = 1_000_000_000
 IMAGE_TYPE = "sensor_msgs/msg/Image"

@@ -38,13 +38,13 @@ OP_MSGDATA, OP_CONNECTION = 2, 7
 def _record_header(buf, at: int) -> tuple[dict, int]:
     """The fields of the ROS 1 record header at ``at`` and the position after it."""
     (n,) = struct.unpack_from("<I", buf, at)
-    head = bytes(buf[at + 4:at + 4 + n])
+    head = bytes(buf[at + 4 : at + 4 + n])
     if len(head) != n:
         raise ValueError(f"ROS 1 record header at chunk offset {at} runs past the chunk")
     fields, i = {}, 0
     while i < n:
         (k,) = struct.unpack_from("<I", head, i)
-        name, sep, value = head[i + 4:i + 4 + k].partition(b"=")
+        name, sep, value = head[i + 4 : i + 4 + k].partition(b"=")
         if not sep or i + 4 + k > n:
             raise ValueError(f"ROS 1 record header at chunk offset {at} is damaged")
         fields[name] = value
@@ -69,8 +69,7 @@ def part_messages(rd, conns, start, stop, small=False):
             ch = rd.chunks[entry.chunk_pos]
             if ch.decompressor is none:
                 a0 = ch.datapos - ch.datapos % mmap.ALLOCATIONGRANULARITY
-                mm = mmap.mmap(rd.bio.fileno(), ch.datapos + ch.datasize - a0, access=mmap.ACCESS_READ,
-                               offset=a0)
+                mm = mmap.mmap(rd.bio.fileno(), ch.datapos + ch.datasize - a0, access=mmap.ACCESS_READ, offset=a0)
                 if small:
                     mm.madvise(mmap.MADV_RANDOM)
                 buf, base = memoryview(mm), ch.datapos - a0
@@ -86,13 +85,13 @@ def part_messages(rd, conns, start, stop, small=False):
                 break
             at += 4 + n
         if fields.get(b"op") != bytes([OP_MSGDATA]) or len(fields.get(b"time", b"")) != 8:
-            raise ValueError(f"ROS 1 chunk at byte {entry.chunk_pos}: no message data at offset "
-                             f"{entry.offset}")
+            raise ValueError(f"ROS 1 chunk at byte {entry.chunk_pos}: no message data at offset {entry.offset}")
         sec, nsec = struct.unpack("<II", fields[b"time"])
         if sec * NS + nsec != entry.time or at + 4 + n > len(buf):
-            raise ValueError(f"ROS 1 chunk at byte {entry.chunk_pos}: the message at offset "
-                             f"{entry.offset} does not match its index")
-        yield by_id[struct.unpack("<I", fields[b"conn"])[0]], entry.time, buf[at + 4:at + 4 + n]
+            raise ValueError(
+                f"ROS 1 chunk at byte {entry.chunk_pos}: the message at offset {entry.offset} does not match its index"
+            )
+        yield by_id[struct.unpack("<I", fields[b"conn"])[0]], entry.time, buf[at + 4 : at + 4 + n]
 
 
 def ros1_messages(reader, conns, start=None, stop=None, small=False):
@@ -148,8 +147,14 @@ def unpack_ros1(src, dst) -> dict:
             for c in rd.connections:
                 key = (c.topic, c.msgtype, c.msgdef.data, c.digest, c.ext.callerid, c.ext.latching)
                 if key not in made:  # rosbags refuses the same connection twice: share it
-                    made[key] = w.add_connection(c.topic, c.msgtype, msgdef=c.msgdef.data, md5sum=c.digest,
-                                                 callerid=c.ext.callerid, latching=c.ext.latching)
+                    made[key] = w.add_connection(
+                        c.topic,
+                        c.msgtype,
+                        msgdef=c.msgdef.data,
+                        md5sum=c.digest,
+                        callerid=c.ext.callerid,
+                        latching=c.ext.latching,
+                    )
                 conn_map[c.id] = made[key]
             for conn, t, raw in part_messages(rd, rd.connections, None, None):
                 w.write(conn_map[conn.id], t, raw)
@@ -160,5 +165,4 @@ def unpack_ros1(src, dst) -> dict:
             raise
         w.close()
     tmp.replace(dst)
-    return {"messages": n_msg, "chunks": n_chunks, "bytes_in": src.stat().st_size,
-            "bytes_out": dst.stat().st_size}
+    return {"messages": n_msg, "chunks": n_chunks, "bytes_in": src.stat().st_size, "bytes_out": dst.stat().st_size}

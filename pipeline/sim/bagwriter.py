@@ -52,8 +52,7 @@ class BagWriter:
 
     def _open_part(self):
         k = len(self.paths)
-        p = self._base if k == 0 else self._base.with_name(
-            f"{self._base.stem}_{k}{self._base.suffix}")
+        p = self._base if k == 0 else self._base.with_name(f"{self._base.stem}_{k}{self._base.suffix}")
         if self.kind == "ros1":
             w = Writer1(p)
         else:
@@ -101,9 +100,16 @@ class BagWriter:
         t = int(stamp_ns if receive_ns is None else receive_ns)
         self._writer.write(self._conns[key], t, data)
 
-    def add_image(self, topic: str, stamp_ns: int, image: np.ndarray, encoding: str = "mono8",
-                  step_padding: int = 0, bigendian: bool = False, receive_ns: int | None = None,
-                  ) -> None:
+    def add_image(
+        self,
+        topic: str,
+        stamp_ns: int,
+        image: np.ndarray,
+        encoding: str = "mono8",
+        step_padding: int = 0,
+        bigendian: bool = False,
+        receive_ns: int | None = None,
+    ) -> None:
         """Add one image.
 
         Parameters
@@ -133,8 +139,7 @@ class BagWriter:
             if not ok:
                 raise ValueError("image: PNG encoding failed")
             fmt = "png" if img.dtype == np.uint8 else "mono16; png compressed"
-            msg = T[COMPRESSED_IMAGE_TYPE](header=hdr, format=fmt,
-                                           data=np.frombuffer(buf.tobytes(), np.uint8))
+            msg = T[COMPRESSED_IMAGE_TYPE](header=hdr, format=fmt, data=np.frombuffer(buf.tobytes(), np.uint8))
             self._write(topic, COMPRESSED_IMAGE_TYPE, msg, stamp_ns, receive_ns)
             return
         if encoding == "mono16":
@@ -144,16 +149,34 @@ class BagWriter:
         if step_padding:
             pad = np.full((h, step_padding), 0xAB, np.uint8)  # junk that must be ignored
             rowbytes = np.hstack([rowbytes, pad])
-        msg = T[IMAGE_TYPE](header=hdr, height=h, width=w, encoding=encoding,
-                            is_bigendian=int(bool(bigendian)), step=rowbytes.shape[1],
-                            data=np.ascontiguousarray(rowbytes).reshape(-1))
+        msg = T[IMAGE_TYPE](
+            header=hdr,
+            height=h,
+            width=w,
+            encoding=encoding,
+            is_bigendian=int(bool(bigendian)),
+            step=rowbytes.shape[1],
+            data=np.ascontiguousarray(rowbytes).reshape(-1),
+        )
         self._write(topic, IMAGE_TYPE, msg, stamp_ns, receive_ns)
 
-    def add_range(self, topic: str, stamp_ns: int, range_m: float, min_range: float,
-                  max_range: float, receive_ns: int | None = None) -> None:
+    def add_range(
+        self,
+        topic: str,
+        stamp_ns: int,
+        range_m: float,
+        min_range: float,
+        max_range: float,
+        receive_ns: int | None = None,
+    ) -> None:
         """Add one ``sensor_msgs/msg/Range`` reading (stored as float32), m."""
         T = self._ts.types
-        msg = T[RANGE_TYPE](header=self._header(stamp_ns), radiation_type=1,
-                            field_of_view=0.001, min_range=float(min_range),
-                            max_range=float(max_range), range=float(range_m))
+        msg = T[RANGE_TYPE](
+            header=self._header(stamp_ns),
+            radiation_type=1,
+            field_of_view=0.001,
+            min_range=float(min_range),
+            max_range=float(max_range),
+            range=float(range_m),
+        )
         self._write(topic, RANGE_TYPE, msg, stamp_ns, receive_ns)
