@@ -36,8 +36,8 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from pipeline.correspond import assign_with_prior, assign_without_prior
-from pipeline.errors import InputError
 from pipeline.interp import SegmentInterpolator
+from pipeline.io.images import check_image_size  # the one size check; the steps take it from here
 from pipeline.leds import Spots, detect_in_windows_batch, detect_spots
 from pipeline.resection import PoseStatus, solve_poses
 from pipeline.timebase import unix_ns_to_gps_s
@@ -116,11 +116,6 @@ def _take(spots: Spots, idx) -> tuple:
     size[ok] = spots.size_px[idx[ok]]
     sat[ok] = spots.saturated[idx[ok]]
     return uv, peak, size, sat
-
-
-def _check_shape(image, cam) -> None:
-    if image.shape != (cam.height, cam.width):
-        raise ValueError(f"image: expected shape {(cam.height, cam.width)}, got {image.shape}")
 
 
 def match_spots(image, side, range_m: float, range_sigma_m: float, *, prior=None, nominal=None,
@@ -214,7 +209,7 @@ def measure_segment(frames, t_gps_s, range_m, range_sigma_m, side, *, nominal=No
     i = 0
     while i < n:
         image = frames[i][1]
-        _check_shape(image, cam)
+        check_image_size(None, None, frames[i][0], image, side)
         got = None
         if prev_uv is not None:
             # the windows of up to track_batch frames around the centres of the frame before
@@ -223,8 +218,8 @@ def measure_segment(frames, t_gps_s, range_m, range_sigma_m, side, *, nominal=No
             # again as the first of the next batch (windows around its own previous frame)
             j1 = min(i + max(int(track_batch), 1), n)
             imgs = [frames[j][1] for j in range(i, j1)]
-            for im in imgs:
-                _check_shape(im, cam)
+            for j in range(i, j1):
+                check_image_size(None, None, frames[j][0], frames[j][1], side)
             lead, sp, b_uv, found = track_windows(imgs, prev_uv, window_half_px)
             if lead:
                 r = slice(0, 3 * lead)
@@ -545,7 +540,7 @@ def image_only_candidate(spots_uv_px, side):
     """
     import itertools
 
-    from pipeline.resection import _p3p_roots
+    from pipeline.resection import p3p_roots
 
     spots = np.asarray(spots_uv_px, float).reshape(-1, 2)
     spots = spots[np.all(np.isfinite(spots), axis=1)][:8]
@@ -553,7 +548,7 @@ def image_only_candidate(spots_uv_px, side):
         return None
     trip = np.array(list(itertools.permutations(range(len(spots)), 3)), int)
     uv = spots[trip]
-    R, t, valid = _p3p_roots(side.camera, side.leds_tgt, uv)
+    R, t, valid = p3p_roots(side.camera, side.leds_tgt, uv)
     n_cam = np.einsum("nrij,j->nri", R, np.asarray(side.reflector.normal, float))
     d = np.asarray(side.laser.direction, float)
     cos = np.einsum("nri,i->nr", n_cam, d)
@@ -608,7 +603,7 @@ def nominal_pose_from_images(frames, side, *, cluster_rad: float = 0.05, info=No
     return (R[best], np.asarray(ts[best], float)), info
 
 
-# ------------------------------------------------------------------ the range at each frame, the image size
+# ------------------------------------------------------------------ the range at each frame
 
 def range_at(ranges: dict, t_gps_s, sigma_m: float, max_gap_s: float):
     """Laser range at the frame times: cubic spline of the valid readings within gaps.
@@ -622,18 +617,6 @@ def range_at(ranges: dict, t_gps_s, sigma_m: float, max_gap_s: float):
     var = it.propagate_cov(t_gps_s, np.full((int(ok.sum()), 1, 1), sigma_m**2))
     return r[:, 0], np.sqrt(var[:, 0, 0])
 
-
-def check_image_size(bags, topic, stamp_ns, image, cal, calibration_file) -> None:
-    """InputError when an image's size differs from the calibration's width x height."""
-    if image.shape != (cal.camera.height, cal.camera.width):
-        raise InputError(", ".join(map(str, bags)), f"topic {topic} stamp {stamp_ns} image size (width, height)",
-                         tuple(image.shape[::-1]),
-                         f"differs from the calibration {calibration_file} "
-                         f"(camera.width x camera.height = {cal.camera.width} x {cal.camera.height})",
-                         "check the calibration file and the image topic of this side")
-
-
-# ------------------------------------------------------------------ the engine: times, ranges, segments
 
 def gps_times(stamp_ns, gps_week: int, leap_seconds: int, offset_s: float) -> np.ndarray:
     """Measurement times, GPS seconds of week: header stamps (Unix ns) converted with the flight's
