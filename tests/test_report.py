@@ -145,7 +145,7 @@ def _stream(m, x, bs):
 def test_streamed_median_is_exact(monkeypatch):
     """The median of a stream longer than the sample (second pass) is np.median's, whatever
     the block size: noise, ties (DN), periodic (sigmas repeat every camera frame), repeated."""
-    import pipeline.report as R
+    import pipeline.report.stats as R
 
     monkeypatch.setattr(R, "SAMPLE_CAP", 1 << 10)
     monkeypatch.setattr(R, "REFINE_CAP", 1 << 7)  # and narrow by the histogram
@@ -156,15 +156,15 @@ def test_streamed_median_is_exact(monkeypatch):
              np.where(rng.random(20_000) < 0.3, np.nan, rng.normal(size=20_000)), rng.normal(size=700)]
     for x in cases:
         ref = float(np.median(x[np.isfinite(x)]))
-        assert _stream(R._Median(keep=False), x, 1000) == ref
-        assert _stream(R._Median(), x, 777) == ref
-    assert np.isnan(R._Median().value())
+        assert _stream(R.Median(keep=False), x, 1000) == ref
+        assert _stream(R.Median(), x, 777) == ref
+    assert np.isnan(R.Median().value())
 
 
 def test_series_bins_match_brute_force(monkeypatch):
     """Per time bin min/max of the finite values (and their first/last times), time-ordered
     blocks (runs) or not (ufunc.at); raw samples for short tables."""
-    import pipeline.report as R
+    import pipeline.report.stats as R
 
     rng = np.random.default_rng(5)
     n = 10_000
@@ -172,8 +172,8 @@ def test_series_bins_match_brute_force(monkeypatch):
     y = rng.normal(size=n)
     y[rng.random(n) < 0.1] = np.nan
     y[(t > 40) & (t < 45)] = np.nan  # a gap
-    b1, b2 = R._Bins(n, t[0], t[-1]), R._Bins(n, t[0], t[-1])
-    s1, s2 = R._Series(b1), R._Series(b2)
+    b1, b2 = R.Bins(n, t[0], t[-1]), R.Bins(n, t[0], t[-1])
+    s1, s2 = R.Series(b1), R.Series(b2)
     perm = rng.permutation(n)
     for a in range(0, n, 999):
         s1.add(t[a:a + 999], y[a:a + 999], b1.block(t[a:a + 999]))
@@ -191,8 +191,8 @@ def test_series_bins_match_brute_force(monkeypatch):
             assert tt1[2 * j] == t[sel].min() and tt1[2 * j + 1] == t[sel].max()
         else:
             assert np.isnan(yy1[2 * j]) and np.isnan(yy1[2 * j + 1])
-    short = R._Bins(100)
-    s = R._Series(short)
+    short = R.Bins(100)
+    s = R.Series(short)
     s.add(t[:100][::-1], y[:100][::-1], short.block(t[:100]))
     tt, yy = s.xy(1.0, 2.0)
     np.testing.assert_array_equal(tt, t[:100] - 1.0)
@@ -202,11 +202,11 @@ def test_series_bins_match_brute_force(monkeypatch):
 def test_report_in_small_blocks_is_the_same(small_flight, report_copy, tmp_path, monkeypatch):
     """Tiny blocks, samples and the envelope threshold (every long-flight code path on the
     small flight): the same summary, counts and medians exact, sums to rounding."""
-    import pipeline.report as R
+    import pipeline.report.stats as R
 
     sim, _ = small_flight
     ref = summary(report_copy, truth_path=sim / "truth.h5")
-    monkeypatch.setattr(R, "_block_rows", lambda datasets: 64)
+    monkeypatch.setattr(R, "block_rows", lambda datasets: 64)
     monkeypatch.setattr(R, "SAMPLE_CAP", 50)
     monkeypatch.setattr(R, "HIST_CAP", 50)
     monkeypatch.setattr(R, "REFINE_CAP", 8)
@@ -244,7 +244,7 @@ def test_report_memory_does_not_grow_with_the_flight(tmp_path, monkeypatch):
     per-pulse dataset is read whole (small caps and blocks, so that a small file shows it)."""
     import tracemalloc
 
-    import pipeline.report as R
+    import pipeline.report.stats as R
 
     monkeypatch.setattr(R, "BLOCK_BYTES", 1 << 18)
     monkeypatch.setattr(R, "SAMPLE_CAP", 1 << 12)
