@@ -156,7 +156,7 @@ def cmd_validate(args) -> int:
 
 
 def cmd_demo(args) -> int:
-    from pipeline.evaluate import compare, format_report
+    from pipeline.report.accuracy import compare, format_report
     from pipeline.sim.flight import load_scenario, simulate
 
     sc = load_scenario(args.scenario)  # flight_id checked there: a single path component

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import yaml
 
-from pipeline.evaluate import compare
+from pipeline.report.accuracy import compare
 from pipeline.io.h5 import read_h5
 from conftest import run_dag, with_processing
 

@@ -271,3 +271,47 @@ def test_report_memory_does_not_grow_with_the_flight(tmp_path, monkeypatch):
             assert s["length_sigma_median_mm"] == 1e3 * np.median(f["baseline/length_sigma"][()][v])
     # one whole float64 column of the long product alone would be 3.2 MB
     assert peaks[1] < 1.1 * peaks[0], peaks
+
+
+def test_compare_is_the_reports_accuracy(small_flight, report_copy, tmp_path):
+    """One implementation: `compare` (the demo, the studies, the e2e tests) gives the report's
+    accuracy table, and both the numbers of the whole-array formulas (pipeline.evaluate of
+    before, kept here as the reference)."""
+    from scipy.spatial.transform import Rotation
+
+    from pipeline.evaluate import compare as alias
+    from pipeline.report.accuracy import ARCSEC, TruthMismatch, compare
+
+    sim, _ = small_flight
+    got = compare(report_copy / "baseline.h5", sim / "truth.h5")
+    assert got == summary(report_copy, truth_path=sim / "truth.h5")["truth"]
+    assert alias is compare
+    p, t = read_h5(report_copy / "baseline.h5"), read_h5(sim / "truth.h5")
+    v = p["/quality/valid"]
+
+    def rms(x):
+        return float(np.sqrt(np.mean(np.square(x))))
+
+    eL = (p["/baseline/length"] - t["/baseline/length"])[v]
+    er = (p["/baseline/roll_angle"] - t["/baseline/roll_angle"])[v]
+    ref = {"pulses": v.size, "valid": int(v.sum()), "length_rms_mm": 1e3 * rms(eL),
+           "length_bias_mm": 1e3 * np.mean(eL), "roll_rms_arcsec": rms(er) / ARCSEC,
+           "roll_bias_arcsec": np.mean(er) / ARCSEC,
+           "length_error_over_sigma_rms": rms(eL / p["/baseline/length_sigma"][v]),
+           "roll_error_over_sigma_rms": rms(er / p["/baseline/roll_angle_sigma"][v]),
+           "length_sigma_median_mm": 1e3 * np.median(p["/baseline/length_sigma"][v]),
+           "roll_sigma_median_arcsec": np.median(p["/baseline/roll_angle_sigma"][v]) / ARCSEC,
+           "height_error_median_m": np.median(p["/baseline/height_error"][v])}
+    for k in (1, 2):
+        e = (p[f"/antenna{k}/position_ecef"] - t[f"/antenna{k}/position_ecef"])[v]
+        ref[f"antenna{k}_ecef_rms_mm"] = 1e3 * rms(np.linalg.norm(e, axis=1))
+        dq = (Rotation.from_quat(p[f"/antenna{k}/attitude_body"][v])
+              * Rotation.from_quat(t[f"/antenna{k}/attitude_body"][v]).inv())
+        ref[f"antenna{k}_attitude_rms_arcsec"] = rms(dq.magnitude()) / ARCSEC
+    assert got.keys() == ref.keys()
+    for k in ref:
+        assert got[k] == pytest.approx(ref[k], rel=1e-12), k
+    with h5py.File(tmp_path / "truth_other.h5", "w") as f:
+        f["pulse/time"] = t["/pulse/time"] + 1e-3
+    with pytest.raises(TruthMismatch, match="different pulse times"):
+        compare(report_copy / "baseline.h5", tmp_path / "truth_other.h5")

@@ -127,3 +127,47 @@ class Accuracy:
             out[f"antenna{k}_ecef_rms_mm"] = 1e3 * m[f"e{k}"].rms
             out[f"antenna{k}_attitude_rms_arcsec"] = m[f"a{k}"].rms / ARCSEC
         return out
+
+
+def compare(baseline_path, truth_path) -> dict:
+    """Error statistics of ``baseline.h5`` against ``truth.h5`` (valid pulses only).
+
+    The report's reduction (`Accuracy`, in blocks of rows: bounded memory) without its figures.
+
+    Returns
+    -------
+    dict
+        ``pulses``, ``valid`` and, with a valid pulse: RMS and bias of the length and roll errors
+        (mm, arcsec), RMS of error/sigma, the medians of the sigmas and of the predicted height
+        error, and per antenna the RMS of the ECEF position error norm (mm) and of the attitude
+        error angle (arcsec).
+
+    Raises
+    ------
+    TruthMismatch (a ValueError)
+        Product and truth have other pulse times, or a dataset is missing.
+    """
+    import h5py
+
+    from pipeline.report.pulses import product_meta, scan_pulses
+
+    with h5py.File(baseline_path, "r") as f, h5py.File(truth_path, "r") as g:
+        _, bits = product_meta(f)
+        return scan_pulses(f, bits, g, plots=False)["truth"]
+
+
+def format_report(stats: dict) -> str:
+    """Human-readable lines of :func:`compare`'s result."""
+    if "length_rms_mm" not in stats:
+        return f"{stats['valid']} of {stats['pulses']} pulses valid: nothing to compare"
+    s = stats
+    return "\n".join([
+        f"pulses valid            {s['valid']} of {s['pulses']}",
+        f"baseline length error   RMS {s['length_rms_mm']:.4f} mm  (bias {s['length_bias_mm']:+.4f} mm; "
+        f"median sigma {s['length_sigma_median_mm']:.4f} mm; RMS error/sigma {s['length_error_over_sigma_rms']:.2f})",
+        f"roll angle error        RMS {s['roll_rms_arcsec']:.3f} arcsec  (bias {s['roll_bias_arcsec']:+.3f}; "
+        f"median sigma {s['roll_sigma_median_arcsec']:.3f} arcsec; RMS error/sigma {s['roll_error_over_sigma_rms']:.2f})",
+        f"antenna 1 ECEF position RMS {s['antenna1_ecef_rms_mm']:.4f} mm, attitude RMS {s['antenna1_attitude_rms_arcsec']:.1f} arcsec",
+        f"antenna 2 ECEF position RMS {s['antenna2_ecef_rms_mm']:.4f} mm, attitude RMS {s['antenna2_attitude_rms_arcsec']:.1f} arcsec",
+        f"predicted height error  median {s['height_error_median_m']:.4f} m",
+    ])

@@ -77,7 +77,7 @@ def summary(output_dir, truth_path=None) -> dict:
     output_dir : path-like
         The flight's ``output_dir`` (holds ``baseline.h5``).
     truth_path : path-like, optional
-        Simulator truth; adds the accuracy of `pipeline.evaluate.compare` under ``"truth"``.
+        Simulator truth; adds the accuracy of `pipeline.report.accuracy.compare` under ``"truth"``.
 
     Returns
     -------

@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.cli import REPO, snakemake_cmd
-from pipeline.evaluate import compare
+from pipeline.report.accuracy import compare
 from pipeline.sim.flight import load_scenario, merge, simulate
 
 
