@@ -104,9 +104,9 @@ def cmd_run(args) -> int:
     out = flight.output_dir
     if rc != 0:
         return EXIT_INPUT if _input_error_logged(out, t_start) else EXIT_FAILED
-    from pipeline.report import format_summary, summary
+    from pipeline.report import flight_inputs, format_summary, summary
 
-    print(format_summary(summary(out)))  # the DAG's write_report rule wrote the report
+    print(format_summary(summary(**flight_inputs(out))))  # the DAG's write_report rule wrote the report
     print(f"report: {Path(out) / 'report' / 'index.html'}")
     return EXIT_OK
 
@@ -114,11 +114,11 @@ def cmd_run(args) -> int:
 def _report_and_summary(output_dir, truth) -> int:
     """Write the report of a processed flight and print its summary (stdout)."""
     from pipeline.errors import InputError
-    from pipeline.report import format_summary, summary, write_report
+    from pipeline.report import flight_inputs, format_summary, summary, write_report
 
     try:
-        index = write_report(output_dir, truth_path=truth)
-        s = summary(output_dir)
+        index = write_report(Path(output_dir) / "report", **flight_inputs(output_dir), truth=truth)
+        s = summary(**flight_inputs(output_dir))
     except InputError as err:
         print(f"error: the products were written but the report failed: {err}", file=sys.stderr)
         return EXIT_FAILED
@@ -128,10 +128,11 @@ def _report_and_summary(output_dir, truth) -> int:
 
 
 def cmd_report(args) -> int:
-    from pipeline.report import format_summary, summary, write_report
+    from pipeline.report import flight_inputs, format_summary, summary, write_report
 
-    index = write_report(args.output_dir, truth_path=args.truth)  # InputError -> exit 2 in main
-    print(format_summary(summary(args.output_dir)))
+    inputs = flight_inputs(args.output_dir)  # the DAG's layout of output_dir
+    index = write_report(Path(args.output_dir) / "report", **inputs, truth=args.truth)  # InputError -> exit 2
+    print(format_summary(summary(**inputs)))
     print(f"report: {index}")
     return EXIT_OK
 

@@ -11,9 +11,18 @@ import pytest
 
 from pipeline.errors import InputError
 from pipeline.io.h5 import read_h5
-from pipeline.report import FIGURES, TRUTH_FIGURES, summary, write_report
+from pipeline.report import FIGURES, TRUTH_FIGURES, flight_inputs, summary, write_report
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+
+
+def _write(out, truth=None):
+    """The report of a flight's output_dir as the command line writes it (its DAG layout)."""
+    return write_report(out / "report", **flight_inputs(out), truth=truth)
+
+
+def _summary(out, truth=None):
+    return summary(**flight_inputs(out), truth=truth)
 
 
 def _check_figures(index, names):
@@ -39,7 +48,7 @@ def report_copy(small_flight, tmp_path_factory):
 def test_report_with_truth(small_flight, report_copy):
     sim, _ = small_flight
     t0 = time.perf_counter()
-    index = write_report(report_copy, truth_path=sim / "truth.h5")
+    index = _write(report_copy, truth=sim / "truth.h5")
     assert time.perf_counter() - t0 < 10.0
     assert index == report_copy / "report" / "index.html"
     html = _check_figures(index, FIGURES + TRUTH_FIGURES)
@@ -50,17 +59,17 @@ def test_report_with_truth(small_flight, report_copy):
 
 
 def test_report_without_truth_and_deterministic(report_copy):
-    index = write_report(report_copy)
+    index = _write(report_copy)
     html = _check_figures(index, FIGURES)
     for name in TRUTH_FIGURES:
         assert name not in html
-    again = write_report(report_copy).read_text(encoding="utf-8")
+    again = _write(report_copy).read_text(encoding="utf-8")
     assert again == html
 
 
 def test_summary_matches_product(small_flight, report_copy):
     sim, _ = small_flight
-    s = summary(report_copy, truth_path=sim / "truth.h5")
+    s = _summary(report_copy, truth=sim / "truth.h5")
     p = read_h5(report_copy / "baseline.h5")
     v = p["/quality/valid"]
     assert s["pulses"] == v.size and s["valid"] == int(v.sum())
@@ -90,26 +99,51 @@ def test_report_side_without_valid_frames(report_copy, tmp_path):
         for g in ("baseline", "antenna1", "antenna2"):
             for k in f[g]:
                 f[g][k][...] = np.nan
-    index = write_report(out)
+    index = _write(out)
     _check_figures(index, FIGURES)
-    s = summary(out)
+    s = _summary(out)
     assert s["valid"] == 0 and s["sides"]["ant2"]["with_pose"] == 0
     assert s["sides"]["ant2"]["status_counts"]["TOO_FEW_LEDS"] == s["sides"]["ant2"]["frames"]
     # no per-frame tables at all
     shutil.rmtree(out / "work")
-    _check_figures(write_report(out), FIGURES)
-    assert summary(out)["sides"]["ant1"]["available"] is False
+    _check_figures(_write(out), FIGURES)
+    assert _summary(out)["sides"]["ant1"]["available"] is False
 
 
 def test_report_bad_inputs(report_copy, tmp_path):
     with pytest.raises(InputError, match="product not found"):
-        write_report(tmp_path)
+        _write(tmp_path)
     with pytest.raises(InputError, match="truth file not found"):
-        write_report(report_copy, truth_path=tmp_path / "missing.h5")
+        _write(report_copy, truth=tmp_path / "missing.h5")
     with h5py.File(tmp_path / "truth.h5", "w") as f:
         f["pulse/time"] = np.arange(3.0)
     with pytest.raises(InputError, match="cannot compare"):
-        write_report(report_copy, truth_path=tmp_path / "truth.h5")
+        _write(report_copy, truth=tmp_path / "truth.h5")
+
+
+def test_report_reads_only_its_inputs(small_flight, report_copy, tmp_path):
+    """The report reads the files it is given (the rule's inputs), wherever they are: the same
+    report from copies under other names in a folder without the DAG's layout, with the
+    calibration file given; a frames table given but missing is an error."""
+    sim, _ = small_flight
+    ref = _write(report_copy)
+    src = tmp_path / "elsewhere"
+    src.mkdir()
+    given = {"baseline": src / "product.h5", "calibration": src / "cal.yaml",
+             "frames": {s: src / f"{s}_table.h5" for s in ("ant1", "ant2")}}
+    shutil.copy(report_copy / "baseline.h5", given["baseline"])
+    shutil.copy(sim / "raw" / "calibration.yaml", given["calibration"])
+    for s, p in given["frames"].items():
+        shutil.copy(report_copy / "work" / s / "frames.h5", p)
+    index = write_report(tmp_path / "rep", **given)
+    assert index == tmp_path / "rep" / "index.html"
+    for name in FIGURES + ("summary.json", "index.html"):
+        assert (index.parent / name).read_bytes() == (ref.parent / name).read_bytes(), name
+    assert summary(**given) == _summary(report_copy)
+    with pytest.raises(InputError, match="per-frame table not found"):
+        write_report(tmp_path / "rep2", baseline=given["baseline"], frames={"ant1": src / "none.h5"})
+    one = summary(baseline=given["baseline"], frames={"ant2": given["frames"]["ant2"]})
+    assert one["sides"]["ant1"] == {"frames": 0, "available": False} and one["sides"]["ant2"]["available"]
 
 
 def test_report_of_the_demo_flight(tmp_path):
@@ -124,7 +158,7 @@ def test_report_of_the_demo_flight(tmp_path):
     flight = simulate(sc, tmp_path / "sim", output_dir=tmp_path / "out")
     run_dag(flight)
     _check_figures(tmp_path / "out" / "report" / "index.html", FIGURES)
-    index = write_report(tmp_path / "out", truth_path=tmp_path / "sim" / "truth.h5")
+    index = _write(tmp_path / "out", truth=tmp_path / "sim" / "truth.h5")
     _check_figures(index, FIGURES + TRUTH_FIGURES)
 
 
@@ -205,7 +239,7 @@ def test_report_in_small_blocks_is_the_same(small_flight, report_copy, tmp_path,
     import pipeline.report.stats as R
 
     sim, _ = small_flight
-    ref = summary(report_copy, truth_path=sim / "truth.h5")
+    ref = _summary(report_copy, truth=sim / "truth.h5")
     monkeypatch.setattr(R, "block_rows", lambda datasets: 64)
     monkeypatch.setattr(R, "SAMPLE_CAP", 50)
     monkeypatch.setattr(R, "HIST_CAP", 50)
@@ -213,9 +247,9 @@ def test_report_in_small_blocks_is_the_same(small_flight, report_copy, tmp_path,
     monkeypatch.setattr(R, "MAX_POINTS", 100)
     out = tmp_path / "out"
     shutil.copytree(report_copy, out, ignore=shutil.ignore_patterns("report"))
-    index = write_report(out, truth_path=sim / "truth.h5")
+    index = _write(out, truth=sim / "truth.h5")
     _check_figures(index, FIGURES + TRUTH_FIGURES)
-    got = summary(out, truth_path=sim / "truth.h5")
+    got = _summary(out, truth=sim / "truth.h5")
 
     def same(a, b, path=""):
         if isinstance(a, dict):
@@ -235,8 +269,8 @@ def test_report_in_small_blocks_is_the_same(small_flight, report_copy, tmp_path,
         for k in f:
             if isinstance(f[k], h5py.Dataset) and f[k].shape[:1] == perm.shape:
                 f[k][...] = f[k][()][perm]
-    _check_figures(write_report(out, truth_path=sim / "truth.h5"), FIGURES + TRUTH_FIGURES)
-    same(ref, summary(out, truth_path=sim / "truth.h5"))
+    _check_figures(_write(out, truth=sim / "truth.h5"), FIGURES + TRUTH_FIGURES)
+    same(ref, _summary(out, truth=sim / "truth.h5"))
 
 
 def test_report_memory_does_not_grow_with_the_flight(tmp_path, monkeypatch):
@@ -262,7 +296,7 @@ def test_report_memory_does_not_grow_with_the_flight(tmp_path, monkeypatch):
             for k in ("length", "length_sigma", "roll_angle", "roll_angle_sigma", "height_error"):
                 f[f"baseline/{k}"] = 1.0 + 0.01 * np.sin(np.arange(n) * 2 * np.pi / 80) + 1e-3 * rng.normal(size=n)
         tracemalloc.start()
-        s = summary(out)
+        s = _summary(out)
         peaks.append(tracemalloc.get_traced_memory()[1])
         tracemalloc.stop()
         with h5py.File(out / "baseline.h5") as f:
@@ -284,7 +318,7 @@ def test_compare_is_the_reports_accuracy(small_flight, report_copy, tmp_path):
 
     sim, _ = small_flight
     got = compare(report_copy / "baseline.h5", sim / "truth.h5")
-    assert got == summary(report_copy, truth_path=sim / "truth.h5")["truth"]
+    assert got == _summary(report_copy, truth=sim / "truth.h5")["truth"]
     assert alias is compare
     p, t = read_h5(report_copy / "baseline.h5"), read_h5(sim / "truth.h5")
     v = p["/quality/valid"]

@@ -1,12 +1,13 @@
 """Quality report of a processed flight: ``<output_dir>/report/index.html`` with PNG figures.
 
 The report is static (HTML + PNG next to it, no scripts, no network) and is meant for a
-radar engineer deciding whether the baseline of a flight can be used. It reads
+radar engineer deciding whether the baseline of a flight can be used. It reads the files it is
+given (by the rule ``write_report``, or `flight_inputs` for the command line) and no other:
 
-- ``<output_dir>/baseline.h5`` (the product, ICD section 5),
-- ``<output_dir>/work/ant{1,2}/frames.h5`` (per-frame table of each side; optional),
-- the calibration from the product's ``provenance`` root attribute (JSON; falls back to the
-  calibration file named in the flight config inside it),
+- ``baseline.h5`` (the product, ICD section 5),
+- the per-frame table ``frames.h5`` of each side (optional: panels without it say "no data"),
+- the calibration file (optional: else the calibration in the product's ``provenance`` root
+  attribute, or the file named in the flight config inside it),
 - optionally the simulator's ``truth.h5`` (same dataset names as the product).
 
 Figures (file names fixed, see docs/cli.md): `FIGURES` and, with a truth, `TRUTH_FIGURES`.
@@ -24,19 +25,28 @@ import os
 from pathlib import Path
 
 from pipeline.report.figures import FIGURE_TEXT, FIGURES, TRUTH_FIGURES
+from pipeline.report.load import flight_inputs
 from pipeline.report.summary import format_summary, summary
 
-__all__ = ["write_report", "summary", "format_summary", "FIGURES", "TRUTH_FIGURES", "FIGURE_TEXT"]
+__all__ = ["write_report", "summary", "format_summary", "flight_inputs", "FIGURES", "TRUTH_FIGURES",
+           "FIGURE_TEXT"]
 
 
-def write_report(output_dir, truth_path=None) -> Path:
-    """Write ``<output_dir>/report/index.html`` and its figures.
+def write_report(report_dir, *, baseline, frames=None, calibration=None, truth=None) -> Path:
+    """Write ``<report_dir>/index.html``, ``summary.json`` and the figures.
 
     Parameters
     ----------
-    output_dir : path-like
-        A processed flight's ``output_dir`` (``baseline.h5``, ``work/ant*/frames.h5``).
-    truth_path : path-like, optional
+    report_dir : path-like
+        The folder to write (created; a flight's ``<output_dir>/report``).
+    baseline : path-like
+        The product ``baseline.h5``.
+    frames : dict, optional
+        ``{"ant1": path, "ant2": path}`` of the per-frame tables ``frames.h5``; a side left out
+        has no per-frame panels ("no data").
+    calibration : path-like, optional
+        The calibration file; without it, the calibration in the product's provenance.
+    truth : path-like, optional
         Simulator ``truth.h5``: adds the error figures and the accuracy table.
 
     Returns
@@ -47,7 +57,8 @@ def write_report(output_dir, truth_path=None) -> Path:
     Raises
     ------
     pipeline.errors.InputError
-        No or unreadable ``baseline.h5``; truth missing or for other pulses.
+        No or unreadable ``baseline.h5``; a given frames table or truth missing; a truth for
+        other pulses; the report folder a symbolic link.
     """
     from pipeline.errors import InputError
     from pipeline.io.files import write_text
@@ -56,15 +67,14 @@ def write_report(output_dir, truth_path=None) -> Path:
     from pipeline.report.load import load
     from pipeline.report.summary import summary_of
 
-    output_dir = Path(output_dir)
-    ld = load(output_dir, truth_path, plots=True)
+    ld = load(baseline, frames, calibration, truth, plots=True)
     s = summary_of(ld)
-    rep = output_dir / "report"
+    rep = Path(report_dir)
     if rep.is_symlink():  # the figures would be written outside output_dir (pipeline.io.files)
         raise InputError(rep, "report", os.readlink(rep), "the report folder is a symbolic link",
                          "remove the link")
     rep.mkdir(parents=True, exist_ok=True)
-    figs = draw(ld, rep, truth=truth_path is not None)
+    figs = draw(ld, rep, truth=truth is not None)
     write_text(rep / "summary.json", json.dumps(s, indent=2, sort_keys=True, default=float) + "\n")
     index = rep / "index.html"
     write_text(index, page(s, ld, figs))

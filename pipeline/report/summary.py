@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 
 from pipeline.report.accuracy import ARCSEC
@@ -69,15 +67,14 @@ def summary_of(ld: dict) -> dict:
     return s
 
 
-def summary(output_dir, truth_path=None) -> dict:
+def summary(*, baseline, frames=None, calibration=None, truth=None) -> dict:
     """Key numbers of a processed flight (the table at the top of the report).
 
     Parameters
     ----------
-    output_dir : path-like
-        The flight's ``output_dir`` (holds ``baseline.h5``).
-    truth_path : path-like, optional
-        Simulator truth; adds the accuracy of `pipeline.report.accuracy.compare` under ``"truth"``.
+    baseline, frames, calibration, truth
+        As `pipeline.report.write_report` (`pipeline.report.flight_inputs` names them in a
+        flight's ``output_dir``).
 
     Returns
     -------
@@ -85,9 +82,10 @@ def summary(output_dir, truth_path=None) -> dict:
         ``pulses``, ``valid``, ``valid_fraction``, medians of the sigmas over valid pulses
         (``length_sigma_median_mm``, ``roll_sigma_median_arcsec``, ``height_error_median_m``),
         ``flag_counts`` (pulses per flag bit), and per side ``sides[ant]`` (frames, poses,
-        PoseStatus bit counts, chi2 statistics, range residual RMS).
+        PoseStatus bit counts, chi2 statistics, range residual RMS); with a truth, the accuracy
+        of `pipeline.report.accuracy.compare` under ``"truth"``.
     """
-    return summary_of(load(Path(output_dir), truth_path, plots=False))
+    return summary_of(load(baseline, frames, calibration, truth, plots=False))
 
 
 def format_summary(s: dict) -> str:

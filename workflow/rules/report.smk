@@ -3,11 +3,13 @@
 
 
 rule write_report:
+    # every file the report reads, and no other (pipeline.report.write_report is given these;
+    # it reads no trajectories.h5, ranges or logs)
     input:
         baseline=OUT / "baseline.h5",
-        trajectories=OUT / "trajectories.h5",
         ant1=WORK / "ant1" / "frames.h5",
         ant2=WORK / "ant2" / "frames.h5",
+        calibration=INPUTS["calibration"],
     output:
         report(
             directory(OUT / "report"),
