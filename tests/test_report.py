@@ -349,3 +349,91 @@ def test_compare_is_the_reports_accuracy(small_flight, report_copy, tmp_path):
         f["pulse/time"] = t["/pulse/time"] + 1e-3
     with pytest.raises(TruthMismatch, match="different pulse times"):
         compare(report_copy / "baseline.h5", tmp_path / "truth_other.h5")
+
+
+# ----------------------------------------------------------------------------- range residuals
+
+def _range_columns(geo, sol, range_m):
+    """The frames.h5 columns of solved frames that pipeline.report.ranges reads."""
+    return {"range_m": range_m, "range_sigma_m": np.full(range_m.size, geo.sigma_range_m),
+            "q_cam_tgt": sol.R_cam_tgt.as_quat(), "t_cam_tgt": sol.t_cam_tgt,
+            "cov_cam_tgt": sol.cov, "status": sol.status}
+
+
+@pytest.mark.parametrize("lens_mm", [56.2, 12.0])  # the paper's lens; a short one (leverage ~1)
+def test_range_residual_standardised_by_its_own_sigma(lens_mm):
+    """The range residual over its own sigma is N(0, 1) when the sigmas are right, whatever the
+    leverage: sigma_r sqrt(1 - h) with the range in the fit (its square is the fit's chi2, 1 dof),
+    sqrt(sigma_r^2 + j C j^T) with the range left out (the pose the image's alone). LED centres
+    four times better than the calibration states (bright LEDs, centroid_sigma unchanged) read
+    sqrt(mean((1 - h) + h / 16)) < 1, and chi2 reads the same: a true diagnosis."""
+    from dataclasses import replace
+
+    from scipy.spatial.transform import Rotation
+
+    from pipeline.camera import Camera
+    from pipeline.report.ranges import range_residuals
+    from pipeline.resection import PoseStatus, solve_poses
+    from pipeline.studies.montecarlo import default_geometry, simulate
+
+    geo = default_geometry()
+    f = lens_mm / 0.0074
+    geo = replace(geo, camera=Camera(1600, 1200, f, f, 874.32, 618.73, np.zeros(5)))
+    n = 4000
+    rng = np.random.default_rng(2)
+    cal = type("Cal", (), {"laser": geo.laser, "reflector": geo.reflector})
+
+    def solve(uv, r):  # the true pose as the prior: the image alone has several P3P roots
+        prior = (Rotation.concatenate([geo.R_cam_tgt] * n), np.tile(geo.t_cam_tgt, (n, 1)))
+        return solve_poses(geo.camera, geo.laser, geo.reflector, geo.leds_tgt, uv, r, prior=prior,
+                           sigma_px=geo.sigma_px, sigma_range_m=geo.sigma_range_m, n_threads=1)
+
+    for k in (1.0, 0.25):  # true centroid noise / stated centroid_sigma
+        uv, r = simulate(replace(geo, sigma_px=k * geo.sigma_px), n, rng)
+        sol = solve(uv, r)
+        ok = sol.valid & (sol.dof == 1)
+        rb = range_residuals(_range_columns(geo, sol, r), ok, cal)
+        assert rb.used.all() and rb.sel.sum() > 0.99 * n
+        h = rb.leverage
+        assert np.all((h > 0) & (h < 1))
+        # one degree of freedom: the squared standardised residual is the fit's chi2
+        np.testing.assert_allclose(rb.z ** 2, sol.chi2[rb.sel], rtol=1e-5, atol=1e-9)
+        zrms = float(np.sqrt(np.mean(rb.z ** 2)))
+        expect = float(np.sqrt(np.mean((1 - h) + k * k * h)))
+        assert zrms == pytest.approx(expect, rel=0.06), (lens_mm, k, zrms, expect)
+        if k == 1.0:
+            assert 0.94 < zrms < 1.06
+        else:
+            assert zrms < 0.75
+    # a range left out of the fit (as an outlier is): the innovation against the image's pose
+    uv, r = simulate(geo, n, rng)
+    sol = solve(uv, np.full(n, np.nan))
+    c = _range_columns(geo, sol, r)
+    c["status"] = sol.status | np.uint8(PoseStatus.RANGE_OUTLIER)
+    rb = range_residuals(c, sol.valid, cal)
+    assert not rb.used.any() and rb.sel.sum() > 0.99 * n
+    assert float(np.sqrt(np.mean(rb.z ** 2))) == pytest.approx(1.0, abs=0.06)
+
+
+def test_range_residual_squared_is_the_chi2_on_the_small_flight(small_flight, report_copy):
+    """Through the DAG: the report's standardised range residual of every frame with the range
+    in its fit squares to the frame's chi2, so the summary's RMS is sqrt(mean chi2)."""
+    import h5py as _h5
+
+    from pipeline.io.config import load_calibration
+    from pipeline.report.frames import _frame_ok
+    from pipeline.report.ranges import range_residuals
+
+    sim, _ = small_flight
+    cal = load_calibration(sim / "raw" / "calibration.yaml")
+    s = _summary(report_copy)
+    for side in ("ant1", "ant2"):
+        with _h5.File(report_copy / "work" / side / "frames.h5") as f:
+            c = {k: f[k][()] for k in f if isinstance(f[k], _h5.Dataset)}
+        ok = _frame_ok(c, c["t_gps_s"].size)
+        rb = range_residuals(c, ok, cal[side])
+        dof1 = (c["dof"] == 1)[rb.sel]
+        assert dof1.sum() > 100 and np.array_equal(dof1, rb.used)
+        np.testing.assert_allclose(rb.z[rb.used] ** 2, c["chi2"][rb.sel][rb.used], rtol=1e-5, atol=1e-9)
+        rms = s["sides"][side]["range_residual_standardised_rms"]
+        assert rms == pytest.approx(np.sqrt(np.mean(c["chi2"][rb.sel][rb.used])), rel=1e-6)

@@ -213,6 +213,7 @@ def _fig_leds(c: Ctx, plt):
 
 
 def _fig_range(c: Ctx, plt):
+    """Range residuals standardised by their own sigma (`pipeline.report.ranges`)."""
     fig, axs = plt.subplots(2, 2, figsize=(11, 7),
                             gridspec_kw={"width_ratios": [2, 1]})
     for i, side in enumerate(SIDES):
@@ -225,33 +226,37 @@ def _fig_range(c: Ctx, plt):
             continue
         S = Fr["series"]
         ax = axs[i, 0]
-        ax.plot(*S["res_used"].xy(c.t0), ".", ms=3, color="C0", label="range used")
+        ax.plot(*S["z_used"].xy(c.t0), ".", ms=3, color="C0", label="range used: r / (σ √(1 - h))")
         if rr["not_used"]:
-            ax.plot(*S["res_not_used"].xy(c.t0), "x", ms=4, color="C3", label="range not used (outlier)")
-        s0 = 1e3 * rr["sig"].value()
+            ax.plot(*S["z_not_used"].xy(c.t0), "x", ms=4, color="C3",
+                    label="range not used (outlier): r / √(σ² + j C jᵀ)")
         for m, ls in ((1, "--"), (3, ":")):
-            ax.axhline(m * s0, color="k", ls=ls, lw=0.7)
-            ax.axhline(-m * s0, color="k", ls=ls, lw=0.7, label=f"±{m}σ LRF")
-        ax.set_ylabel(f"{side} range residual [mm]")
-        ax.set_title(f"{side}: measured range - range predicted from the solved pose", fontsize=9)
+            ax.axhline(m, color="k", ls=ls, lw=0.7)
+            ax.axhline(-m, color="k", ls=ls, lw=0.7, label=f"±{m}")
+        ax.set_ylabel(f"{side} standardised range residual")
+        h = rr["leverage"].value()
+        ax.set_title(f"{side}: (measured - predicted range) / its own σ\nranges used: RMS residual "
+                     f"{1e3 * rr['res_used'].rms:.4f} mm, σ LRF {1e3 * rr['sig'].value():.4f} mm, "
+                     f"median leverage h {h:.4f}", fontsize=9)
         ax.legend(fontsize=7, loc="upper right")
         ax.grid(alpha=0.3)
         ax = axs[i, 1]
         z, zs = rr["z"], rr["z_sample"]
         if z.n:
-            # histogram of a sample (all values up to stats.HIST_CAP); mean and std are exact
+            # histogram of a sample (all values up to stats.HIST_CAP); mean, std and RMS are exact
             x = zs.sample()
             lim = max(4.0, float(np.quantile(np.abs(x), 0.995)))
             ax.hist(np.clip(x, -lim, lim), bins=40, range=(-lim, lim), density=True, color="C0", alpha=0.6)
             g = np.linspace(-lim, lim, 200)
             ax.plot(g, np.exp(-g * g / 2) / np.sqrt(2 * np.pi), "k", lw=1, label="N(0, 1)")
-            ax.set_title(f"standardised residual: mean {z.mean:+.2f}, std {z.std:.2f}", fontsize=9)
+            ax.set_title(f"ranges used: mean {z.mean:+.2f}, std {z.std:.2f}\n"
+                         f"RMS {z.rms:.2f} (= √ mean chi2 of these frames)", fontsize=9)
             ax.legend(fontsize=7)
         else:
             _no_data(ax, "no range used")
-        ax.set_xlabel("residual / sqrt(σ² - J C Jᵀ)")
+        ax.set_xlabel("residual / (σ √(1 - h)),  h = j C jᵀ / σ²")
     axs[1, 0].set_xlabel(c.xlabel)
-    _layout(fig, hspace=0.3)
+    _layout(fig, hspace=0.45, top=0.92)
     return fig
 
 
@@ -328,9 +333,14 @@ FIGURE_TEXT = {
                         "searches, saturated spots per frame."),
     "range_residuals.png": ("Laser range residuals",
                             "Measured range minus the range predicted from the solved pose and the "
-                            "calibration (ICD section 2); dashed ±1σ, dotted ±3σ of the LRF. The fit absorbs most "
-                            "of the range noise (the range fixes the depth), so the histogram shows the "
-                            "residual standardised by its own post-fit sigma sqrt(σ² - J C Jᵀ)."),
+                            "calibration (ICD section 2), divided by the residual's own sigma: "
+                            "σ √(1 - h) for a range used in the fit, h = j C jᵀ / σ² its leverage (the "
+                            "fit absorbs that fraction of the range noise: h near 1 when the range fixes "
+                            "the depth), and √(σ² + j C jᵀ) for a range rejected as an outlier (the pose "
+                            "is then the image's alone); dashed ±1, dotted ±3. With the range used the "
+                            "fit has one degree of freedom and the squared standardised residual is the "
+                            "pose chi2: RMS below 1 means pessimistic a priori sigmas (bright LEDs "
+                            "centre better than the calibration's centroid_sigma), above 1 optimistic."),
     "truth_errors.png": ("Errors against the truth",
                          "Product minus simulator truth for length, roll and both antenna ECEF positions."),
     "truth_normalized.png": ("Error / sigma",

@@ -61,7 +61,10 @@ def scan_frames(path: Path, cal, P: dict, plots: bool) -> dict | None:
               "saturated": 0, "n_leds": int(D["peak_dn"].shape[1]) if "peak_dn" in D else 0,
               "rr": None}
         if with_range:
-            rr = {"n": 0, "res_used": stats.Moments(), "z": stats.Moments(centred=True), "z_sample": stats.Median(stats.HIST_CAP),
+            # residuals of the ranges used in the fit: in m, standardised (moments and a sample
+            # for the histogram), their leverage; the LRF sigma; the count of ranges not used
+            rr = {"n": 0, "res_used": stats.Moments(), "z": stats.Moments(centred=True),
+                  "z_sample": stats.Median(stats.HIST_CAP), "leverage": stats.Median(stats.HIST_CAP),
                   "sig": stats.Median(stats.HIST_CAP), "not_used": 0}
         # time order (chain_frames writes the table sorted by time) and span
         lo, hi, ordered, prev = np.inf, -np.inf, True, -np.inf
@@ -76,7 +79,7 @@ def scan_frames(path: Path, cal, P: dict, plots: bool) -> dict | None:
         if plots:
             bins = stats.Bins(n, lo, hi)
             S = Fr["series"] = {k: stats.Series(bins) for k in ("chi2_1", "chi2_0", "rejected", "full", "saturated",
-                                                           "res_used", "res_not_used")}
+                                                           "z_used", "z_not_used")}
             for k in range(Fr["n_leds"]):
                 S[f"peak{k}"], S[f"size{k}"] = stats.Series(bins), stats.Series(bins)
             t0, edges = P["t0"], P["flag_edges"]
@@ -104,13 +107,14 @@ def scan_frames(path: Path, cal, P: dict, plots: bool) -> dict | None:
                 Fr["saturated"] += int(np.sum(c["saturated"]))
             rb = range_residuals(c, ok, cal) if with_range else None
             if rb is not None:
-                sel, res, sig, used, z = rb
-                rr["n"] += res.size
-                rr["res_used"].add(res[used])
-                zf = z[np.isfinite(z)]
+                used = rb.used
+                rr["n"] += rb.res.size
+                rr["res_used"].add(rb.res[used])
+                zf = rb.z[used & np.isfinite(rb.z)]
                 rr["z"].add(zf)
                 rr["z_sample"].add(zf)
-                rr["sig"].add(sig)
+                rr["leverage"].add(rb.leverage[used])
+                rr["sig"].add(rb.sigma)
                 rr["not_used"] += int(np.count_nonzero(~used))
             if not plots:
                 continue
@@ -132,9 +136,9 @@ def scan_frames(path: Path, cal, P: dict, plots: bool) -> dict | None:
             if "saturated" in c:
                 S["saturated"].add(t, c["saturated"].sum(axis=1), ix)
             if rb is not None:
-                for key, u in (("res_used", used), ("res_not_used", ~used)):
+                for key, u in (("z_used", rb.used), ("z_not_used", ~rb.used)):
                     y = np.full(t.size, np.nan)
-                    y[np.flatnonzero(sel)[u]] = 1e3 * res[u]
+                    y[np.flatnonzero(rb.sel)[u]] = rb.z[u]
                     S[key].add(t, y, ix)
             kk = np.searchsorted(edges, t[~ok] - t0, side="right") - 1
             no_pose[kk[(kk >= 0) & (kk < nbf)]] = 1.0

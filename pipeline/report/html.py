@@ -97,7 +97,7 @@ def page(s: dict, ld: dict, figs: list[tuple[str, str, str]]) -> str:
             ("chi2_dof1_frames", "frames with dof 1"), ("chi2_median", "median chi2 (dof 1; chi2(1): 0.455)"),
             ("chi2_frac_above_95", "fraction chi2 > 3.84 (expect 0.05)"),
             ("range_residual_rms_mm", "range residual RMS [mm] (range used)"),
-            ("range_residual_standardised_rms", "standardised range residual RMS (expect 1)"),
+            ("range_residual_standardised_rms", "standardised range residual RMS (expect 1; = √ mean chi2)"),
             ("range_frames_not_used", "frames with a range not used"),
             ("full_searches", "full-frame searches"), ("rejected_spots", "spots rejected"),
             ("saturated_leds", "saturated LED spots"), ("peak_dn_median", "median spot peak [DN]"),
