@@ -437,3 +437,34 @@ def test_range_residual_squared_is_the_chi2_on_the_small_flight(small_flight, re
         np.testing.assert_allclose(rb.z[rb.used] ** 2, c["chi2"][rb.sel][rb.used], rtol=1e-5, atol=1e-9)
         rms = s["sides"][side]["range_residual_standardised_rms"]
         assert rms == pytest.approx(np.sqrt(np.mean(c["chi2"][rb.sel][rb.used])), rel=1e-6)
+
+
+def test_snakemake_report_has_one_caption_per_figure(small_flight, tmp_path):
+    """`snakemake --report` of a processed flight: every figure of the rule write_report with its
+    own caption (its title and text in index.html), rendered without a docutils complaint."""
+    import json
+    import re
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from pipeline.cli import REPO
+    from pipeline.report import FIGURE_TEXT
+
+    sim, _ = small_flight
+    out = tmp_path / "smk_report.html"
+    exe = Path(sys.executable).with_name("snakemake")
+    proc = subprocess.run([str(exe), "--snakefile", str(REPO / "Snakefile"), "--directory", str(REPO),
+                           "--configfile", str(sim / "flight.yaml"), "--report", str(out)],
+                          cwd=REPO, capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr[-4000:]
+    page = out.read_text(encoding="utf-8")
+    found = {m.group(1): json.loads(f'"{m.group(2)}"') for m in re.finditer(
+        r'"filename": "(\w+\.png)", "labels": [^,]*, "size": "[^"]*", "caption": "((?:[^"\\]|\\.)*)"', page)}
+    assert set(FIGURES) <= found.keys(), sorted(found)
+    for name in FIGURES:
+        title, text = FIGURE_TEXT[name]
+        cap = found[name]
+        assert f"<strong>{title}</strong>" in cap and text[:60] in cap, (name, cap)
+        assert "System Message" not in cap, cap
+    assert len({found[n] for n in FIGURES}) == len(FIGURES)

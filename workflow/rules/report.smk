@@ -1,5 +1,8 @@
 # The QC report of every run (docs/cli.md): <output_dir>/report/index.html with PNG figures.
-# The figures also enter `snakemake --configfile FLIGHT.yaml --report report.html`.
+# The figures also enter `snakemake --configfile FLIGHT.yaml --report report.html`, each with its
+# own caption: workflow/report/figure.rst picks the figure's title and text (the ones of
+# index.html, pipeline.report.FIGURE_TEXT) by the pattern's wildcard {name}.
+from pipeline.report import FIGURE_TEXT
 
 
 rule write_report:
@@ -19,6 +22,8 @@ rule write_report:
         ),
     params:
         plan=PLAN.as_params(),
+        # for the captions of `snakemake --report` only (the figure's name without .png)
+        captions={name[: -len(".png")]: list(text) for name, text in FIGURE_TEXT.items()},
     log:
         OUT / "logs" / "write_report.log",
     benchmark:
