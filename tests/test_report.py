@@ -421,7 +421,7 @@ def test_range_residual_squared_is_the_chi2_on_the_small_flight(small_flight, re
     import h5py as _h5
 
     from pipeline.io.config import load_calibration
-    from pipeline.report.frames import _frame_ok
+    from pipeline.report.frames import frame_ok
     from pipeline.report.ranges import range_residuals
 
     sim, _ = small_flight
@@ -430,7 +430,7 @@ def test_range_residual_squared_is_the_chi2_on_the_small_flight(small_flight, re
     for side in ("ant1", "ant2"):
         with _h5.File(report_copy / "work" / side / "frames.h5") as f:
             c = {k: f[k][()] for k in f if isinstance(f[k], _h5.Dataset)}
-        ok = _frame_ok(c, c["t_gps_s"].size)
+        ok = frame_ok(c, c["t_gps_s"].size)
         rb = range_residuals(c, ok, cal[side])
         dof1 = (c["dof"] == 1)[rb.sel]
         assert dof1.sum() > 100 and np.array_equal(dof1, rb.used)

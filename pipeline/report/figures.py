@@ -96,7 +96,7 @@ def _fig_height(c: Ctx, plt):
     ax.plot(*c.P["series"]["h"].xy(c.t0), lw=0.8, color="C2")
     fc = c.ld["flight_config"].get("radar", {})
     geo = ", ".join(f"{k} {fc[k]:g}" for k in ("wavelength", "look_angle", "slant_range") if k in fc)
-    ax.set_title(f"predicted height error from the baseline uncertainty, paper eqs (9), (10), RSS"
+    ax.set_title("predicted height error from the baseline uncertainty, paper eqs (9), (10), RSS"
                  + (f"  [{geo}]" if geo else ""), fontsize=10)
     ax.set_ylabel("height error [m]")
     ax.set_xlabel(c.xlabel)

@@ -29,7 +29,8 @@ def _frame_values(c: dict, ok) -> dict:
     return out
 
 
-def _frame_ok(c: dict, n: int):
+def frame_ok(c: dict, n: int):
+    """The rows of a block of frames.h5 columns ``c`` (n rows) with a pose."""
     from pipeline.resection import UNUSABLE
 
     if "ok" in c:
@@ -88,7 +89,7 @@ def scan_frames(path: Path, cal, P: dict, plots: bool) -> dict | None:
         for a, b in stats.blocks(n, rows):
             t = T[a:b]
             c = {k: ds[a:b] for k, ds in D.items()}
-            ok = _frame_ok(c, t.size)
+            ok = frame_ok(c, t.size)
             Fr["with_pose"] += int(np.count_nonzero(ok))
             if Fr["status"] is not None:
                 for bit in bits:
@@ -147,7 +148,7 @@ def scan_frames(path: Path, cal, P: dict, plots: bool) -> dict | None:
             need = set(keys) | ({"dof", "ok", "status"} if "chi2" in keys else set())
             for a, b in stats.blocks(n, rows):
                 c = {k: D[k][a:b] for k in D if k in need}
-                yield _frame_values(c, _frame_ok(c, b - a))
+                yield _frame_values(c, frame_ok(c, b - a))
 
         stats.refine_pass(Fr["med"], frame_values)
 

@@ -614,7 +614,8 @@ def run(smk, stage: str) -> None:
         elif stage == "write_report":
             from pipeline.report import write_report
 
-            write_report(smk.output[0], baseline=smk.input["baseline"], frames={s: smk.input[s] for s in ("ant1", "ant2")}, calibration=smk.input["calibration"])
+            write_report(smk.output[0], baseline=smk.input["baseline"], calibration=smk.input["calibration"],
+                         frames={s: smk.input[s] for s in ("ant1", "ant2")})
         else:
             raise ValueError(f"stage: unknown {stage!r}")
     except InputError as err:
