@@ -258,7 +258,8 @@ def test_report_in_small_blocks_is_the_same(small_flight, report_copy, tmp_path,
                 same(a[k], b[k], f"{path}/{k}")
         elif isinstance(a, float):
             exact = "median" in path or path.endswith(("_hz", "_gps_s"))
-            assert b == (a if exact else pytest.approx(a, rel=1e-12, nan_ok=True)) or (np.isnan(a) and np.isnan(b)), path
+            ok = b == (a if exact else pytest.approx(a, rel=1e-12, nan_ok=True))
+            assert ok or (np.isnan(a) and np.isnan(b)), path
         else:
             assert a == b, path
 

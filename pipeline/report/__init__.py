@@ -6,8 +6,8 @@ given (by the rule ``write_report``, or `flight_inputs` for the command line) an
 
 - ``baseline.h5`` (the product, ICD section 5),
 - the per-frame table ``frames.h5`` of each side (optional: panels without it say "no data"),
-- the calibration file (optional: else the calibration in the product's ``provenance`` root
-  attribute, or the file named in the flight config inside it),
+- the calibration (optional: a file, or as read, the run context's in the DAG; else the one in
+  the product's ``provenance`` root attribute, or the file named in the flight config inside it),
 - optionally the simulator's ``truth.h5`` (same dataset names as the product).
 
 Figures (file names fixed, see docs/cli.md): `FIGURES` and, with a truth, `TRUTH_FIGURES`.
@@ -44,8 +44,10 @@ def write_report(report_dir, *, baseline, frames=None, calibration=None, truth=N
     frames : dict, optional
         ``{"ant1": path, "ant2": path}`` of the per-frame tables ``frames.h5``; a side left out
         has no per-frame panels ("no data").
-    calibration : path-like, optional
-        The calibration file; without it, the calibration in the product's provenance.
+    calibration : path-like or dict, optional
+        The calibration file, or the calibration read (``{"ant1": SideCalibration, ...}``, as
+        `pipeline.io.config.load_calibration` returns it: the DAG gives the run context's);
+        without it, the calibration in the product's provenance.
     truth : path-like, optional
         Simulator ``truth.h5``: adds the error figures and the accuracy table.
 

@@ -166,8 +166,9 @@ def format_report(stats: dict) -> str:
         f"baseline length error   RMS {s['length_rms_mm']:.4f} mm  (bias {s['length_bias_mm']:+.4f} mm; "
         f"median sigma {s['length_sigma_median_mm']:.4f} mm; RMS error/sigma {s['length_error_over_sigma_rms']:.2f})",
         f"roll angle error        RMS {s['roll_rms_arcsec']:.3f} arcsec  (bias {s['roll_bias_arcsec']:+.3f}; "
-        f"median sigma {s['roll_sigma_median_arcsec']:.3f} arcsec; RMS error/sigma {s['roll_error_over_sigma_rms']:.2f})",
-        f"antenna 1 ECEF position RMS {s['antenna1_ecef_rms_mm']:.4f} mm, attitude RMS {s['antenna1_attitude_rms_arcsec']:.1f} arcsec",
-        f"antenna 2 ECEF position RMS {s['antenna2_ecef_rms_mm']:.4f} mm, attitude RMS {s['antenna2_attitude_rms_arcsec']:.1f} arcsec",
+        f"median sigma {s['roll_sigma_median_arcsec']:.3f} arcsec; "
+        f"RMS error/sigma {s['roll_error_over_sigma_rms']:.2f})",
+        *(f"antenna {k} ECEF position RMS {s[f'antenna{k}_ecef_rms_mm']:.4f} mm, "
+          f"attitude RMS {s[f'antenna{k}_attitude_rms_arcsec']:.1f} arcsec" for k in (1, 2)),
         f"predicted height error  median {s['height_error_median_m']:.4f} m",
     ])

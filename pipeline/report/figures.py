@@ -56,7 +56,8 @@ class Ctx:
         self.ld, self.outdir = ld, outdir
         self.P = ld["P"]
         self.t0 = self.P["t0"]
-        self.xlabel = f"time since first pulse [s]  (t0 = {self.t0:.6f} s of GPS week {ld['attrs'].get('gps_week', '?')})"
+        week = ld["attrs"].get("gps_week", "?")
+        self.xlabel = f"time since first pulse [s]  (t0 = {self.t0:.6f} s of GPS week {week})"
 
 
 def _fig_baseline(c: Ctx, plt):

@@ -62,8 +62,8 @@ def page(s: dict, ld: dict, figs: list[tuple[str, str, str]]) -> str:
     span = (f"{s['t_first_gps_s']:.6f} to {s['t_last_gps_s']:.6f} s of GPS week {s['gps_week']} "
             f"({_utc_of(s['t_first_gps_s'], s['gps_week'], leap)} to "
             f"{_utc_of(s['t_last_gps_s'], s['gps_week'], leap)} UTC)")
-    h = [f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>Baseline report {html.escape(s['flight_id'])}</title>"
-         f"<style>{_CSS}</style></head><body>",
+    h = [f"<!DOCTYPE html><html><head><meta charset='utf-8'>"
+         f"<title>Baseline report {html.escape(s['flight_id'])}</title><style>{_CSS}</style></head><body>",
          f"<h1>Dynamic baseline report: flight {html.escape(s['flight_id'])}</h1>",
          f"<p>product version {_fmt(s['product_version'])}, software {_fmt(s['software_version'])}; "
          f"pulses {span}</p>", "<h2>Summary</h2>"]

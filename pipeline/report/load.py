@@ -7,6 +7,7 @@ command line): nothing here looks for a file.
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 
 from pipeline.report.accuracy import TruthMismatch
@@ -47,7 +48,8 @@ def load(baseline, frames=None, calibration=None, truth=None, plots=True) -> dic
 
     baseline : path of ``baseline.h5``
     frames : {side: path of its ``frames.h5``}; a side not in it (or None) has no per-frame data
-    calibration : path of the calibration file, or None: the one in the product's provenance
+    calibration : path of the calibration file, or the calibration read ({side: SideCalibration},
+        as `pipeline.io.config.load_calibration` returns it), or None: the product's provenance
     truth : path of the simulator's ``truth.h5``, or None
     """
     import h5py
@@ -80,10 +82,12 @@ def load(baseline, frames=None, calibration=None, truth=None, plots=True) -> dic
             prov = json.loads(attrs.get("provenance", "{}"))
         except json.JSONDecodeError:
             prov = {}
-        if calibration is not None:
+        if isinstance(calibration, (str, os.PathLike)):
             from pipeline.io.config import load_calibration
 
             calib, calib_err = load_calibration(Path(calibration)), None
+        elif calibration is not None:  # already read (the run context's)
+            calib, calib_err = calibration, None
         else:
             calib, calib_err = calibration_of(prov) if prov else (None, "no provenance attribute")
         g = None

@@ -7,21 +7,22 @@ from pipeline.report import FIGURE_TEXT
 
 rule write_report:
     # every file the report reads, and no other (pipeline.report.write_report is given these;
-    # it reads no trajectories.h5, ranges or logs)
+    # it reads no trajectories.h5, ranges or logs); the calibration is the run context's
     input:
         baseline=OUT / "baseline.h5",
         ant1=WORK / "ant1" / "frames.h5",
         ant2=WORK / "ant2" / "frames.h5",
-        calibration=INPUTS["calibration"],
     output:
-        report(
+        report=report(
             directory(OUT / "report"),
             patterns=["{name}.png"],
             caption="../report/figure.rst",
             category="Quality control",
         ),
     params:
-        plan=PLAN.as_params(),
+        run_json=RUN_JSON,
+        uses=uses("write_report"),
+        code=code_of("write_report"),
         # for the captions of `snakemake --report` only (the figure's name without .png)
         captions={name[: -len(".png")]: list(text) for name, text in FIGURE_TEXT.items()},
     log:
