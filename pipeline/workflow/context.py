@@ -209,8 +209,8 @@ def rule_settings(ctx: RunContext, rule: str, side: str | None = None, index: in
         return {"topics": topics, "calibration": cal}
     if rule == "write_products":
         return {"flight": ctx.flight_raw, "calibration": ctx.calibration_raw}
-    if rule == "write_report":
-        return {"flight_id": fl.flight_id}
+    if rule == "write_report":  # the calibration: the range residuals (laser, reflector)
+        return {"flight_id": fl.flight_id, "calibration": ctx.calibration_raw}
     raise ValueError(f"rule_settings: unknown rule {rule!r}")
 
 

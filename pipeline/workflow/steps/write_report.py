@@ -3,10 +3,9 @@ figures (docs/cli.md)."""
 
 from __future__ import annotations
 
-from pathlib import Path
-
 
 def run(ctx, inputs, outputs, wildcards) -> None:
     from pipeline.report import write_report
 
-    write_report(Path(outputs.report).parent)
+    write_report(outputs.report, baseline=inputs.baseline, calibration=ctx.calibration,
+                 frames={side: inputs[side] for side in ("ant1", "ant2")})
