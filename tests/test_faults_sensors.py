@@ -320,11 +320,14 @@ def test_interrupted_or_failed_rerun_keeps_the_last_good_products(sbase, tmp_pat
         assert (staging / p).stat().st_ino == (out / p).stat().st_ino
     # 1. an error inside the job that writes the products: a damaged intermediate it reads
     frames = out / "work" / "ant1" / "frames.h5"
-    frames.write_bytes(frames.read_bytes()[:2000])
+    intact = frames.read_bytes()
+    frames.write_bytes(intact[:2000])
     proc = run(good, out)
     text = proc.stdout + proc.stderr
     assert proc.returncode != 0 and "Error in rule write_products" in text, text[-3000:]
     assert {p: _sha(out / p) for p in PRODUCTS} == before
+    # the intermediate mended (a changed max_gap_s reruns only the products: docs/processing.md)
+    frames.write_bytes(intact)
     # 2. a changed setting, the rerun killed while the new products are written
     changed = sbase.variant(tmp_path / "b", out, processing={"max_gap_s": 0.06})
     cmd = snakemake_cmd(changed, 2, [str(out / p) for p in PRODUCTS])

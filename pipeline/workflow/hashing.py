@@ -10,7 +10,7 @@ import logging
 import time
 from pathlib import Path
 
-from pipeline.io.bags import ChunkCrcCheck
+from pipeline.io.mcap import ChunkCrcCheck  # not the bag facade: a hashing job needs no rosbags (start-up)
 from pipeline.io.files import write_text
 
 log = logging.getLogger("pipeline")
