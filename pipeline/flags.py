@@ -28,6 +28,10 @@ class Flag(enum.IntFlag):
     ANT2_SATURATED = 1 << 15
     ANT1_REPEATED_FRAMES = 1 << 16  # an antenna-1 frame next to this time repeated the previous picture
     ANT2_REPEATED_FRAMES = 1 << 17
+    ANT1_BRIDGED = 1 << 18          # no antenna-1 frame within max_gap_s: bridged by the motion model (pipeline.smoother)
+    ANT2_BRIDGED = 1 << 19
+    ANT1_PER_FRAME = 1 << 20        # antenna-1 motion model not fitted: per-frame interpolation (fallback)
+    ANT2_PER_FRAME = 1 << 21
 
 
 INVALIDATING = (Flag.ANT1_NO_MEASUREMENT | Flag.ANT2_NO_MEASUREMENT | Flag.POS_NO_DATA | Flag.OUTSIDE_MEASURED_SPAN
@@ -35,8 +39,8 @@ INVALIDATING = (Flag.ANT1_NO_MEASUREMENT | Flag.ANT2_NO_MEASUREMENT | Flag.POS_N
                 | Flag.ANT1_RANGE_INCONSISTENT | Flag.ANT2_RANGE_INCONSISTENT)
 
 DESCRIPTIONS = {
-    Flag.ANT1_NO_MEASUREMENT: "invalid: no antenna-1 pose within processing.max_gap_s of this time",
-    Flag.ANT2_NO_MEASUREMENT: "invalid: no antenna-2 pose within processing.max_gap_s of this time",
+    Flag.ANT1_NO_MEASUREMENT: "invalid: no antenna-1 pose within processing.max_gap_s of this time (processing.estimator: per_frame); with the smoother: antenna 1's predicted share of the length or roll sigma, or of both sides' sigma, exceeds processing.max_length_sigma_m or max_roll_sigma_rad",
+    Flag.ANT2_NO_MEASUREMENT: "invalid: no antenna-2 pose within processing.max_gap_s of this time (processing.estimator: per_frame); with the smoother: antenna 2's predicted share of the length or roll sigma, or of both sides' sigma, exceeds processing.max_length_sigma_m or max_roll_sigma_rad",
     Flag.POS_NO_DATA: "invalid: time outside the SBET span or in an SBET gap > processing.pos_max_gap_s",
     Flag.OUTSIDE_MEASURED_SPAN: "invalid: time outside the span measured by the cameras",
     Flag.ANT1_NO_TRAJECTORY: "invalid: measured, but the antenna-1 orbit of trajectories.h5 has no 4 finite rows around this time for its Hermite interpolation (within about one POS interval of the ends of the measured span or of a gap)",
@@ -53,6 +57,10 @@ DESCRIPTIONS = {
     Flag.ANT2_SATURATED: "info: a neighbouring antenna-2 frame had saturated LED spots (their centre sigma inflated, pipeline.measure.SATURATED_SIGMA_FACTOR)",
     Flag.ANT1_REPEATED_FRAMES: "info: an antenna-1 frame next to this time was the previous picture sent again (frozen camera or frame grabber; the frame has no pose); invalid as well when the gap exceeds processing.max_gap_s (bit 0)",
     Flag.ANT2_REPEATED_FRAMES: "info: an antenna-2 frame next to this time was the previous picture sent again (frozen camera or frame grabber; the frame has no pose); invalid as well when the gap exceeds processing.max_gap_s (bit 1)",
+    Flag.ANT1_BRIDGED: "info: the antenna-1 frames around this time are more than processing.max_gap_s apart; the pose is the motion model's estimate across the gap (processing.estimator: smoother), valid only where the predicted length and roll sigmas are within processing.max_length_sigma_m and max_roll_sigma_rad (else bit 0)",
+    Flag.ANT2_BRIDGED: "info: the antenna-2 frames around this time are more than processing.max_gap_s apart; the pose is the motion model's estimate across the gap (processing.estimator: smoother), valid only where the predicted length and roll sigmas are within processing.max_length_sigma_m and max_roll_sigma_rad (else bit 1)",
+    Flag.ANT1_PER_FRAME: "info: no motion model could be fitted to the antenna-1 frames (too few usable frames): this side is interpolated per frame as with processing.estimator: per_frame (its log says why)",
+    Flag.ANT2_PER_FRAME: "info: no motion model could be fitted to the antenna-2 frames (too few usable frames): this side is interpolated per frame as with processing.estimator: per_frame (its log says why)",
 }
 
 

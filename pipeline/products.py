@@ -72,6 +72,10 @@ class Sampled:
     near_saturated: np.ndarray
     near_repeated: np.ndarray | None = None      # a repeated picture between the bracketing frames
     near_inconsistent: np.ndarray | None = None  # a frame whose laser disagreed with its images
+    # continuous-time estimate (pipeline.smoother): no frame within max_gap_s, the pose bridged
+    # across by the motion model; fallback: the side's motion model could not be fitted
+    bridged: np.ndarray | None = None
+    fallback: bool = False
 
 
 class TrackSampler:
@@ -96,46 +100,59 @@ class TrackSampler:
             q = np.full(tq.shape + (4,), np.nan)
         c12 = (self.it.propagate_cov(tq, self.cov12) if track.t_gps_s.size
                else np.full((tq.size, 12), np.nan))
-        n = track.t_gps_s.size
-        # the two frames bracketing each query (clipped at the ends)
-        j = np.searchsorted(track.t_gps_s, tq)
-        ja, jb = np.clip(j - 1, 0, max(n - 1, 0)), np.clip(j, 0, max(n - 1, 0))
+        f = self.frame_flags(tq, inside)
+        return Sampled(p, q, c12[:, :9].reshape(-1, 3, 3), c12[:, 9:], inside, **f)
 
-        def near(mask_t):
-            """True where a flagged frame is among the two frames bracketing the query."""
-            if mask_t.size == 0:
-                return np.zeros(tq.shape, bool)
-            return (mask_t[ja] | mask_t[jb]) & inside
+    def frame_flags(self, t_query, inside) -> dict:
+        """:func:`frame_flags` of this side's track."""
+        return frame_flags(self.track, t_query, inside)
 
-        def between(t_dropped):
-            """True where a dropped frame lies between the two frames bracketing the query:
-            inside the measured span, also across a gap too long to interpolate (then the row
-            is invalid for ANTk_NO_MEASUREMENT, and this bit says why: frames were dropped)."""
-            out = np.zeros(tq.shape, bool)
-            if t_dropped is None or not t_dropped.size or not n:
-                return out
-            lo, hi = track.t_gps_s[ja], track.t_gps_s[jb]
-            k = np.searchsorted(t_dropped, lo, side="right")
-            has = k < t_dropped.size
-            span = (tq >= track.t_gps_s[0]) & (tq <= track.t_gps_s[-1])
-            return has & (t_dropped[np.clip(k, 0, t_dropped.size - 1)] < hi) & span
 
-        def between_any(t_dropped):
-            """True where a dropped frame lies between the query and the solved frames on either
-            side of it, beyond the ends of the measured span too (a camera frozen until the end
-            leaves no solved frame after the query: the bit still says why the row is invalid)."""
-            out = np.zeros(tq.shape, bool)
-            if t_dropped is None or not t_dropped.size:
-                return out
-            lo = np.where(j > 0, track.t_gps_s[np.clip(j - 1, 0, max(n - 1, 0))] if n else -np.inf, -np.inf)
-            hi = np.where(j < n, track.t_gps_s[np.clip(j, 0, max(n - 1, 0))] if n else np.inf, np.inf)
-            k = np.searchsorted(t_dropped, lo, side="right")
-            return (k < t_dropped.size) & (t_dropped[np.clip(k, 0, t_dropped.size - 1)] < hi)
+def frame_flags(track: AntennaTrack, t_query, inside) -> dict:
+    """The per-frame flags of each query (the ``near_*`` fields of :class:`Sampled`) from the
+    frames of ``track`` bracketing it; ``inside``: where the side is estimated at all."""
+    tq = np.asarray(t_query, float)
+    n = track.t_gps_s.size
+    # the two frames bracketing each query (clipped at the ends)
+    j = np.searchsorted(track.t_gps_s, tq)
+    ja, jb = np.clip(j - 1, 0, max(n - 1, 0)), np.clip(j, 0, max(n - 1, 0))
 
-        sat = track.saturated if track.saturated is not None else np.zeros(track.t_gps_s.shape, bool)
-        return Sampled(p, q, c12[:, :9].reshape(-1, 3, 3), c12[:, 9:], inside, near(track.range_not_used),
-                       near(track.ambiguous), between(track.t_dropped_gps_s), near(sat),
-                       between_any(track.t_repeated_gps_s), between_any(track.t_inconsistent_gps_s))
+    def near(mask_t):
+        """True where a flagged frame is among the two frames bracketing the query."""
+        if mask_t.size == 0:
+            return np.zeros(tq.shape, bool)
+        return (mask_t[ja] | mask_t[jb]) & inside
+
+    def between(t_dropped):
+        """True where a dropped frame lies between the two frames bracketing the query:
+        inside the measured span, also across a gap too long to interpolate (then the row
+        is invalid for ANTk_NO_MEASUREMENT, and this bit says why: frames were dropped)."""
+        out = np.zeros(tq.shape, bool)
+        if t_dropped is None or not t_dropped.size or not n:
+            return out
+        lo, hi = track.t_gps_s[ja], track.t_gps_s[jb]
+        k = np.searchsorted(t_dropped, lo, side="right")
+        has = k < t_dropped.size
+        span = (tq >= track.t_gps_s[0]) & (tq <= track.t_gps_s[-1])
+        return has & (t_dropped[np.clip(k, 0, t_dropped.size - 1)] < hi) & span
+
+    def between_any(t_dropped):
+        """True where a dropped frame lies between the query and the solved frames on either
+        side of it, beyond the ends of the measured span too (a camera frozen until the end
+        leaves no solved frame after the query: the bit still says why the row is invalid)."""
+        out = np.zeros(tq.shape, bool)
+        if t_dropped is None or not t_dropped.size:
+            return out
+        lo = np.where(j > 0, track.t_gps_s[np.clip(j - 1, 0, max(n - 1, 0))] if n else -np.inf, -np.inf)
+        hi = np.where(j < n, track.t_gps_s[np.clip(j, 0, max(n - 1, 0))] if n else np.inf, np.inf)
+        k = np.searchsorted(t_dropped, lo, side="right")
+        return (k < t_dropped.size) & (t_dropped[np.clip(k, 0, t_dropped.size - 1)] < hi)
+
+    sat = track.saturated if track.saturated is not None else np.zeros(track.t_gps_s.shape, bool)
+    return {"near_range_not_used": near(track.range_not_used), "near_ambiguous": near(track.ambiguous),
+            "near_dropped": between(track.t_dropped_gps_s), "near_saturated": near(sat),
+            "near_repeated": between_any(track.t_repeated_gps_s),
+            "near_inconsistent": between_any(track.t_inconsistent_gps_s)}
 
 
 def sample_track(track: AntennaTrack, t_query, max_gap_s: float) -> Sampled:
@@ -172,23 +189,47 @@ def _apply(M, v):
     return np.matmul(M, v[:, :, None])[:, :, 0]
 
 
+@dataclass(frozen=True)
+class SigmaPolicy:
+    """Where a continuous-time estimate (:mod:`pipeline.smoother`) is valid: both sides inside
+    their measured spans and the predicted one-sigma of the baseline length and roll angle
+    within these limits (``processing.max_length_sigma_m``, ``processing.max_roll_sigma_rad``).
+    It replaces the gap limit ``max_gap_s`` for the smoother's samplers."""
+
+    max_length_sigma_m: float
+    max_roll_sigma_rad: float
+
+    def fails(self, length_sigma_m, roll_sigma_rad) -> np.ndarray:
+        with np.errstate(invalid="ignore"):
+            return ~((length_sigma_m <= self.max_length_sigma_m) & (roll_sigma_rad <= self.max_roll_sigma_rad))
+
+
+def as_sampler(side, max_gap_s: float):
+    """A side's sampler: an :class:`AntennaTrack` is interpolated per frame (:class:`TrackSampler`);
+    anything else is taken as a sampler already (``__call__(t) -> Sampled`` and ``.track``, e.g.
+    :class:`pipeline.smoother.SmoothedSampler`)."""
+    return TrackSampler(side, max_gap_s) if isinstance(side, AntennaTrack) else side
+
+
 #: pulses per block of :func:`baseline_blocks`: 2**13 rows keep every temporary (the largest
 #: are the (M, 16) interpolation weights) at a few MB, inside the CPU caches' reach
 BLOCK_PULSES = 1 << 13
 
 
 def baseline_at(t_gps_s, side1, side2, pos: PosInterpolator, radar: dict, max_gap_s: float,
-                coverage=None) -> dict:
+                coverage=None, sigma_policy: SigmaPolicy | None = None) -> dict:
     """All per-pulse quantities of ``baseline.h5`` (arrays keyed by dataset path).
 
     ``side1``, ``side2``: :class:`AntennaTrack` or (to evaluate many blocks of pulses without
     rebuilding the interpolants) :class:`TrackSampler`. ``coverage``: optional pair of
     :class:`OrbitCoverage` (the orbits of ``trajectories.h5``); a pulse that is otherwise valid
     but where an antenna's orbit cannot be interpolated gets ``ANTk_NO_TRAJECTORY`` (so every
-    valid pulse can be joined to both orbits).
+    valid pulse can be joined to both orbits). ``sigma_policy``: pulses whose predicted length or
+    roll sigma exceeds it get ``ANTk_NO_MEASUREMENT`` of the side(s) responsible (before the
+    orbit check, so that bits 4-5 stay only where no bit 0-3 is).
     """
     t = np.asarray(t_gps_s, float)
-    samplers = [s if isinstance(s, TrackSampler) else TrackSampler(s, max_gap_s) for s in (side1, side2)]
+    samplers = [as_sampler(s, max_gap_s) for s in (side1, side2)]
     s1, s2 = samplers[0](t), samplers[1](t)
     tr1, tr2 = samplers[0].track, samplers[1].track
     p_ecef_body, q_ecef_body, pos_in, _ = pos(t)
@@ -208,6 +249,22 @@ def baseline_at(t_gps_s, side1, side2, pos: PosInterpolator, radar: dict, max_ga
     lo = max(tr1.t_gps_s[:1].tolist() + tr2.t_gps_s[:1].tolist() or [np.inf])
     hi = min(tr1.t_gps_s[-1:].tolist() + tr2.t_gps_s[-1:].tolist() or [-np.inf])
     flags[(t < lo) | (t > hi)] |= np.uint32(Flag.OUTSIDE_MEASURED_SPAN)
+    M = quat_matrix(q_ned_body)
+    if sigma_policy is not None:
+        both = (flags & np.uint32(INVALIDATING)) == 0
+        B_pol = np.where(both[:, None], _apply(M, np.nan_to_num(s2.p_body - s1.p_body)), 1.0)
+        ratio = []
+        for s, bit in ((s1, Flag.ANT1_NO_MEASUREMENT), (s2, Flag.ANT2_NO_MEASUREMENT)):
+            c = M @ np.nan_to_num(s.pos_cov) @ M.transpose(0, 2, 1)
+            _, _, sl, sr = length_and_roll(B_pol, c, heading)
+            flags[both & sigma_policy.fails(sl, sr)] |= np.uint32(bit)
+            ratio.append(np.maximum(sl / sigma_policy.max_length_sigma_m, sr / sigma_policy.max_roll_sigma_rad))
+        c = M @ np.nan_to_num(s1.pos_cov + s2.pos_cov) @ M.transpose(0, 2, 1)
+        _, _, sl, sr = length_and_roll(B_pol, c, heading)
+        rest = both & ((flags & np.uint32(INVALIDATING)) == 0) & sigma_policy.fails(sl, sr)
+        # neither side alone, but both together: the side with the larger part
+        flags[rest & (ratio[0] >= ratio[1])] |= np.uint32(Flag.ANT1_NO_MEASUREMENT)
+        flags[rest & (ratio[0] < ratio[1])] |= np.uint32(Flag.ANT2_NO_MEASUREMENT)
     if coverage is not None:
         measured = (flags & np.uint32(INVALIDATING)) == 0
         for cov, bit in zip(coverage, (Flag.ANT1_NO_TRAJECTORY, Flag.ANT2_NO_TRAJECTORY)):
@@ -226,6 +283,11 @@ def baseline_at(t_gps_s, side1, side2, pos: PosInterpolator, radar: dict, max_ga
             flags[s.near_repeated] |= np.uint32(rep)
         if s.near_inconsistent is not None:
             flags[s.near_inconsistent] |= np.uint32(inc)
+    for s, br, fb in ((s1, Flag.ANT1_BRIDGED, Flag.ANT1_PER_FRAME), (s2, Flag.ANT2_BRIDGED, Flag.ANT2_PER_FRAME)):
+        if s.bridged is not None:
+            flags[s.bridged] |= np.uint32(br)
+        if s.fallback:
+            flags[s.inside] |= np.uint32(fb)
     valid = (flags & np.uint32(INVALIDATING)) == 0
 
     out = {}
@@ -241,7 +303,6 @@ def baseline_at(t_gps_s, side1, side2, pos: PosInterpolator, radar: dict, max_ga
         out[f"/antenna{k}/attitude_body_sigma"] = np.sqrt(np.clip(s.att_var, 0.0, None))
     B_body = s2.p_body - s1.p_body
     cov_B_body = s1.pos_cov + s2.pos_cov  # the two sides are measured independently
-    M = quat_matrix(q_ned_body)
     B_ned = _apply(M, np.nan_to_num(B_body))
     cov_B_ned = M @ np.nan_to_num(cov_B_body) @ M.transpose(0, 2, 1)
     length, roll, s_len, s_roll = length_and_roll(np.where(valid[:, None], B_ned, 1.0), cov_B_ned, heading)
@@ -262,8 +323,8 @@ def baseline_at(t_gps_s, side1, side2, pos: PosInterpolator, radar: dict, max_ga
     return out
 
 
-def baseline_blocks(t_gps_s, side1: AntennaTrack, side2: AntennaTrack, pos: PosInterpolator,
-                    radar: dict, max_gap_s: float, block: int = BLOCK_PULSES, coverage=None):
+def baseline_blocks(t_gps_s, side1, side2, pos: PosInterpolator, radar: dict, max_gap_s: float,
+                    block: int = BLOCK_PULSES, coverage=None, sigma_policy: SigmaPolicy | None = None):
     """:func:`baseline_at` over ``block`` pulses at a time: yields ``(start, arrays)`` in order.
 
     The interpolants are built once; memory is bounded by one block, not the flight (every
@@ -271,9 +332,9 @@ def baseline_blocks(t_gps_s, side1: AntennaTrack, side2: AntennaTrack, pos: PosI
     Threads do not pay here (the GIL: measured slower with small blocks, docs/performance.md).
     """
     t = np.asarray(t_gps_s, float)
-    s1, s2 = TrackSampler(side1, max_gap_s), TrackSampler(side2, max_gap_s)
+    s1, s2 = as_sampler(side1, max_gap_s), as_sampler(side2, max_gap_s)
     for a in range(0, t.size, block):
-        yield a, baseline_at(t[a:a + block], s1, s2, pos, radar, max_gap_s, coverage)
+        yield a, baseline_at(t[a:a + block], s1, s2, pos, radar, max_gap_s, coverage, sigma_policy)
 
 
 #: the SBET's median record interval must be within this fraction of a nominal one (1/n s or n s)
@@ -374,23 +435,39 @@ class OrbitCoverage:
         return ok
 
 
-def trajectories_at(grid: PosGrid, side1: AntennaTrack, side2: AntennaTrack, pos: PosInterpolator,
-                    max_gap_s: float) -> dict:
+def trajectories_at(grid: PosGrid, side1, side2, pos: PosInterpolator, max_gap_s: float,
+                    sigma_policy: SigmaPolicy | None = None) -> dict:
     """Antenna ECEF positions, velocities and ``R_ecef_ant`` at the rows of ``grid``.
 
     Per antenna ``k``: ``row0`` (first grid row), and from there ``position``, ``velocity``,
     ``quat_xyzw`` and ``valid`` on the rows from the first to the last one where the antenna
     was measured (every value finite; empty when it never was); rows in between without a
-    measurement are NaN.
+    measurement are NaN. ``side1``, ``side2``: :class:`AntennaTrack` or samplers
+    (:func:`as_sampler`); with ``sigma_policy`` a row is NaN also where that antenna's own part
+    of the predicted length or roll sigma exceeds it (where both antennas are estimated).
     """
     t = grid.times()
     p_ecef_body, q_ecef_body, pos_in, _ = pos(t)
     q_ecef_body = _unit(q_ecef_body)
     M_ecef_body = quat_matrix(q_ecef_body)
+    samples = [as_sampler(sd, max_gap_s)(t) for sd in (side1, side2)]
+    estimated = [sm.inside.copy() for sm in samples]
+    if sigma_policy is not None:
+        p_geo = np.where(pos_in[:, None] & np.isfinite(p_ecef_body).all(-1, keepdims=True), p_ecef_body,
+                         np.array([6378137.0, 0.0, 0.0]))
+        lat, lon, _ = ecef2geodetic(p_geo)
+        q_ned_body = quat_mul(quat_conj(quat_ecef_ned(lat, lon)), q_ecef_body)
+        heading = quat_heading(q_ned_body)
+        M = quat_matrix(q_ned_body)
+        both = samples[0].inside & samples[1].inside & pos_in
+        B = np.where(both[:, None], _apply(M, np.nan_to_num(samples[1].p_body - samples[0].p_body)), 1.0)
+        for k in (0, 1):
+            c = M @ np.nan_to_num(samples[k].pos_cov) @ M.transpose(0, 2, 1)
+            _, _, sl, sr = length_and_roll(B, c, heading)
+            estimated[k] &= ~(both & sigma_policy.fails(sl, sr))
     out = {}
-    for k, side in ((1, side1), (2, side2)):
-        s = sample_track(side, t, max_gap_s)
-        ok = s.inside & pos_in
+    for k, s in ((1, samples[0]), (2, samples[1])):
+        ok = estimated[k - 1] & pos_in
         p = p_ecef_body + _apply(M_ecef_body, np.nan_to_num(s.p_body))
         p[~ok] = np.nan
         # velocity: derivative of a cubic spline through the antenna positions at the epochs,

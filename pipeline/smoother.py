@@ -167,6 +167,21 @@ def transition_blocks(dt, ou_var, ou_tau, freqs, zeta, var):
     return F, Q
 
 
+def band(F, Q):
+    """Blocks (E, K1, 2, 2, B) as the arrays :func:`_predict` uses: d = F[i, i], o = F[i, partner(i)]
+    and the block of Q, each (E, K1, 2, B) (Q: (E, K1, 2, 2, B))."""
+    d = np.stack([F[:, :, 0, 0], F[:, :, 1, 1]], 2)
+    o = np.stack([F[:, :, 0, 1], F[:, :, 1, 0]], 2)
+    return d, o, Q
+
+
+def _block_diagonal(P):
+    """Writable view (K1, 2, 2, B) of the diagonal blocks of P (K1, 2, K1, 2, B), C-contiguous."""
+    s = P.strides
+    return np.lib.stride_tricks.as_strided(P, shape=(P.shape[0], 2, 2, P.shape[-1]),
+                                           strides=(s[0] + s[2], s[1], s[3], s[4]))
+
+
 def dense(blocks) -> np.ndarray:
     """Block-diagonal matrices (..., n, n) from 2 x 2 blocks (..., K + 1, 2, 2) (batch not last)."""
     nb = blocks.shape[-3]
@@ -299,7 +314,7 @@ def find_modes(t_s, W, s2, max_modes: int = MAX_MODES, f_max_hz: float | None = 
 
     Returns freqs_hz (K,), coef (C, 1 + 2K) of the final joint fit.
     """
-    from scipy.stats import gamma
+    from scipy.special import gammainccinv
 
     t = np.asarray(t_s, float)
     t = t - t[0]
@@ -315,7 +330,7 @@ def find_modes(t_s, W, s2, max_modes: int = MAX_MODES, f_max_hz: float | None = 
     band = (freq >= f_min) & (freq <= f_max)
     n_bins = max(int(band.sum() * dt * span / 4), 1)  # independent frequencies in the band
     C = W.shape[1]
-    thresh = float(gamma.isf(MODE_FALSE_ALARM / n_bins, C))
+    thresh = float(gammainccinv(C, MODE_FALSE_ALARM / n_bins))  # summed chi2(2)/2 of C channels
     freqs: list[float] = []
     coef, model = _ls_fit(t, W, wts, freqs)
     for _ in range(max_modes):
@@ -425,53 +440,64 @@ def make_events(data: SideData, t_lo=-np.inf, t_hi=np.inf, use_frame=None, use_l
 _BLOCK = 512  # events whose transitions are computed at once
 
 
-def _predict(x, P, F, Q, kk):
-    """One transition of x (K1, 2, B) and P (K1, 2, K1, 2, B) by blocks F, Q (K1, 2, 2, B):
-    ``F P F^T + Q`` with F block diagonal, as products with the block entries and views."""
-    dd = np.stack([F[:, 0, 0], F[:, 1, 1]], 1)   # (K1, 2, B): F[i, i]
-    oo = np.stack([F[:, 0, 1], F[:, 1, 0]], 1)   # F[i, partner(i)]
-    x = dd * x + oo * x[:, ::-1]
-    FP = dd[:, :, None, None] * P + oo[:, :, None, None] * P[:, ::-1]
-    P = FP * dd[None, None] + FP[:, :, :, ::-1] * oo[None, None]
-    P[kk, :, kk, :] += Q
-    return x, P
+def _predict(x, P, d, o, Q, P_diag):
+    """One transition of x (K1, 2, B) and, in place, P (K1, 2, K1, 2, B; ``P_diag`` its
+    :func:`_block_diagonal` view) by the band form (:func:`band`) of a block-diagonal F:
+    ``F P F^T + Q`` as products with the diagonal and partner entries, the partner rows and
+    columns being reversed views."""
+    x = d * x + o * x[:, ::-1]
+    FP = d[:, :, None, None] * P + o[:, :, None, None] * P[:, ::-1]
+    np.multiply(FP, d[None, None], out=P)
+    P += FP[:, :, :, ::-1] * o[None, None]
+    P_diag += Q
+    return x
 
 
-def _update(x, P, z, r):
-    """Scalar measurement of every channel's position (NaN: none). Returns x, P, S, innovation."""
-    m = np.isfinite(z)
+def _update(x, P, z, r, gain):
+    """Scalar measurement ``z`` (B,) of every member's position with noise variance ``r``; ``gain``
+    (B,) is 1 where the member is measured, 0 where not. P is updated in place. Returns x, S,
+    innovation."""
     PH = P[:, :, :, 0].sum(2)                    # P h, (K1, 2, B)
     S = PH[:, 0].sum(0) + r
-    inn = np.where(m, z, 0.0) - x[:, 0].sum(0)
-    Kg = np.where(m, PH / S, 0.0)
+    inn = z - x[:, 0].sum(0)
+    Kg = PH * (gain / S)
     x = x + Kg * inn
-    P = P - Kg[:, :, None, None] * PH[None, None]
-    return x, P, S, inn, m
+    P -= Kg[:, :, None, None] * PH[None, None]
+    return x, S, inn
 
 
-def kalman_loglik(ev: Events, ou_var, ou_tau, freqs, zeta, var, channels) -> np.ndarray:
+def kalman_loglik(ev: Events, ou_var, ou_tau, freqs, zeta, var, channels, innovations: bool = False):
     """Log-likelihood (B,) of the events under B parameter sets; set b models channel
-    ``channels[b]`` (its values ``ev.z[:, channels[b]]``). Arrays are batch-last ("structure of
-    arrays") and the block-diagonal transitions are applied blockwise: stacked small matmuls
-    were 10x slower."""
+    ``channels[b]`` (its values ``ev.z[:, channels[b]]``; NaN: not measured). Arrays are
+    batch-last ("structure of arrays") and the block-diagonal transitions are applied blockwise:
+    stacked small matmuls were 10x slower; the per-event cost is mostly numpy's call overhead,
+    so every parameter set and channel goes through one pass. ``innovations``: also return the
+    innovations and their variances (E, B) (NaN where not measured)."""
     B = len(channels)
     K = len(freqs)
-    kk = np.arange(K + 1)
     z = ev.z[:, channels]
+    meas = np.isfinite(z)
+    gain = meas.astype(float)
+    z = np.where(meas, z, 0.0)
+    any_meas = meas.any(axis=1)
     r = ev.r
     x = np.zeros((K + 1, 2, B))
     P = stationary_cov(ou_var, var)
-    ll = np.zeros(B)
+    P_diag = _block_diagonal(P)
+    E = len(ev.t_s)
+    S_all = np.ones((E, B))
+    inn_all = np.zeros((E, B))
     dts = np.diff(ev.t_s, prepend=ev.t_s[0])
-    for a in range(0, len(dts), _BLOCK):
-        F, Q = transition_blocks(dts[a:a + _BLOCK], ou_var, ou_tau, freqs, zeta, var)
-        for e in range(F.shape[0]):
-            x, P = _predict(x, P, F[e], Q[e], kk)
-            ze = z[a + e]
-            if np.isnan(ze).all():
-                continue
-            x, P, S, inn, m = _update(x, P, ze, r[a + e])
-            ll += np.where(m, -0.5 * (np.log(2 * np.pi * S) + inn * inn / S), 0.0)
+    for a in range(0, E, _BLOCK):
+        d, o, Q = band(*transition_blocks(dts[a:a + _BLOCK], ou_var, ou_tau, freqs, zeta, var))
+        for e in range(d.shape[0]):
+            i = a + e
+            x = _predict(x, P, d[e], o[e], Q[e], P_diag)
+            if any_meas[i]:
+                x, S_all[i], inn_all[i] = _update(x, P, z[i], r[i], gain[i])
+    ll = -0.5 * np.sum(np.where(meas, np.log(2 * np.pi * S_all) + inn_all ** 2 / S_all, 0.0), axis=0)
+    if innovations:
+        return ll, np.where(meas, inn_all, np.nan), np.where(meas, S_all, np.nan)
     return ll
 
 
@@ -516,19 +542,24 @@ def rts_smooth(ev: Events, model: MotionModel, knot_mask):
     Fs = np.empty((E, K + 1, 2, 2, C))
     x = np.zeros((K + 1, 2, C))
     P = stationary_cov(model.ou_var, model.var)
+    P_diag = _block_diagonal(P)
+    meas = np.isfinite(ev.z)
+    gain = meas.astype(float)
+    z0 = np.where(meas, ev.z, 0.0)
+    any_meas = meas.any(axis=1)
     dts = np.diff(ev.t_s, prepend=ev.t_s[0] if E else 0.0)
     for a in range(0, E, _BLOCK):
         F, Q = transition_blocks(dts[a:a + _BLOCK], model.ou_var, model.ou_tau_s, model.freqs_hz,
                                  model.zeta, model.var)
         Fs[a:a + F.shape[0]] = F
+        d, o, Q = band(F, Q)
         for e in range(F.shape[0]):
             i = a + e
-            x, P = _predict(x, P, F[e], Q[e], kk)
+            x = _predict(x, P, d[e], o[e], Q[e], P_diag)
             xp[i], Pp[i] = x.reshape(n, C), P.reshape(n, n, C)
-            ze = ev.z[i]
-            if not np.isnan(ze).all():
-                x, P, _, _, _ = _update(x, P, ze, ev.r[i])
-                P = 0.5 * (P + P.transpose(2, 3, 0, 1, 4))
+            if any_meas[i]:
+                x, _, _ = _update(x, P, z0[i], ev.r[i], gain[i])
+                P[...] = 0.5 * (P + P.transpose(2, 3, 0, 1, 4))
             xf[i], Pf[i] = x.reshape(n, C), P.reshape(n, n, C)
     pa = np.arange(n)
     pa[0::2] += 1
@@ -582,32 +613,29 @@ def rts_smooth(ev: Events, model: MotionModel, knot_mask):
 #: the OU term's time constant and variance (as multiples of the least-squares residual's);
 #: the longest time constant makes the OU term a random constant (an offset)
 _ZETA_GRID = (1e-7, 1e-5, 1e-3, 0.03)
-_TAU_GRID_S = (0.05, 0.5, 5.0, 1000.0)
-_OU_SCALE_GRID = (0.1, 1.0, 10.0)
+_TAU_GRID_S = (0.1, 3.0, 1000.0)
+_OU_SCALE_GRID = (1.0, 10.0)
 #: then each parameter on its own, twice: these factors
-_ZETA_STEPS = (0.1, 0.3, 3.0, 10.0)
+_ZETA_STEPS = (0.1, 10.0)
 _VAR_STEPS = (0.5, 2.0)
 _OU_STEPS = (0.3, 3.0)
 #: events of the fitting stretch at most (the likelihood is a Kalman pass per candidate batch)
 FIT_MAX_EVENTS = 1500
 
 
-def _loglik_channels(ev_all: Events, ev_frames: Events, ou_var, ou_tau, freqs, zeta, var):
-    """Log-likelihoods (S, 6) of S parameter sets of every channel: channel 0 (which the laser
-    measures) on all events, the others on the frames alone (the same numbers, less work).
+def _loglik_channels(ev: Events, ou_var, ou_tau, freqs, zeta, var, innovations: bool = False):
+    """Log-likelihoods (S, 6) of S parameter sets of every channel, all in one Kalman pass.
     Arguments are (S, 6) and (S, 6, K)."""
     S = ou_var.shape[0]
     K = len(freqs)
-    ll = np.empty((S, 6))
-    ll[:, 0] = kalman_loglik(ev_all, ou_var[:, 0], ou_tau[:, 0], freqs, zeta[:, 0].reshape(S, K),
-                             var[:, 0].reshape(S, K), np.zeros(S, int))
-    ch = np.tile(np.arange(1, 6), S)
-    ll[:, 1:] = kalman_loglik(ev_frames, ou_var[:, 1:].ravel(), ou_tau[:, 1:].ravel(), freqs,
-                              zeta[:, 1:].reshape(-1, K), var[:, 1:].reshape(-1, K), ch).reshape(S, 5)
-    return ll
+    out = kalman_loglik(ev, ou_var.ravel(), ou_tau.ravel(), freqs, zeta.reshape(-1, K), var.reshape(-1, K),
+                        np.tile(np.arange(6), S), innovations)
+    if innovations:
+        return out[0].reshape(S, 6), out[1], out[2]
+    return out.reshape(S, 6)
 
 
-def _one_at_a_time(ev_all, ev_frames, freqs, zeta, var, ou_var, ou_tau):
+def _one_at_a_time(ev, freqs, zeta, var, ou_var, ou_tau):
     """One round of coordinate search: every parameter of every channel scaled by each step
     with the others held; each (channel, parameter) takes its best step; the combination is
     kept where it does not lower the channel's likelihood."""
@@ -630,7 +658,7 @@ def _one_at_a_time(ev_all, ev_frames, freqs, zeta, var, ou_var, ou_tau):
             OT[i] *= f
         elif kind == "ou":
             OV[i] *= f
-    ll = _loglik_channels(ev_all, ev_frames, OV, OT, freqs, Z, V)
+    ll = _loglik_channels(ev, OV, OT, freqs, Z, V)
     ch = np.arange(6)
     new = [zeta.copy(), var.copy(), ou_var.copy(), ou_tau.copy()]
     groups = {}
@@ -650,7 +678,7 @@ def _one_at_a_time(ev_all, ev_frames, freqs, zeta, var, ou_var, ou_tau):
             new[3] = np.where(better, OT[best, ch], ou_tau)
         else:
             new[2] = np.where(better, OV[best, ch], ou_var)
-    ll_new = _loglik_channels(ev_all, ev_frames, new[2][None], new[3][None], freqs, new[0][None], new[1][None])[0]
+    ll_new = _loglik_channels(ev, new[2][None], new[3][None], freqs, new[0][None], new[1][None])[0]
     keep = ll_new >= ll[0]
     zeta = np.where(keep[:, None], new[0], zeta)
     var = np.where(keep[:, None], new[1], var)
@@ -679,7 +707,6 @@ def fit_model(data: SideData, basis, *, freqs_hz=None, use_frame=None, use_laser
         c = len(ev.t_s) // 2
         lo, hi = ev.t_s[c - FIT_MAX_EVENTS // 2], ev.t_s[c + FIT_MAX_EVENTS // 2 - 1] + 1e-9
         ev = make_events(data, lo, hi, use_frame=fm, use_laser=use_laser)
-    ev_f = make_events(data, lo, hi, use_frame=fm, use_laser=np.zeros(data.t_laser_s.size, bool))
     sel = fm & (data.t_frame_s >= lo) & (data.t_frame_s < hi)
     t, W, s2 = data.t_frame_s[sel], data.w_frame[sel], data.s2_frame[sel]
     if t.size < MIN_FRAMES:
@@ -698,13 +725,13 @@ def fit_model(data: SideData, basis, *, freqs_hz=None, use_frame=None, use_laser
     cands = [(z, tau, sc) for z in _ZETA_GRID for tau in _TAU_GRID_S for sc in _OU_SCALE_GRID]
     S = len(cands)
     zz, tt, ss = (np.array([c[i] for c in cands]) for i in range(3))
-    ll = _loglik_channels(ev, ev_f, ss[:, None] * ou0[None], np.repeat(tt[:, None], 6, 1), freqs,
+    ll = _loglik_channels(ev, ss[:, None] * ou0[None], np.repeat(tt[:, None], 6, 1), freqs,
                           np.broadcast_to(zz[:, None, None], (S, 6, K)).copy(), np.repeat(var[None], S, 0))
     b = np.argmax(ll, axis=0)
     zeta = np.repeat(zz[b][:, None], K, axis=1)
     ou_tau, ou_var = tt[b], ss[b] * ou0
     for _ in range(2):
-        zeta, var, ou_var, ou_tau, llc = _one_at_a_time(ev, ev_f, freqs, zeta, var, ou_var, ou_tau)
+        zeta, var, ou_var, ou_tau, llc = _one_at_a_time(ev, freqs, zeta, var, ou_var, ou_tau)
     info = {"modes_hz": [round(float(f), 4) for f in freqs], "fit_span_s": [float(lo), float(hi)],
             "fit_events": int(len(ev.t_s)), "loglik": float(llc.sum())}
     return MotionModel(R_nom, t_nom, M, M_inv, gain, freqs, zeta, var, ou_var, ou_tau, info)
@@ -780,54 +807,82 @@ def side_data(cal, frames: dict, ranges: dict):
     return data, (R_nom, t_nom, M, M_inv, gain), info
 
 
-def smooth(data: SideData, model: MotionModel, dt_frame_s: float, info=None) -> tuple:
-    """Knots of the whole flight, window by window (:data:`WINDOW_S`, :data:`OVERLAP_S`), with
-    one round of outlier gating per window. Returns (Knots, used_frame, used_laser)."""
-    t0, t1 = float(data.t_frame_s[0]), float(data.t_frame_s[-1])
-    use_f = np.ones(data.t_frame_s.size, bool)
-    use_l = np.ones(data.t_laser_s.size, bool)
-    # a reading with no frame within KNOT_GAP_FRAMES frame intervals is a knot (gaps of the frames)
+def laser_knots(data: SideData, dt_frame_s: float) -> np.ndarray:
+    """(L,) bool: readings with no frame within :data:`KNOT_GAP_FRAMES` frame intervals, which
+    are knots (in gaps of the frames; elsewhere the frames are the knots)."""
+    if data.t_laser_s.size == 0:
+        return np.zeros(0, bool)
     k = np.searchsorted(data.t_frame_s, data.t_laser_s)
     d_prev = data.t_laser_s - data.t_frame_s[np.clip(k - 1, 0, None)]
     d_next = data.t_frame_s[np.clip(k, None, data.t_frame_s.size - 1)] - data.t_laser_s
-    laser_knot = np.minimum(np.abs(d_prev), np.abs(d_next)) > KNOT_GAP_FRAMES * dt_frame_s
-    parts = []
-    n_rej = [0, 0]
+    return np.minimum(np.abs(d_prev), np.abs(d_next)) > KNOT_GAP_FRAMES * dt_frame_s
+
+
+def smooth_windows(data: SideData, model: MotionModel, dt_frame_s: float, used_frame, used_laser,
+                   info=None):
+    """The knots of the flight, window by window (:data:`WINDOW_S`, overlaps of
+    :data:`OVERLAP_S`: memory bounded by a window), as a generator of :class:`Knots`.
+
+    Every frame and every laser-knot reading is a knot, used or not, so the number of knots is
+    known before smoothing (:func:`count_knots`). One round of outlier gates per window on the
+    smoothed residuals (laser: :data:`RANGE_GATE_SIGMA`; frames: chi2 > :data:`FRAME_GATE_CHI2`):
+    the rejected measurements are dropped (cleared in ``used_frame`` / ``used_laser``) and the
+    window smoothed again. The last knot of a window has its cross covariance with the next
+    window's first knot from this window's smoother (both in its overlap).
+    """
+    t0, t1 = float(data.t_frame_s[0]), float(data.t_frame_s[-1])
+    lk = laser_knots(data, dt_frame_s)
     starts = np.arange(t0, t1 + 1e-9, WINDOW_S)
+    n_rej = [0, 0]
     for wi, a in enumerate(starts):
         b = a + WINDOW_S
         last = wi == len(starts) - 1
+        ev = make_events(data, a - OVERLAP_S, b + OVERLAP_S)
+        li = np.where(ev.is_frame, 0, ev.index)
+        used = np.where(ev.is_frame, used_frame[np.where(ev.is_frame, ev.index, 0)],
+                        used_laser[li] if used_laser.size else False)
+        ev.z[~used] = np.nan
+        cand = ev.is_frame | (~ev.is_frame & (lk[li] if lk.size else False))
+        in_w = (ev.t_s >= a) & ((ev.t_s < b) | last)
+        knot = cand & in_w
+        after = np.flatnonzero(cand & ~in_w & (ev.t_s >= b))
+        extra = not last and after.size > 0
+        if extra:
+            knot[after[0]] = True
         for attempt in range(2):
-            ev = make_events(data, a - OVERLAP_S, b + OVERLAP_S, use_frame=use_f, use_laser=use_l)
-            cand = ev.is_frame | (~ev.is_frame & laser_knot[np.where(ev.is_frame, 0, ev.index)])
-            in_w = (ev.t_s >= a) & ((ev.t_s < b) | last)
-            knot = cand & in_w
-            # the first knot of the next window too, for the cross covariance of the last one
-            after = np.flatnonzero(cand & ~in_w & (ev.t_s >= b))
-            extra = not last and after.size > 0
-            if extra:
-                knot[after[0]] = True
             kn, res, rv = rts_smooth(ev, model, knot)
             if attempt:
                 break
             with np.errstate(invalid="ignore", divide="ignore"):
-                zf = np.where(ev.is_frame, np.nansum(res ** 2 / np.where(rv > 0, rv, np.nan), axis=1), 0.0)
-                zl = np.where(~ev.is_frame, np.abs(res[:, 0]) / np.sqrt(np.where(rv[:, 0] > 0, rv[:, 0], np.nan)),
-                              0.0)
+                zf = np.nansum(res ** 2 / np.where(rv > 0, rv, np.nan), axis=1)
+                zl = np.abs(res[:, 0]) / np.sqrt(np.where(rv[:, 0] > 0, rv[:, 0], np.nan))
             bad_f = ev.is_frame & in_w & (zf > FRAME_GATE_CHI2)
             bad_l = ~ev.is_frame & in_w & (zl > RANGE_GATE_SIGMA)
             if not (bad_f.any() or bad_l.any()):
                 break
-            use_f[ev.index[bad_f]] = False
-            use_l[ev.index[bad_l]] = False
+            used_frame[ev.index[bad_f]] = False
+            used_laser[ev.index[bad_l]] = False
+            ev.z[bad_f | bad_l] = np.nan
             n_rej[0] += int(bad_f.sum())
             n_rej[1] += int(bad_l.sum())
         if extra:
             kn = Knots(kn.t_s[:-1], kn.mean[:-1], kn.cov[:-1], kn.cross[:-1], kn.is_frame[:-1])
-        parts.append(kn)
+        yield kn
     if info is not None:
         info.update(rejected_frames=n_rej[0], rejected_readings=n_rej[1], windows=len(starts))
-    return Knots.concat(parts), use_f, use_l
+
+
+def count_knots(data: SideData, dt_frame_s: float) -> int:
+    """Number of knots :func:`smooth_windows` yields."""
+    return int(data.t_frame_s.size + laser_knots(data, dt_frame_s).sum())
+
+
+def smooth(data: SideData, model: MotionModel, dt_frame_s: float, info=None) -> tuple:
+    """:func:`smooth_windows` gathered in memory: (Knots, used_frame, used_laser)."""
+    used_f = np.ones(data.t_frame_s.size, bool)
+    used_l = np.ones(data.t_laser_s.size, bool)
+    knots = Knots.concat(list(smooth_windows(data, model, dt_frame_s, used_f, used_l, info)))
+    return knots, used_f, used_l
 
 
 # --------------------------------------------------------------------------- between knots
@@ -889,11 +944,12 @@ def channel_positions(knots: Knots, model: MotionModel, t_query):
         hA = A[..., 0, :].reshape(nq, 6, -1)        # h picks row 0 of every block
         hB = Pm[..., 0, :].reshape(nq, 6, -1)
         ma, mb = km[jj], km[jj + 1]
-        mean[q] = np.einsum("qcj,qcj->qc", hA, ma) + np.einsum("qcj,qcj->qc", hB, mb)
+        mean[q] = (hA * ma).sum(-1) + (hB * mb).sum(-1)
+        # h Cov h^T of x(t): the conditional's own part and the knots' joint covariance
         v = Qc[..., 0, 0].sum(-1)
-        v += np.einsum("qci,qcij,qcj->qc", hA, kc[jj], hA)
-        v += 2 * np.einsum("qci,qcij,qcj->qc", hA, kx[jj], hB)
-        v += np.einsum("qci,qcij,qcj->qc", hB, kc[jj + 1], hB)
+        v += ((hA[..., :, None] * kc[jj]).sum(-2) * hA).sum(-1)
+        v += 2 * ((hA[..., :, None] * kx[jj]).sum(-2) * hB).sum(-1)
+        v += ((hB[..., :, None] * kc[jj + 1]).sum(-2) * hB).sum(-1)
         var[q] = v
     return mean, var, inside
 
@@ -910,3 +966,224 @@ def pose_at(knots: Knots, model: MotionModel, t_query):
     t[~inside] = np.nan
     cov[~inside] = np.nan
     return R, t, cov, inside
+
+
+# --------------------------------------------------------------------------- one side, end to end
+
+#: the noise scales the residuals may give (else they are clipped and the log says so)
+NOISE_SCALE_RANGE = (0.5, 2.0)
+
+
+def noise_scales(data: SideData, model: MotionModel, info: dict) -> tuple[float, float]:
+    """Scale factors of the image and the laser noise sigmas from the flight's own innovations.
+
+    The calibration's ``centroid_sigma`` and ``lrf.sigma`` are a-priori values; the Kalman
+    filter's innovations over the fitting stretch have ``E[inn^2] = h P h^T + s^2 r`` (``h P h^T
+    = S - r`` the predicted state's share), so ``s^2 = sum(inn^2 - (S - r)) / sum r`` per sensor,
+    from thousands of innovations (to ~2 %; the first quarter of the stretch, where the filter
+    is still converging, is left out). The rendered spots of the demo scatter 0.93-0.96x the
+    calibrated 0.03 px. Clipped to :data:`NOISE_SCALE_RANGE`."""
+    lo, hi = info.get("fit_span_s", (data.t_frame_s[0], data.t_frame_s[-1] + 1e-9))
+    ev = make_events(data, lo, hi)
+    _, inn, S = _loglik_channels(ev, model.ou_var[None], model.ou_tau_s[None], model.freqs_hz, model.zeta[None],
+                                 model.var[None], innovations=True)
+    late = (np.arange(len(ev.t_s)) >= len(ev.t_s) // 4)[:, None]
+    r = ev.r[:, None]
+    out = []
+    for sel in (ev.is_frame[:, None] & late, ~ev.is_frame[:, None] & late):
+        m = sel & np.isfinite(inn)
+        s2 = float(np.sum((inn ** 2 - (S - r))[m]) / np.sum(np.broadcast_to(r, m.shape)[m])) if m.sum() >= 30 else 1.0
+        out.append(float(np.clip(np.sqrt(max(s2, 0.0)), *NOISE_SCALE_RANGE)))
+    return out[0], out[1]
+
+
+def prepare(cal, frames: dict, ranges: dict, *, model: MotionModel | None = None, estimate_noise: bool = True):
+    """Measurements, fitted model (or ``model``) and noise scales of one side: (SideData, model,
+    info); the noise variances of ``SideData`` are scaled (:func:`noise_scales`). Raises
+    :class:`FitError`."""
+    data, basis, info = side_data(cal, frames, ranges)
+    if model is None:
+        model = fit_model(data, basis)
+    info.update(model.info)
+    if estimate_noise:
+        si, sl = noise_scales(data, model, info)
+        data.s2_frame = data.s2_frame * si * si
+        data.s2_laser = data.s2_laser * sl * sl
+        info.update(image_noise_scale=round(si, 4), laser_noise_scale=round(sl, 4))
+    return data, model, info
+
+
+def smooth_side(cal, frames: dict, ranges: dict, *, model: MotionModel | None = None,
+                estimate_noise: bool = True) -> SmoothedSide:
+    """The smoother of one side in memory (tests, studies): ``frames.h5`` and ``ranges.h5`` as
+    dicts. ``model``: given (the study's bound), else fitted. Raises :class:`FitError`."""
+    data, model, info = prepare(cal, frames, ranges, model=model, estimate_noise=estimate_noise)
+    knots, used_f, used_l = smooth(data, model, info["frame_interval_s"], info)
+    return SmoothedSide(model, knots, data.t_frame_s[used_f], data.t_laser_s[used_l],
+                        (cal.R_body_cam, np.asarray(cal.t_body_cam, float), cal.R_tgt_ant,
+                         np.asarray(cal.t_tgt_ant, float)), info)
+
+
+class SmoothedSampler:
+    """One side's continuous-time estimate at any query times: the products' sampler
+    (:class:`pipeline.products.TrackSampler`'s interface, ``__call__(t) -> Sampled``).
+
+    ``track``: the side's per-frame :class:`~pipeline.products.AntennaTrack` (for the per-frame
+    flags and the measured span); ``side``: :class:`SmoothedSide`. Inside the span of the knots
+    every query is estimated (``inside``), across gaps too, with its covariance; whether that
+    is good enough is the products' sigma policy. ``bridged``: the frames used around the query
+    are more than ``max_gap_s`` apart. ``near_range_not_used``: no laser reading was used within
+    ``max_gap_s / 2`` of the query.
+    """
+
+    def __init__(self, track, side: SmoothedSide, max_gap_s: float):
+        self.track = track
+        self.side = side
+        self.max_gap_s = float(max_gap_s)
+
+    def __call__(self, t_query):
+        from pipeline.chain import chain_to_body
+        from pipeline.products import Sampled, frame_flags
+
+        tq = np.asarray(t_query, float)
+        R, t, cov, inside = pose_at(self.side.knots, self.side.model, tq)
+        R_body_cam, t_body_cam, R_tgt_ant, t_tgt_ant = self.side.chain
+        p, R_ba, c = chain_to_body(R_body_cam, t_body_cam, R, np.nan_to_num(t), R_tgt_ant, t_tgt_ant,
+                                   np.nan_to_num(cov))
+        q = R_ba.as_quat() if len(tq) else np.zeros((0, 4))
+        p[~inside], q[~inside], c[~inside] = np.nan, np.nan, np.nan
+        flags = frame_flags(self.track, tq, inside)
+        tf, tl = self.side.t_frames_s, self.side.t_laser_s
+        k = np.searchsorted(tf, tq)
+        gap = tf[np.clip(k, 0, tf.size - 1)] - tf[np.clip(k - 1, 0, tf.size - 1)]
+        bridged = inside & (gap > self.max_gap_s)
+        if tl.size:
+            j = np.searchsorted(tl, tq)
+            d = np.minimum(np.abs(tq - tl[np.clip(j - 1, 0, tl.size - 1)]), np.abs(tl[np.clip(j, 0, tl.size - 1)] - tq))
+            flags["near_range_not_used"] = inside & (d > 0.5 * self.max_gap_s)
+        else:
+            flags["near_range_not_used"] = inside.copy()
+        return Sampled(p, q, c[:, :3, :3], np.diagonal(c[:, 3:, 3:], axis1=1, axis2=2).copy(), inside, **flags,
+                       bridged=bridged)
+
+
+class FallbackSampler:
+    """A side without motion model (:class:`FitError`): per-frame interpolation
+    (:class:`pipeline.products.TrackSampler`), its samples marked ``fallback`` (``ANTk_PER_FRAME``)."""
+
+    def __init__(self, track, max_gap_s: float):
+        from pipeline.products import TrackSampler
+
+        self.track = track
+        self._per_frame = TrackSampler(track, max_gap_s)
+
+    def __call__(self, t_query):
+        s = self._per_frame(t_query)
+        s.fallback = True
+        return s
+
+
+def open_samplers(tracks, motion_paths, cal: dict, max_gap_s: float) -> list:
+    """Both sides' samplers of ``processing.estimator: smoother``: :class:`SmoothedSampler` from
+    each side's ``motion.h5``, or :class:`FallbackSampler` where it holds no model."""
+    out = []
+    for side, track, path in zip(("ant1", "ant2"), tracks, motion_paths):
+        sm_side, reason = open_motion(path, cal[side])
+        if sm_side is None:
+            log.warning("%s: no motion model (%s): interpolated per frame, flag ANT%s_PER_FRAME", side, reason,
+                        side[-1])
+            out.append(FallbackSampler(track, max_gap_s))
+        else:
+            out.append(SmoothedSampler(track, sm_side, max_gap_s))
+    return out
+
+
+# --------------------------------------------------------------------------- motion.h5
+
+#: layout version of ``motion.h5``
+MOTION_VERSION = 1
+_MODEL_FIELDS = ("t_nom", "M", "M_inv", "freqs_hz", "zeta", "var", "ou_var", "ou_tau_s")
+
+
+def write_motion(path, cal, frames: dict, ranges: dict, log_name: str = "") -> dict:
+    """Fit and smooth one side and write ``motion.h5``: the model, the knots (window by window:
+    memory bounded by a window), the times of the measurements used. When no model can be
+    fitted (:class:`FitError`) the file holds only ``fallback`` (the reason) and the side is
+    interpolated per frame (flag ``ANTk_PER_FRAME``). Returns the info written."""
+    import json
+
+    from pipeline.io.h5 import H5Writer
+
+    try:
+        data, model, info = prepare(cal, frames, ranges)
+    except (FitError, np.linalg.LinAlgError, ValueError, FloatingPointError) as err:
+        reason = f"{type(err).__name__}: {err}"
+        log.warning("%s: no motion model (%s); this side falls back to per-frame interpolation, its pulses "
+                    "flagged ANT%s_PER_FRAME", log_name, reason, log_name[-1:] or "k")
+        with H5Writer(path, {"version": MOTION_VERSION, "fallback": reason}) as w:
+            w.create("/knots/t_s", None, None, data=np.zeros(0))
+        return {"fallback": reason}
+    dt = info["frame_interval_s"]
+    n = count_knots(data, dt)
+    K, ns = len(model.freqs_hz), model.n_state
+    used_f = np.ones(data.t_frame_s.size, bool)
+    used_l = np.ones(data.t_laser_s.size, bool)
+    need = n * 6 * (ns + 2 * ns * ns) * 8
+    with H5Writer(path, {"version": MOTION_VERSION, "fallback": ""}, need) as w:
+        w.create("/model/q_nom_xyzw", None, None, data=model.R_nom.as_quat())
+        for f in _MODEL_FIELDS:
+            w.create(f"/model/{f}", None, None, data=np.asarray(getattr(model, f), float))
+        w.create("/model/laser_gain", None, None, data=np.float64(model.laser_gain))
+        w.create("/knots/t_s", (n,), np.float64)
+        w.create("/knots/is_frame", (n,), np.bool_)
+        w.create("/knots/mean", (n, 6, ns), np.float64)
+        w.create("/knots/cov", (n, 6, ns, ns), np.float64)
+        w.create("/knots/cross", (n, 6, ns, ns), np.float64)
+        a = 0
+        for kn in smooth_windows(data, model, dt, used_f, used_l, info):
+            for f in ("t_s", "is_frame", "mean", "cov", "cross"):
+                w.write(f"/knots/{f}", a, getattr(kn, f))
+            a += len(kn)
+        if a != n:
+            raise RuntimeError(f"{path}: {a} knots smoothed, {n} expected")
+        w.create("/t_frames_s", None, None, data=data.t_frame_s[used_f])
+        w.create("/t_laser_s", None, None, data=data.t_laser_s[used_l])
+        info.update(knots=n, modes=K)
+        w.create("/info", None, None, data=np.bytes_(json.dumps(info, sort_keys=True)))
+    return info
+
+
+class _LazyKnots:
+    """:class:`Knots` whose arrays are the datasets of an open ``motion.h5`` (read by slices)."""
+
+    def __init__(self, f):
+        g = f["knots"]
+        self.t_s = g["t_s"][()]
+        self.mean, self.cov, self.cross, self.is_frame = g["mean"], g["cov"], g["cross"], g["is_frame"]
+
+    def __len__(self):
+        return int(self.t_s.size)
+
+
+def open_motion(path, cal):
+    """A side's :class:`SmoothedSide` from ``motion.h5`` (its knots read lazily, by the rows
+    the queries need), or ``(None, reason)`` when the side fell back to per-frame."""
+    import json
+
+    import h5py
+
+    f = h5py.File(path, "r")
+    reason = f.attrs.get("fallback", "")
+    reason = reason.decode() if isinstance(reason, bytes) else str(reason)
+    if reason:
+        f.close()
+        return None, reason
+    g = f["model"]
+    model = MotionModel(Rotation.from_quat(g["q_nom_xyzw"][()]), *(g[k][()] for k in _MODEL_FIELDS[:3]),
+                        float(g["laser_gain"][()]), *(g[k][()] for k in _MODEL_FIELDS[3:]))
+    info = json.loads(f["info"][()].decode())
+    side = SmoothedSide(model, _LazyKnots(f), f["t_frames_s"][()], f["t_laser_s"][()],
+                        (cal.R_body_cam, np.asarray(cal.t_body_cam, float), cal.R_tgt_ant,
+                         np.asarray(cal.t_tgt_ant, float)), info)
+    side.file = f
+    return side, ""

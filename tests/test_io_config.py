@@ -103,7 +103,7 @@ def test_flight_defaults_and_table_leap(flight_dir):
     f = cfg.flight_from_dict(d, base_dir=flight_dir, repo_root="/repo")
     assert f.leap_seconds == 18 and f.leap_seconds_from_table
     assert f.output_dir == Path("/abs/out")
-    assert f.processing == cfg.ProcessingConfig(60.0, 0.05, 1.0, 0.05, 0.05)
+    assert f.processing == cfg.ProcessingConfig(60.0, 0.05, 1.0, 0.05, 0.05, False, "smoother", 5e-4, 1e-5)
 
 
 def test_flight_collects_all_problems(flight_dir):

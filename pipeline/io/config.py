@@ -324,6 +324,10 @@ class ProcessingConfig:
     pos_max_gap_s: float
     range_max_gap_s: float
     leap_seconds_override: bool = False
+    # (no defaults here: they are the schema's, filled by flight_from_dict)
+    estimator: str = None
+    max_length_sigma_m: float = None
+    max_roll_sigma_rad: float = None
 
 
 @dataclass(frozen=True)
@@ -579,7 +583,10 @@ def flight_from_dict(d: dict, *, file="<flight config>", base_dir=".",
                                     track_reset_s=float(proc["track_reset_s"]),
                                     pos_max_gap_s=float(proc["pos_max_gap_s"]),
                                     range_max_gap_s=float(proc["range_max_gap_s"]),
-                                    leap_seconds_override=proc.get("leap_seconds_override") is True),
+                                    leap_seconds_override=proc.get("leap_seconds_override") is True,
+                                    estimator=str(proc["estimator"]),
+                                    max_length_sigma_m=float(proc["max_length_sigma_m"]),
+                                    max_roll_sigma_rad=float(proc["max_roll_sigma_rad"])),
         raw=raw,
     )
 

@@ -207,6 +207,8 @@ def rule_settings(ctx: RunContext, rule: str, side: str | None = None, index: in
                 "chunk": list(ctx.chunks[index])}
     if rule == "chain_frames":
         return {"topics": topics, "calibration": cal}
+    if rule == "smooth_motion":
+        return {"calibration": cal}
     if rule == "write_products":
         return {"flight": ctx.flight_raw, "calibration": ctx.calibration_raw}
     if rule == "write_report":  # the calibration: the range residuals (laser, reflector)

@@ -51,6 +51,7 @@ rule write_products:
         hashes=HASHES,
         ant1=WORK / "ant1" / "frames.h5",
         ant2=WORK / "ant2" / "frames.h5",
+        motion=MOTION,
         sbet=INPUTS["sbet"],
         pulses=INPUTS["pulses"],
         inputs=WORK / "inputs.h5",

@@ -23,8 +23,8 @@ from pipeline.io.h5 import read_h5
 from pipeline.io.product import root_attributes, write_baseline_blocks, write_trajectories
 from pipeline.io.pulses import read_pulses
 from pipeline.io.sbet import read_sbet
-from pipeline.products import (AntennaTrack, PosInterpolator, baseline_blocks, check_time_base, orbit_coverage,
-                               products_epoch, sbet_coverage, trajectories_at)
+from pipeline.products import (AntennaTrack, PosInterpolator, SigmaPolicy, baseline_blocks, check_time_base,
+                               orbit_coverage, products_epoch, sbet_coverage, trajectories_at)
 from pipeline.resection import PoseStatus
 from pipeline.workflow.hashing import provenance
 
@@ -40,15 +40,15 @@ def run(ctx, inputs, outputs, wildcards) -> None:
         grid = check_time_base(fl, sbet.t_gps_s, pulses[0])
         log_sbet_coverage(fl, sbet.t_gps_s, pulses[0])
         pos = PosInterpolator(sbet, fl.processing.pos_max_gap_s)
-        tracks = (load_track(inputs.ant1), load_track(inputs.ant2))
+        tracks, policy = samplers(ctx, inputs)
         hashes = None
         for p in inputs.hashes:  # the hashing jobs' results, one JSON each
             hashes = {**(hashes or {}), **json.loads(Path(p).read_text())}
         attrs = root_attributes(fl.flight_id, fl.gps_week, provenance(ctx, hashes))
-        traj = trajectories_at(grid, tracks[0], tracks[1], pos, fl.processing.max_gap_s)
+        traj = trajectories_at(grid, tracks[0], tracks[1], pos, fl.processing.max_gap_s, sigma_policy=policy)
         epoch = products_epoch(grid, traj, pulses[0], fl.gps_week, fl.leap_seconds)
         coverage = orbit_coverage(grid, traj, epoch.offset_s)
-        write_baseline(fl, tracks, pos, attrs, baseline_path, pulses, coverage, epoch)
+        write_baseline(fl, tracks, pos, attrs, baseline_path, pulses, coverage, epoch, policy)
         write_trajectories_logged(traj, grid, epoch, attrs, trajectories_path)
         done = {Path(p).name: Path(p).stat().st_size for p in (baseline_path, trajectories_path)}
         tmp = Path(done_path).with_suffix(".tmp")
@@ -58,6 +58,23 @@ def run(ctx, inputs, outputs, wildcards) -> None:
         for p in (baseline_path, trajectories_path, done_path):
             Path(p).unlink(missing_ok=True)
         raise
+
+
+def samplers(ctx, inputs):
+    """Both sides' samplers and the sigma policy: with ``processing.estimator: smoother`` the
+    continuous-time estimates of ``work/<side>/motion.h5`` (step ``smooth_motion``;
+    :func:`pipeline.smoother.open_samplers`) and :class:`~pipeline.products.SigmaPolicy`; with
+    ``per_frame`` the per-frame tracks and no policy (the gap limit ``max_gap_s``)."""
+    p = ctx.flight.processing
+    tracks = (load_track(inputs.ant1), load_track(inputs.ant2))
+    if p.estimator != "smoother":
+        return tracks, None
+    from pipeline.smoother import open_samplers
+
+    policy = SigmaPolicy(p.max_length_sigma_m, p.max_roll_sigma_rad)
+    log.info("estimator smoother: pulses valid where length sigma <= %g m and roll sigma <= %g rad",
+             policy.max_length_sigma_m, policy.max_roll_sigma_rad)
+    return open_samplers(tracks, list(inputs.motion), ctx.calibration, p.max_gap_s), policy
 
 
 def load_track(path) -> AntennaTrack:
@@ -98,7 +115,7 @@ def write_trajectories_logged(traj, grid, epoch, attrs: dict, out_path) -> None:
     write_trajectories(out_path, traj, grid, epoch, attrs)
 
 
-def write_baseline(fl, tracks, pos, attrs: dict, out_path, pulses, coverage, epoch) -> None:
+def write_baseline(fl, tracks, pos, attrs: dict, out_path, pulses, coverage, epoch, policy=None) -> None:
     """``baseline.h5``: both antennas and the baseline at the pulse times, in blocks of
     :data:`pipeline.products.BLOCK_PULSES` pulses (memory does not grow with the flight beyond
     the pulse times themselves, 16 bytes a pulse)."""
@@ -110,7 +127,7 @@ def write_baseline(fl, tracks, pos, attrs: dict, out_path, pulses, coverage, epo
     def blocks():
         nonlocal last
         for a, arrays in baseline_blocks(t, tracks[0], tracks[1], pos, radar, fl.processing.max_gap_s,
-                                         coverage=coverage):
+                                         coverage=coverage, sigma_policy=policy):
             v = arrays["/quality/valid"]
             stats["valid"] += int(v.sum())
             stats["length_sum"] += float(np.nansum(arrays["/baseline/length"]))

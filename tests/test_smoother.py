@@ -1,0 +1,187 @@
+"""The continuous-time estimator (pipeline.smoother, issue 11) against known truth.
+
+Flights are simulated at the measurement level (pipeline.studies.smoother.simulate: the
+simulator's geometry and motion, Gaussian LED centres and laser readings, each frame solved by
+the pipeline's resection): seconds, not minutes. Tolerances: the per-frame errors are at the
+measurement noise (~0.14 mm, ~0.6"); the smoother averages over the flight, so its errors must be
+several times smaller, and its sigmas must describe its errors. A single short flight has only a
+few independent error samples after smoothing (the modes' amplitudes and phases), so the RMS
+error/sigma of one flight scatters by ~25 % around 1 (docs/accuracy.md): the bands here are
+[0.55, 1.6], which a sigma that ignores the motion between frames (per-frame: 5.7 on the 30 Hz
+flight) or a doubled sigma (0.5) fails.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.linalg import expm
+
+from pipeline import smoother as sm
+from pipeline.flags import Flag
+from pipeline.products import SigmaPolicy, baseline_at
+from pipeline.studies import smoother as st
+
+FAST = {"ant1": [{"freq_hz": 11.3, "amp_m": 0.0008, "amp_rad": 0.00016},
+                 {"freq_hz": 12.8, "amp_m": 0.0005, "amp_rad": 0.0001}],
+        "ant2": [{"freq_hz": 11.7, "amp_m": 0.0007, "amp_rad": 0.00014},
+                 {"freq_hz": 13.0, "amp_m": 0.0006, "amp_rad": 0.00012}]}
+
+
+def scenario(**over):
+    sc = st.merge(st.DEFAULTS, {"seed": 7, "duration_s": 2.0, "radar": {"prf_hz": 1000.0}})
+    return st.merge(sc, over)
+
+
+@pytest.fixture(scope="module")
+def fast30():
+    """30 Hz cameras, wing modes up to 13 Hz: cubic interpolation between frames fails here."""
+    sc = scenario(camera={"rate_hz": 30.0})
+    sc = st.merge(sc, {"sides": {s: {"modes": sc["sides"][s]["modes"] + FAST[s]} for s in FAST}})
+    return st.simulate(sc)
+
+
+@pytest.fixture(scope="module")
+def occluded():
+    """All LEDs of antenna 1 hidden for 0.2 s, antenna 2's laser silent for 0.3 s."""
+    fl = st.simulate(scenario(), occlusion=("ant1", 0.8, 0.2))
+    fl2 = st.simulate(scenario(), laser_silent=("ant2", 0.9, 0.3))
+    return fl, fl2
+
+
+def test_transition_is_the_resonators_exact_discretisation():
+    f, z, var, dt = 7.3, 0.03, 2.5, 0.013
+    Phi, Q = sm.transition(np.array([dt]), np.array([1.0]), np.array([0.5]), np.array([f]), np.array([[z]]),
+                           np.array([[var]]))
+    w = 2 * np.pi * f
+    F = np.array([[0, w], [-w, -2 * z * w]])      # states (q, q'/w)
+    qc = 4 * z * w * var                          # white noise giving the stationary variance var
+    A = np.block([[-F, np.array([[0, 0], [0, qc]])], [np.zeros((2, 2)), F.T]]) * dt
+    E = expm(A)                                   # Van Loan
+    Phi_ref = E[2:, 2:].T
+    np.testing.assert_allclose(Phi[0, 0, 2:, 2:], Phi_ref, atol=1e-14)
+    np.testing.assert_allclose(Q[0, 0, 2:, 2:], Phi_ref @ E[:2, 2:], rtol=1e-10)
+    np.testing.assert_allclose(Q[0, 0, 0, 0], 1 - np.exp(-2 * dt / 0.5), rtol=1e-12)
+    # a nearly undamped mode keeps its digits (no 1 - (1 - eps) cancellation)
+    _, Q = sm.transition(np.array([1e-3]), np.array([1.0]), np.array([1.0]), np.array([5.0]),
+                         np.array([[1e-9]]), np.array([[1e6]]))
+    np.testing.assert_allclose(Q[0, 0, 3, 3], 1e6 * 4e-9 * 2 * np.pi * 5.0 * 1e-3, rtol=1e-3)
+
+
+def test_conditional_between_knots_is_exact_at_the_knots_and_grows_between():
+    fl = st.simulate(scenario(duration_s=1.0))
+    s = sm.smooth_side(fl.cal["ant1"], fl.frames["ant1"], fl.ranges["ant1"])
+    kn = s.knots
+    mean, var, inside = sm.channel_positions(kn, s.model, kn.t_s[10:12])
+    h = sm.h_vector(len(s.model.freqs_hz))
+    np.testing.assert_allclose(mean, kn.mean[10:12] @ h, rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(var, np.einsum("i,kcij,j->kc", h, kn.cov[10:12], h), rtol=1e-6)
+    mid = 0.5 * (kn.t_s[10] + kn.t_s[11])
+    _, v_mid, _ = sm.channel_positions(kn, s.model, [mid])
+    assert np.all(v_mid[0] >= 0.999 * np.minimum(var[0], var[1]))
+
+
+def test_never_extrapolated_past_the_measured_span(occluded):
+    fl, _ = occluded
+    side = sm.smooth_side(fl.cal["ant1"], fl.frames["ant1"], fl.ranges["ant1"])
+    samp = sm.SmoothedSampler(st.track_of(fl.frames["ant1"]), side, st.MAX_GAP_S)
+    t0, t1 = side.knots.t_s[0], side.knots.t_s[-1]
+    s = samp(np.array([t0 - 1e-3, t0, 0.5 * (t0 + t1), t1, t1 + 1e-3]))
+    assert s.inside.tolist() == [False, True, True, True, False]
+    assert np.isnan(s.p_body[[0, 4]]).all() and np.isfinite(s.p_body[1:4]).all()
+    assert np.isnan(s.pos_cov[[0, 4]]).all()
+
+
+def test_smoother_beats_per_frame_and_its_sigmas_hold_on_a_30hz_flight(fast30):
+    pf = st.evaluate(fast30, "per_frame")
+    sm_ = st.evaluate(fast30, "smoother")
+    # per-frame: the 11-13 Hz modes between 30 Hz frames are in no sigma (issue 11, item 2)
+    assert pf["roll_err_over_sigma"] > 3.0 and pf["roll_rms_arcsec"] > 2.0
+    assert sm_["roll_rms_arcsec"] < 0.5 and sm_["length_rms_mm"] < 0.6 * pf["length_rms_mm"]
+    for k in ("length_err_over_sigma", "roll_err_over_sigma"):
+        assert 0.55 < sm_[k] < 1.6, (k, sm_[k])
+    assert sm_["valid_pct"] >= pf["valid_pct"] - 0.01
+    assert len(sm_["modes"]["ant1"]) == 5 and len(sm_["modes"]["ant2"]) == 5   # all modes found
+
+
+def test_gaps_are_bridged_with_honest_sigmas_and_flagged(occluded):
+    fl_occ, fl_sil = occluded
+    pf = st.evaluate(fl_occ, "per_frame")
+    s = st.evaluate(fl_occ, "smoother")
+    assert pf["gap_valid_pct"] == 0.0 and s["gap_valid_pct"] == 100.0
+    assert 0.5 < s["gap_length_err_over_sigma"] < 2.0 and 0.5 < s["gap_roll_err_over_sigma"] < 2.0
+    pf = st.evaluate(fl_sil, "per_frame")
+    s = st.evaluate(fl_sil, "smoother")
+    assert s["gap_length_rms_mm"] < 0.5 * pf["gap_length_rms_mm"]
+    assert 0.5 < s["gap_length_err_over_sigma"] < 2.0
+    # the bridged pulses carry ANT1_BRIDGED (info), the others do not
+    (s1, s2), _ = st.samplers(fl_occ, "smoother")
+    radar = {"look_angle": 0.785, "slant_range": 7071.0}
+    out = baseline_at(fl_occ.t_pulse, s1, s2, fl_occ.pos, radar, st.MAX_GAP_S, sigma_policy=st.POLICY)
+    _, a, b = fl_occ.gaps["ant1"]
+    in_gap = (fl_occ.t_pulse > a + 0.03) & (fl_occ.t_pulse < b - 0.03)
+    bridged = (out["/quality/flags"] & np.uint32(Flag.ANT1_BRIDGED)) != 0
+    assert bridged[in_gap].all() and not bridged[(fl_occ.t_pulse < a - 0.05) | (fl_occ.t_pulse > b + 0.05)].any()
+    assert out["/quality/valid"][in_gap].all()
+    # a sigma policy tighter than the estimate's sigmas invalidates the pulses, side named
+    tight = baseline_at(fl_occ.t_pulse, s1, s2, fl_occ.pos, radar, st.MAX_GAP_S,
+                        sigma_policy=SigmaPolicy(1e-7, 1.0))
+    assert not tight["/quality/valid"].any()
+    assert np.all(tight["/quality/flags"][in_gap] & np.uint32(Flag.ANT1_NO_MEASUREMENT | Flag.ANT2_NO_MEASUREMENT))
+
+
+def test_a_side_without_enough_frames_falls_back_to_per_frame(tmp_path, occluded):
+    fl, _ = occluded
+    frames = {k: v.copy() for k, v in fl.frames["ant1"].items()}
+    frames["/ok"][sm.MIN_FRAMES // 2:] = False              # too few usable frames
+    path = tmp_path / "motion.h5"
+    info = sm.write_motion(path, fl.cal["ant1"], frames, fl.ranges["ant1"], log_name="ant1")
+    assert "usable frames" in info["fallback"]
+    frames_none = {k: v.copy() for k, v in fl.frames["ant1"].items()}
+    frames_none["/ok"][:] = False                           # no usable frame at all
+    sm.write_motion(tmp_path / "none.h5", fl.cal["ant1"], frames_none, fl.ranges["ant1"], log_name="ant1")
+    ok_path = tmp_path / "ok.h5"
+    sm.write_motion(ok_path, fl.cal["ant2"], fl.frames["ant2"], fl.ranges["ant2"], log_name="ant2")
+    tracks = (st.track_of(frames), st.track_of(fl.frames["ant2"]))
+    s1, s2 = sm.open_samplers(tracks, [path, ok_path], fl.cal, st.MAX_GAP_S)
+    assert isinstance(s1, sm.FallbackSampler) and isinstance(s2, sm.SmoothedSampler)
+    radar = {"look_angle": 0.785, "slant_range": 7071.0}
+    out = baseline_at(fl.t_pulse, s1, s2, fl.pos, radar, st.MAX_GAP_S, sigma_policy=st.POLICY)
+    fb = (out["/quality/flags"] & np.uint32(Flag.ANT1_PER_FRAME)) != 0
+    assert fb.any() and not (out["/quality/flags"] & np.uint32(Flag.ANT2_PER_FRAME)).any()
+    s0, _ = sm.open_samplers((st.track_of(frames_none), tracks[1]), [tmp_path / "none.h5", ok_path], fl.cal,
+                             st.MAX_GAP_S)
+    assert not baseline_at(fl.t_pulse, s0, s2, fl.pos, radar, st.MAX_GAP_S, sigma_policy=st.POLICY)[
+        "/quality/valid"].any()
+
+
+def test_motion_file_is_deterministic_and_the_sampler_reads_it_as_in_memory(tmp_path, occluded):
+    fl, _ = occluded
+    a, b = tmp_path / "a.h5", tmp_path / "b.h5"
+    for p in (a, b):
+        sm.write_motion(p, fl.cal["ant2"], fl.frames["ant2"], fl.ranges["ant2"], log_name="ant2")
+    assert a.read_bytes() == b.read_bytes()
+    side_file, _ = sm.open_motion(a, fl.cal["ant2"])
+    side_mem = sm.smooth_side(fl.cal["ant2"], fl.frames["ant2"], fl.ranges["ant2"])
+    tr = st.track_of(fl.frames["ant2"])
+    t = fl.t_pulse[::7]
+    x, y = sm.SmoothedSampler(tr, side_file, 0.05)(t), sm.SmoothedSampler(tr, side_mem, 0.05)(t)
+    np.testing.assert_array_equal(x.p_body, y.p_body)
+    np.testing.assert_array_equal(x.pos_cov, y.pos_cov)
+    side_file.file.close()
+
+
+def test_windows_bound_the_memory_and_keep_the_sigmas_honest(monkeypatch, occluded):
+    """Smoothing in windows (with overlaps) uses less of the flight per knot than one window:
+    its sigmas are not smaller and it differs from the whole-flight estimate within them."""
+    fl, _ = occluded
+    one = sm.smooth_side(fl.cal["ant2"], fl.frames["ant2"], fl.ranges["ant2"])
+    monkeypatch.setattr(sm, "WINDOW_S", 0.5)
+    monkeypatch.setattr(sm, "OVERLAP_S", 0.25)
+    many = sm.smooth_side(fl.cal["ant2"], fl.frames["ant2"], fl.ranges["ant2"], model=one.model)
+    assert many.info["windows"] == 4 and len(many.knots) == len(one.knots)
+    t = np.linspace(one.knots.t_s[0], one.knots.t_s[-1], 997)
+    m1, v1, _ = sm.channel_positions(one.knots, one.model, t)
+    m2, v2, _ = sm.channel_positions(many.knots, one.model, t)
+    assert np.all(v2 >= 0.99 * v1)
+    assert np.max(np.abs(m1 - m2) / np.sqrt(v2)) < 3.0
