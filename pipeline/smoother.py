@@ -127,11 +127,12 @@ def h_vector(n_modes: int) -> np.ndarray:
     return h
 
 
-def transition_blocks(dt, ou_var, ou_tau, freqs, zeta, var):
+def transition_blocks(dt, ou_var, ou_tau, freqs, zeta, var, batch_first: bool = False):
     """Transition and process noise over ``dt`` as 2 x 2 blocks, batch last.
 
     dt : (E,) s; ou_var, ou_tau : (B,); freqs : (K,); zeta, var : (B, K)
-    Returns F, Q : (E, K + 1, 2, 2, B). Resonator states are (q, q'/w), so that the stationary
+    Returns F, Q : (E, K + 1, 2, 2, B) (``batch_first``: (E, B, K + 1, 2, 2), contiguous).
+    Resonator states are (q, q'/w), so that the stationary
     covariance of each resonator is ``var I`` and ``Q = var (I - F F^T)``, written out so that it
     keeps its digits for tiny damping.
     """
@@ -140,8 +141,14 @@ def transition_blocks(dt, ou_var, ou_tau, freqs, zeta, var):
     zeta = np.asarray(zeta, float).reshape(ou_var.size, -1)
     var = np.asarray(var, float).reshape(ou_var.size, -1)
     E, B, K = dt.shape[0], ou_var.shape[0], len(freqs)
-    F = np.zeros((E, K + 1, 2, 2, B))
-    Q = np.zeros((E, K + 1, 2, 2, B))
+    if batch_first:
+        F = np.zeros((E, B, K + 1, 2, 2))
+        Q = np.zeros((E, B, K + 1, 2, 2))
+        Fv, Qv = np.moveaxis(F, 1, -1), np.moveaxis(Q, 1, -1)   # views in the (E, K1, 2, 2, B) order
+    else:
+        F = Fv = np.zeros((E, K + 1, 2, 2, B))
+        Q = Qv = np.zeros((E, K + 1, 2, 2, B))
+    F, Q, F_out, Q_out = Fv, Qv, F, Q
     F[:, 0, 0, 0] = np.exp(-dt / ou_tau[None, :])
     F[:, 0, 1, 1] = 1.0
     Q[:, 0, 0, 0] = ou_var[None, :] * -np.expm1(-2.0 * dt / ou_tau[None, :])
@@ -164,7 +171,7 @@ def transition_blocks(dt, ou_var, ou_tau, freqs, zeta, var):
         Q[:, k + 1, 0, 0] = v * (one_m_e2 - e2 * (2 * r * c * s + 2 * r * r * s * s))
         Q[:, k + 1, 1, 1] = v * (one_m_e2 - e2 * (-2 * r * c * s + 2 * r * r * s * s))
         Q[:, k + 1, 0, 1] = Q[:, k + 1, 1, 0] = v * 2 * e2 * (w / wd) * r * s * s
-    return F, Q
+    return F_out, Q_out
 
 
 def band(F, Q):
@@ -928,28 +935,34 @@ def channel_positions(knots: Knots, model: MotionModel, t_query):
         kc = np.asarray(knots.cov[j0:j1])
         kx = np.asarray(knots.cross[j0:j1])
         tau = t - tk[j]
-        d = tk[j + 1] - tk[j]
-        # per 2 x 2 block (the blocks are independent), batch first: (Q, C, K1, 2, 2)
-        Pt, Qt = (np.moveaxis(a, -1, 1) for a in transition_blocks(tau, *par))
-        Pr, _ = (np.moveaxis(a, -1, 1) for a in transition_blocks(d - tau, *par))
-        Pd, Qd = (np.moveaxis(a, -1, 1) for a in transition_blocks(d, *par))
-        Qd[..., 0, 1, 1] = 1.0  # the unobserved constant: no process noise, A = 1 (see below)
+        # the interval's terms once per knot interval, the query's per query; only row 0 of each
+        # block of P and A (h picks the first state of every block) and Qc[0, 0] are needed:
+        # P0 = (Q(tau)[0, :] Phi(d - tau)^T) Q(d)^-1, A0 = Phi(tau)[0, :] - P0 Phi(d),
+        # Qc00 = Q(tau)[0, 0] - P0 (Phi(d - tau) Q(tau)[:, 0])  (all 2 x 2 blocks, (Q, C, K1, 2))
+        ju, inv = np.unique(j, return_inverse=True)
+        Pd, Qd = (x_[inv] for x_ in transition_blocks(tk[ju + 1] - tk[ju], *par, batch_first=True))
+        Pt, Qt = transition_blocks(tau, *par, batch_first=True)
+        Pr, _ = transition_blocks(tk[j + 1] - t, *par, batch_first=True)
+        Qd[..., 0, 1, 1] = 1.0  # the unobserved constant: no process noise, A = 1
         det = Qd[..., 0, 0] * Qd[..., 1, 1] - Qd[..., 0, 1] * Qd[..., 1, 0]
-        Qd_inv = np.stack([np.stack([Qd[..., 1, 1], -Qd[..., 0, 1]], -1),
-                           np.stack([-Qd[..., 1, 0], Qd[..., 0, 0]], -1)], -2) / det[..., None, None]
-        Pm = Qt @ np.swapaxes(Pr, -1, -2) @ Qd_inv
-        A = Pt - Pm @ Pd
-        Qc = Qt - Pm @ Pr @ Qt
+        q0 = Qt[..., 0, :]                                            # Q(tau)[0, :]
+        u = np.stack([(q0 * Pr[..., 0, :]).sum(-1), (q0 * Pr[..., 1, :]).sum(-1)], -1)  # q0 Pr^T
+        P0 = np.stack([u[..., 0] * Qd[..., 1, 1] - u[..., 1] * Qd[..., 1, 0],
+                       -u[..., 0] * Qd[..., 0, 1] + u[..., 1] * Qd[..., 0, 0]], -1) / det[..., None]
+        A0 = Pt[..., 0, :] - (P0[..., :, None] * Pd).sum(-2)
+        w_ = (Pr * Qt[..., None, :, 0]).sum(-1)                       # Phi(d - tau) Q(tau)[:, 0]
+        Qc00 = Qt[..., 0, 0] - (P0 * w_).sum(-1)
         nq = t.size
-        hA = A[..., 0, :].reshape(nq, 6, -1)        # h picks row 0 of every block
-        hB = Pm[..., 0, :].reshape(nq, 6, -1)
+        hA = A0.reshape(nq, 6, -1)
+        hB = P0.reshape(nq, 6, -1)
         ma, mb = km[jj], km[jj + 1]
         mean[q] = (hA * ma).sum(-1) + (hB * mb).sum(-1)
         # h Cov h^T of x(t): the conditional's own part and the knots' joint covariance
-        v = Qc[..., 0, 0].sum(-1)
-        v += ((hA[..., :, None] * kc[jj]).sum(-2) * hA).sum(-1)
-        v += 2 * ((hA[..., :, None] * kx[jj]).sum(-2) * hB).sum(-1)
-        v += ((hB[..., :, None] * kc[jj + 1]).sum(-2) * hB).sum(-1)
+        v = Qc00.sum(-1)
+        a_, b_ = hA[..., None, :], hB[..., :, None]
+        v += (a_ @ kc[jj] @ hA[..., :, None])[..., 0, 0]
+        v += 2 * (a_ @ kx[jj] @ b_)[..., 0, 0]
+        v += (hB[..., None, :] @ kc[jj + 1] @ b_)[..., 0, 0]
         var[q] = v
     return mean, var, inside
 
