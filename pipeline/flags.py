@@ -28,7 +28,7 @@ class Flag(enum.IntFlag):
     ANT2_SATURATED = 1 << 15
     ANT1_REPEATED_FRAMES = 1 << 16  # an antenna-1 frame next to this time repeated the previous picture
     ANT2_REPEATED_FRAMES = 1 << 17
-    ANT1_BRIDGED = 1 << 18          # no antenna-1 frame within max_gap_s: bridged by the motion model (pipeline.smoother)
+    ANT1_BRIDGED = 1 << 18          # no antenna-1 frame within max_gap_s: bridged by pipeline.smoother
     ANT2_BRIDGED = 1 << 19
     ANT1_PER_FRAME = 1 << 20        # antenna-1 motion model not fitted: per-frame interpolation (fallback)
     ANT2_PER_FRAME = 1 << 21

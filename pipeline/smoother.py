@@ -539,7 +539,6 @@ def rts_smooth(ev: Events, model: MotionModel, knot_mask):
     C = 6
     K = len(model.freqs_hz)
     n = 2 * (K + 1)
-    kk = np.arange(K + 1)
     hi = np.flatnonzero(h_vector(K))
     E = len(ev.t_s)
     xf = np.empty((E, n, C))

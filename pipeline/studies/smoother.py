@@ -43,7 +43,7 @@ from pipeline.evaluate import ARCSEC
 from pipeline.frames import R_ned_body
 from pipeline.measure import range_at
 from pipeline.products import AntennaTrack, PosInterpolator, SigmaPolicy, baseline_at
-from pipeline.resection import PoseStatus, UNUSABLE, solve_poses
+from pipeline.resection import PoseStatus, solve_poses
 from pipeline.sim.flight import DEFAULTS, SIDES, _grid, antenna_in_body, build_sides, merge, target_in_camera
 from pipeline.sim.kinematics import Aircraft, Mode
 from pipeline.timebase import GPS_EPOCH_UNIX_S, SECONDS_PER_WEEK, leap_seconds_for
@@ -71,6 +71,7 @@ class Flight:
     t_pulse: np.ndarray
     truth: dict
     gaps: dict = field(default_factory=dict)   # side -> (kind, t_start, t_stop)
+    zeta: float = 0.0                          # the modes' damping (0: pure sinusoids)
 
 
 def _sbet_like(aircraft: Aircraft, t):
@@ -80,10 +81,26 @@ def _sbet_like(aircraft: Aircraft, t):
                            R_ned_body=lambda: R_ned_body(roll, pitch, heading))
 
 
-def simulate(sc: dict, *, occlusion=None, laser_silent=None) -> Flight:
+def narrowband(wing, zeta: float, rng, n: int = 30):
+    """The wing with each mode made narrow-band random: ``n`` components of the mode's shape with
+    frequencies drawn from a Lorentzian of half-width ``zeta f`` around its frequency (the
+    spectrum of a resonator of damping ``zeta`` near its peak), random phases, the same variance."""
+    from dataclasses import replace
+
+    modes = []
+    for m in wing.modes:
+        f = m.freq_hz + zeta * m.freq_hz * np.tan(np.pi * (rng.random(n) - 0.5) * 0.98)
+        for fi, ph in zip(np.abs(f), rng.uniform(0, 2 * np.pi, n)):
+            modes.append(Mode(float(fi), tuple(np.asarray(m.translation_m) / np.sqrt(n)),
+                              tuple(np.asarray(m.rotation_rad) / np.sqrt(n)), float(ph)))
+    return replace(wing, modes=tuple(modes)), wing.modes
+
+
+def simulate(sc: dict, *, occlusion=None, laser_silent=None, zeta: float = 0.0) -> Flight:
     """A flight of scenario ``sc`` (:data:`pipeline.sim.flight.DEFAULTS` merged with it) at the
     measurement level (module docstring). ``occlusion`` / ``laser_silent``: ``(side, t_start_s,
-    length_s)`` from the flight's start: all LEDs of that side hidden / its laser silent."""
+    length_s)`` from the flight's start: all LEDs of that side hidden / its laser silent.
+    ``zeta`` > 0: narrow-band random wing modes of that damping (:func:`narrowband`)."""
     sc = merge(DEFAULTS, sc)
     rng = np.random.default_rng(int(sc["seed"]))
     leap = leap_seconds_for(__import__("datetime").date.fromisoformat(sc["start_utc"][:10]))
@@ -98,6 +115,11 @@ def simulate(sc: dict, *, occlusion=None, laser_silent=None) -> Flight:
                         tuple(Mode(float(m["freq_hz"]), tuple(m["translation_m"]), tuple(m["rotation_rad"]))
                               for m in ac["turbulence"]))
     sides = build_sides(sc, rng)
+    if zeta > 0:
+        for side in SIDES:
+            wing, nominal = narrowband(sides[side].wing, zeta, rng)
+            sides[side].wing = wing
+            sides[side].nominal_modes = nominal
     cam_c, las_c = sc["camera"], sc["laser"]
     frames, ranges, cal, gaps = {}, {}, {}, {}
     for side in SIDES:
@@ -147,7 +169,7 @@ def simulate(sc: dict, *, occlusion=None, laser_silent=None) -> Flight:
     t_pos = t0 - pm + np.arange(int(round((dur + 2 * pm) * sc["pos"]["rate_hz"])) + 1) / sc["pos"]["rate_hz"]
     pos = PosInterpolator(_sbet_like(aircraft, t_pos), 0.05)
     truth = true_baseline(aircraft, sides, t0, t_pulse)
-    return Flight(sc, cal, frames, ranges, sides, t0, pos, t_pulse, truth, gaps)
+    return Flight(sc, cal, frames, ranges, sides, t0, pos, t_pulse, truth, gaps, zeta)
 
 
 def true_baseline(aircraft, sides, t0, t_pulse) -> dict:
@@ -180,15 +202,17 @@ def true_model(fl: Flight, side: str, basis) -> sm.MotionModel:
     s = fl.sides[side]
     R_cam_body = s.calib.R_body_cam.inv()
     freqs, var = [], []
-    for m in s.wing.modes:
+    for m in getattr(s, "nominal_modes", s.wing.modes):
         # a mode moves the target by translation_m and rotation_rad (body) times sin(w t + phase)
-        y = np.concatenate([R_cam_body.apply(np.asarray(m.translation_m)), R_cam_body.apply(np.asarray(m.rotation_rad))])
+        y = np.concatenate([R_cam_body.apply(np.asarray(m.translation_m)),
+                            R_cam_body.apply(np.asarray(m.rotation_rad))])
         freqs.append(m.freq_hz)
         var.append(0.5 * (M @ y) ** 2)
     order = np.argsort(freqs)
     var = np.maximum(np.array(var)[order].T, 1e-8)
     K = len(freqs)
-    return sm.MotionModel(R_nom, t_nom, M, M_inv, gain, np.array(freqs)[order], np.full((6, K), sm.ZETA_MIN),
+    zeta = np.full((6, K), max(fl.zeta, sm.ZETA_MIN))
+    return sm.MotionModel(R_nom, t_nom, M, M_inv, gain, np.array(freqs)[order], zeta,
                           var, np.full(6, 100.0), np.full(6, 1e5), {"bound": True})
 
 
@@ -246,3 +270,175 @@ def evaluate(fl: Flight, estimator: str) -> dict:
         res["gap_valid_pct"] = 100.0 * float(v[g].mean())
         stats(g, "gap_")
     return res
+
+
+# --------------------------------------------------------------------------- the sweeps
+
+#: the issue's fast wing modes (0.5-0.8 mm at 11-13 Hz), added to the demo's
+FAST_MODES = {"ant1": [{"freq_hz": 11.3, "amp_m": 0.0008, "amp_rad": 0.00016},
+                       {"freq_hz": 12.8, "amp_m": 0.0005, "amp_rad": 0.0001}],
+              "ant2": [{"freq_hz": 11.7, "amp_m": 0.0007, "amp_rad": 0.00014},
+                       {"freq_hz": 13.0, "amp_m": 0.0006, "amp_rad": 0.00012}]}
+ESTIMATORS = ("per_frame", "smoother", "bound")
+
+
+def base_scenario(seed: int, duration_s: float) -> dict:
+    """The demo flight (``config/demo.yaml``) at the measurement level, shorter and at 1 kHz PRF."""
+    from pipeline.cli import REPO
+    from pipeline.sim.flight import load_scenario
+
+    return merge(load_scenario(REPO / "config" / "demo.yaml"),
+                 {"seed": seed, "duration_s": duration_s, "radar": {"prf_hz": 1000.0}})
+
+
+def with_modes(sc: dict, extra: dict) -> dict:
+    return merge(sc, {"sides": {s: {"modes": sc["sides"][s]["modes"] + extra[s]} for s in extra}})
+
+
+def cases(duration_s: float, quick: bool = False):
+    """(sweep, x, scenario(seed), simulate kwargs) of the study."""
+    def base(seed):
+        return base_scenario(seed, duration_s)
+
+    rates = (30.0, 100.0) if quick else (25.0, 30.0, 50.0, 100.0)
+    for r in rates:
+        yield ("camera rate (Hz), demo + 11-13 Hz modes", r,
+               lambda seed, r=r: with_modes(merge(base(seed), {"camera": {"rate_hz": r}}), FAST_MODES), {})
+    freqs = (5.0, 13.0) if quick else (2.0, 5.0, 8.0, 11.0, 13.0, 14.0)
+    for f in freqs:
+        extra = {s: [{"freq_hz": f * (1.0 if s == "ant1" else 1.03), "amp_m": 0.0008, "amp_rad": 0.00016}]
+                 for s in SIDES}
+        yield ("extra wing mode (Hz), 30 Hz cameras", f,
+               lambda seed, extra=extra: with_modes(merge(base(seed), {"camera": {"rate_hz": 30.0}}), extra), {})
+    for g in ((0.2,) if quick else (0.05, 0.1, 0.2, 0.4)):
+        yield "ant1 LEDs occluded (s), demo", g, base, {"occlusion": ("ant1", 0.45 * duration_s, g)}
+    for g in ((0.3,) if quick else (0.1, 0.3, 0.6)):
+        yield "ant2 laser silent (s), demo", g, base, {"laser_silent": ("ant2", 0.45 * duration_s, g)}
+    for z in ((0.01,) if quick else (0.003, 0.01, 0.03)):
+        yield "narrow-band random modes (damping), demo", z, base, {"zeta": z}
+
+
+#: figures pooled over the seeds of a case as RMS (errors, error/sigma) or mean (the others)
+_RMS_KEYS = ("rms_mm", "rms_arcsec", "err_over_sigma")
+
+
+def pool(rs: list) -> dict:
+    out = {k: v for k, v in rs[0].items() if not isinstance(v, float)}
+    for k in rs[0]:
+        vals = [r[k] for r in rs if isinstance(r.get(k), float)]
+        if vals and isinstance(rs[0][k], float):
+            out[k] = (float(np.sqrt(np.mean(np.square(vals)))) if k.endswith(_RMS_KEYS)
+                      else float(np.mean(vals)))
+    out["seeds"] = len(rs)
+    return out
+
+
+def run(seeds=(11, 12, 13, 14, 15), duration_s: float = 4.0, quick: bool = False, log=print) -> list:
+    rows = []
+    for sweep, x, make, kw in cases(duration_s, quick):
+        t0 = time.monotonic()
+        per = {est: [] for est in ESTIMATORS}
+        for seed in seeds:
+            fl = simulate(make(seed), **kw)
+            for est in ESTIMATORS:
+                per[est].append(evaluate(fl, est))
+        for est in ESTIMATORS:
+            r = pool(per[est])
+            r.update(sweep=sweep, x=x, modes=[q["modes"] for q in per[est]])
+            rows.append(r)
+        gap = "gap_" if sweep.endswith(", demo") and "gap_valid_pct" in rows[-1] else ""
+        log(f"{sweep} = {x:g}: " + "; ".join(
+            f"{r['estimator']} roll {r.get(gap + 'roll_rms_arcsec', np.nan):.3f}\" "
+            f"(e/s {r.get(gap + 'roll_err_over_sigma', np.nan):.2f}) length "
+            f"{r.get(gap + 'length_rms_mm', np.nan):.4f} mm (e/s {r.get(gap + 'length_err_over_sigma', np.nan):.2f}) "
+            f"valid {r.get(gap + 'valid_pct', r['valid_pct']):.1f} %" for r in rows[-3:])
+            + f"  [{time.monotonic() - t0:.0f} s]")
+    return rows
+
+
+STYLE = {"per_frame": ("o-", "per-frame interpolation"), "smoother": ("s-", "smoother (model fitted)"),
+         "bound": ("^--", "smoother, true motion model")}
+
+
+def plot(rows, path: Path) -> None:
+    """Roll and length RMS error and RMS error/sigma against each sweep's variable."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    sweeps = list(dict.fromkeys(r["sweep"] for r in rows))
+    fig, axes = plt.subplots(3, len(sweeps), figsize=(4.2 * len(sweeps), 9.5), squeeze=False)
+    gap = [any("gap_valid_pct" in r for r in rows if r["sweep"] == s) for s in sweeps]
+    for c, sw in enumerate(sweeps):
+        pre = "gap_" if gap[c] else ""
+        for est in ESTIMATORS:
+            rr = [r for r in rows if r["sweep"] == sw and r["estimator"] == est]
+            x = [r["x"] for r in rr]
+            st_, label = STYLE[est]
+            axes[0, c].semilogy(x, [r.get(pre + "roll_rms_arcsec", np.nan) for r in rr], st_, label=label)
+            axes[1, c].semilogy(x, [r.get(pre + "length_rms_mm", np.nan) for r in rr], st_, label=label)
+            axes[2, c].plot(x, [r.get(pre + "roll_err_over_sigma", np.nan) for r in rr], st_, label=f"{label}: roll")
+            axes[2, c].plot(x, [r.get(pre + "length_err_over_sigma", np.nan) for r in rr], st_[0] + ":",
+                            color=axes[2, c].lines[-1].get_color(), label=f"{label}: length")
+        where = " (in the gap)" if gap[c] else ""
+        axes[0, c].set_title(sw, fontsize=9)
+        axes[0, c].set_ylabel(f"roll RMS error{where} (arcsec)")
+        axes[1, c].set_ylabel(f"length RMS error{where} (mm)")
+        axes[2, c].set_ylabel(f"RMS error / sigma{where}")
+        axes[2, c].axhspan(0.85, 1.15, color="0.9", zorder=0)
+        axes[2, c].set_yscale("log")
+        axes[2, c].set_xlabel(sw.split(" (")[0] + " (" + sw.split(" (")[1].split(")")[0] + ")")
+        for a in axes[:, c]:
+            a.grid(True, which="both", alpha=0.3)
+    axes[0, 0].legend(fontsize=7)
+    axes[2, 0].legend(fontsize=6, ncol=1)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def markdown(rows, args) -> str:
+    lines = ["# The continuous-time estimator against per-frame interpolation (issue 11)", "",
+             f"Command: `python -m pipeline.studies.smoother --out docs/figures` (seeds "
+             f"{' '.join(map(str, args.seeds))}, each figure pooled over them as RMS; {args.duration:g} s flights "
+             "at the measurement level, 1 kHz pulses; "
+             "`pipeline/studies/smoother.py` says how they are simulated). Gap rows: the figures inside "
+             "the gap (pulses valid and errors there); the others: the whole flight.", "",
+             "| sweep | x | estimator | valid % | roll RMS (\") | roll err/sigma | length RMS (mm) | "
+             "length err/sigma | median roll sigma (\") | median length sigma (mm) |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        pre = "gap_" if "gap_valid_pct" in r else ""
+        val = r.get(pre + "valid_pct", r["valid_pct"]) if pre else r["valid_pct"]
+
+        def g(k, fmt):
+            v = r.get(pre + k)
+            return format(v, fmt) if v is not None else "-"
+        lines.append(f"| {r['sweep']} | {r['x']:g} | {r['estimator']} | {val:.1f} | {g('roll_rms_arcsec', '.3f')} | "
+                     f"{g('roll_err_over_sigma', '.2f')} | {g('length_rms_mm', '.4f')} | "
+                     f"{g('length_err_over_sigma', '.2f')} | {g('roll_sigma_arcsec', '.3f')} | "
+                     f"{g('length_sigma_mm', '.4f')} |")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--out", default="docs/figures")
+    ap.add_argument("--seeds", type=int, nargs="+", default=[11, 12, 13, 14, 15])
+    ap.add_argument("--duration", type=float, default=4.0, help="flight length, s")
+    ap.add_argument("--quick", action="store_true", help="a few cases only (a minute)")
+    ap.add_argument("--replot", action="store_true", help="only redraw the figure from smoother.json")
+    args = ap.parse_args(argv)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    if args.replot:
+        rows = json.loads((out / "smoother.json").read_text())
+    else:
+        rows = run(tuple(args.seeds), args.duration, args.quick, log=lambda m: print(m, flush=True))
+        (out / "smoother.json").write_text(json.dumps(rows, indent=1, sort_keys=True, default=str) + "\n")
+    (out / "smoother.md").write_text(markdown(rows, args))
+    plot(rows, out / "smoother.png")
+
+
+if __name__ == "__main__":
+    main()
