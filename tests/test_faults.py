@@ -72,14 +72,48 @@ def assert_error(proc, out, *words, before_jobs=False):
     return text
 
 
+#: The fault runs that check what a fault does to the rows around it, and that every other row is
+#: unchanged, use the per-frame estimator: it is local (a row depends on the frames around it
+#: only). The smoother fits one motion model to the whole flight, so a fault anywhere moves every
+#: row by a fraction of its sigma; its gap handling (bridged, the sigma policy) is tested in
+#: tests/test_smoother.py. The measurement-side checks (LEDs, ranges, consistency) are the same.
+PER_FRAME = {"estimator": "per_frame"}
+
+
+def per_frame_reference(out, dst) -> dict:
+    """The fault-free product with ``processing.estimator: per_frame``, from the base run's own
+    frames: the write_products step alone (its frames and hashes are the same)."""
+    import copy
+    import dataclasses
+    from types import SimpleNamespace
+
+    from pipeline.workflow import context
+    from pipeline.workflow.steps import write_products
+
+    ctx = context.load(context.run_json_path(out))
+    raw = copy.deepcopy(ctx.flight_raw)
+    raw["processing"]["estimator"] = "per_frame"
+    ctx = dataclasses.replace(ctx, flight_raw=raw)
+    w = Path(out) / "work"
+    inputs = SimpleNamespace(hashes=sorted(str(p) for p in (w / "hashes").glob("*.json")),
+                             ant1=w / "ant1" / "frames.h5", ant2=w / "ant2" / "frames.h5", motion=[])
+    dst = Path(dst)
+    outputs = SimpleNamespace(baseline=dst / "baseline.h5", trajectories=dst / "trajectories.h5",
+                              done=dst / "products.json")
+    write_products.run(ctx, inputs, outputs, {})
+    return read_h5(outputs.baseline)
+
+
 @pytest.fixture(scope="module")
-def base(small_flight):
-    """The small flight, its records, and its fault-free product."""
+def base(small_flight, tmp_path_factory):
+    """The small flight, its records, its fault-free product (``ref``) and the same with the
+    per-frame estimator (``ref_pf``)."""
     sim, out = small_flight
     fl = Flight(sim)
     fl.out = out
     fl.records = load_records([sim / b for b in fl.config["bags"]])
     fl.ref = read_h5(out / "baseline.h5")
+    fl.ref_pf = per_frame_reference(out, tmp_path_factory.mktemp("ref_per_frame"))
     fl.truth = read_h5(sim / "truth.h5")
     with h5py.File(sim / "truth.h5", "r") as f:
         fl.t0 = float(f.attrs["t0_gps_s"])
@@ -385,7 +419,7 @@ def frames_run(base, tmp_path_factory):
     recs = [r for r in recs if id(r) not in drop]
     bag = write_records(recs, root / "bag")
     out = root / "out"
-    run(base.variant(root, out, bags=bag), out, check=True)
+    run(base.variant(root, out, bags=bag, processing=PER_FRAME), out, check=True)
     return out, read_h5(out / "baseline.h5")
 
 
@@ -486,12 +520,12 @@ def test_frame_faults_leave_other_rows_unchanged(base, frames_run):
     wins = [_window_t(base, n) for n in FRAME_FAULTS]
     far = ~near(t, wins, 0.15)
     assert far.sum() > 50
-    compare_rows(prod, base.ref, far)
+    compare_rows(prod, base.ref_pf, far)
     # next to a fault (outside it and the frame intervals bordering it) the values move by
     # less than their sigma
-    close = near(t, wins, 0.15) & ~near(t, wins, 0.011) & prod["/quality/valid"] & base.ref["/quality/valid"]
-    d = np.abs(prod["/baseline/length"][close] - base.ref["/baseline/length"][close])
-    assert np.all(d < 1.0 * base.ref["/baseline/length_sigma"][close])
+    close = near(t, wins, 0.15) & ~near(t, wins, 0.011) & prod["/quality/valid"] & base.ref_pf["/quality/valid"]
+    d = np.abs(prod["/baseline/length"][close] - base.ref_pf["/baseline/length"][close])
+    assert np.all(d < 1.0 * base.ref_pf["/baseline/length_sigma"][close])
 
 
 # ----------------------------------------------------------------------------- ranges: flagged
@@ -515,7 +549,7 @@ def ranges_run(base, tmp_path_factory):
                 rr[i].data = float(v)
     bag = write_records(recs, root / "bag")
     out = root / "out"
-    run(base.variant(root, out, bags=bag), out, check=True)
+    run(base.variant(root, out, bags=bag, processing=PER_FRAME), out, check=True)
     return out, read_h5(out / "baseline.h5")
 
 
@@ -564,8 +598,8 @@ def test_range_spikes_rejected_before_interpolation(base, ranges_run):
         assert not np.any(fr["/status"][k] & 4)
     t = prod["/pulse/time"]
     rows = near(t, [(rg["/t_gps_s"][i], rg["/t_gps_s"][i]) for i in (40, 120)], 0.05)
-    d = np.abs(prod["/baseline/length"][rows] - base.ref["/baseline/length"][rows])
-    assert np.all(d < base.ref["/baseline/length_sigma"][rows])
+    d = np.abs(prod["/baseline/length"][rows] - base.ref_pf["/baseline/length"][rows])
+    assert np.all(d < base.ref_pf["/baseline/length_sigma"][rows])
 
 
 def test_range_out_of_range_run_flagged(base, ranges_run):
@@ -587,7 +621,7 @@ def test_range_faults_leave_other_rows_unchanged(base, ranges_run):
         wins += [(tr[i], tr[i]) for i in faults]
     far = ~near(t, wins, 0.15)
     assert far.sum() > 50
-    compare_rows(prod, base.ref, far)
+    compare_rows(prod, base.ref_pf, far)
 
 
 # ----------------------------------------------------------------------------- SBET, pulses

@@ -38,7 +38,7 @@ from pipeline.consistency import (MAX_RANGE_DISAGREEMENT_SCALE, MAX_WINDOW_MEAN_
 from pipeline.flags import INVALIDATING, Flag
 from pipeline.io.h5 import read_h5
 from pipeline.validate import errors_in, validate
-from test_faults import FLOATS, PRODUCTS, assert_error, base, flags_of, near, run  # noqa: F401 (base: fixture)
+from test_faults import FLOATS, PER_FRAME, PRODUCTS, assert_error, base, flags_of, near, run  # noqa: F401 (base: fixture)
 
 CAM = {"ant1": "/cam1/image_raw", "ant2": "/cam2/image_raw"}
 LRF = {"ant1": "/lrf1/range", "ant2": "/lrf2/range"}
@@ -180,7 +180,9 @@ def sensor_run(sbase, tmp_path_factory):
         r.data += BIASED[2]
     bag = write_records(recs, root / "bag")
     out = root / "out"
-    run(sbase.variant(root, out, bags=bag), out, check=True)
+    # the per-frame estimator: these tests check that the rows far from the faults are unchanged
+    # (test_faults.PER_FRAME); the smoother's bridging of a gap: tests/test_smoother.py
+    run(sbase.variant(root, out, bags=bag, processing=PER_FRAME), out, check=True)
     return out, read_h5(out / "baseline.h5")
 
 
@@ -248,14 +250,14 @@ def test_sensor_faults_leave_other_rows_unchanged(sbase, sensor_run):
     rg = read_h5(out / "work" / "ant2" / "ranges.h5")["/t_gps_s"]
     for k, win, margin in ((1, (_frame_t(sbase, "ant1", FROZEN[0]), _frame_t(sbase, "ant1", FROZEN[1] + 1)), 0.15),
                            (2, (rg[BIASED[0]], rg[BIASED[1] - 1]), 0.15 + WINDOW_S)):
-        far = ~near(t, [win], margin) & sbase.ref["/quality/valid"]
+        far = ~near(t, [win], margin) & sbase.ref_pf["/quality/valid"]
         assert far.sum() > 200
         np.testing.assert_array_equal(prod["/quality/flags"][far] & SIDE_BITS[k],
-                                      sbase.ref["/quality/flags"][far] & SIDE_BITS[k])
+                                      sbase.ref_pf["/quality/flags"][far] & SIDE_BITS[k])
         for name in ("position_body", "attitude_body", "position_body_sigma", "attitude_body_sigma"):
             key = f"/antenna{k}/{name}"
             rows = far & prod["/quality/valid"]
-            np.testing.assert_allclose(prod[key][rows], sbase.ref[key][rows], rtol=0, atol=1e-8, err_msg=key)
+            np.testing.assert_allclose(prod[key][rows], sbase.ref_pf[key][rows], rtol=0, atol=1e-8, err_msg=key)
     v = prod["/quality/valid"]
     assert np.all(_err_over_sigma(sbase, prod, v) < 5)
 
@@ -319,12 +321,15 @@ def test_interrupted_or_failed_rerun_keeps_the_last_good_products(sbase, tmp_pat
     for p in PRODUCTS:  # published as hard links: the same bytes
         assert (staging / p).stat().st_ino == (out / p).stat().st_ino
     # 1. an error inside the job that writes the products: a damaged intermediate it reads
-    frames = out / "work" / "ant1" / "frames.h5"
-    frames.write_bytes(frames.read_bytes()[:2000])
+    #    (motion.h5, which only write_products reads: a damaged frames.h5 fails smooth_motion first)
+    damaged = out / "work" / "ant1" / "motion.h5"
+    keep = damaged.read_bytes()
+    damaged.write_bytes(keep[:2000])
     proc = run(good, out)
     text = proc.stdout + proc.stderr
     assert proc.returncode != 0 and "Error in rule write_products" in text, text[-3000:]
     assert {p: _sha(out / p) for p in PRODUCTS} == before
+    damaged.write_bytes(keep)  # repaired: nothing rebuilds an intermediate newer than its inputs
     # 2. a changed setting, the rerun killed while the new products are written
     changed = sbase.variant(tmp_path / "b", out, processing={"max_gap_s": 0.06})
     cmd = snakemake_cmd(changed, 2, [str(out / p) for p in PRODUCTS])

@@ -191,7 +191,8 @@ def test_one_sides_calibration_reruns_that_sides_measurement(processed_copy):
     finally:
         cal_path.write_text(text)
     assert jobs == ["chain_frames[ant2]", "decode_ranges[ant2]", "estimate_nominal[ant2]", "hash_inputs",
-                    "measure_frames[ant2]", "publish_products", "write_products", "write_report"]
+                    "measure_frames[ant2]", "publish_products", "smooth_motion[ant2]", "write_products",
+                    "write_report"]
 
 
 def test_a_job_parsing_the_snakefile_does_not_open_the_recording(processed_copy):
