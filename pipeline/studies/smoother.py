@@ -44,7 +44,7 @@ from pipeline.frames import R_ned_body
 from pipeline.measure import range_at
 from pipeline.products import AntennaTrack, PosInterpolator, SigmaPolicy, baseline_at
 from pipeline.resection import PoseStatus, solve_poses
-from pipeline.sim.flight import DEFAULTS, SIDES, _grid, antenna_in_body, build_sides, merge, target_in_camera
+from pipeline.sim.flight import DEFAULTS, SIDES, antenna_in_body, build_sides, merge, target_in_camera
 from pipeline.sim.kinematics import Aircraft, Mode
 from pipeline.timebase import GPS_EPOCH_UNIX_S, SECONDS_PER_WEEK, leap_seconds_for
 from pipeline import smoother as sm
@@ -72,6 +72,16 @@ class Flight:
     truth: dict
     gaps: dict = field(default_factory=dict)   # side -> (kind, t_start, t_stop)
     zeta: float = 0.0                          # the modes' damping (0: pure sinusoids)
+
+
+def sample_times(t0, t1, rate_hz, phase_s, jitter_s, rng):
+    """Sample times of a sensor at ``rate_hz`` from ``t0 + phase_s`` with Gaussian jitter, inside
+    [t0, t1] (as the simulator's sensors are sampled)."""
+    n = int(np.floor((t1 - t0 - phase_s) * rate_hz)) + 1
+    t = t0 + phase_s + np.arange(n) / rate_hz
+    if jitter_s:
+        t = t + rng.normal(0, jitter_s, n)
+    return t[(t >= t0) & (t <= t1)]
 
 
 def _sbet_like(aircraft: Aircraft, t):
@@ -126,11 +136,11 @@ def simulate(sc: dict, *, occlusion=None, laser_silent=None, zeta: float = 0.0) 
         s, sd = sides[side], sc["sides"][side]
         c = s.calib
         cal[side] = c
-        tf = _grid(t0, t0 + dur, cam_c["rate_hz"], sd["camera_phase_s"], cam_c["jitter_s"], rng)
+        tf = sample_times(t0, t0 + dur, cam_c["rate_hz"], sd["camera_phase_s"], cam_c["jitter_s"], rng)
         R_ct, t_ct = target_in_camera(s, tf, t0)
         uv = project(c.camera, np.einsum("nij,kj->nki", R_ct.as_matrix(), c.leds_tgt) + t_ct[:, None, :])
         uv = uv + rng.normal(0.0, c.centroid_sigma_px, uv.shape)
-        tl = _grid(t0, t0 + dur, las_c["rate_hz"], sd["laser_phase_s"], 0.0, rng)
+        tl = sample_times(t0, t0 + dur, las_c["rate_hz"], sd["laser_phase_s"], 0.0, rng)
         R_r, t_r = target_in_camera(s, tl, t0)
         r_true, _ = laser_range(c.laser, c.reflector, R_r, t_r)
         r = r_true + rng.normal(0.0, c.laser.sigma, r_true.size)
