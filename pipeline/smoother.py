@@ -993,7 +993,7 @@ def noise_scales(data: SideData, model: MotionModel, info: dict) -> tuple[float,
     filter's innovations over the fitting stretch have ``E[inn^2] = h P h^T + s^2 r`` (``h P h^T
     = S - r`` the predicted state's share), so ``s^2 = sum(inn^2 - (S - r)) / sum r`` per sensor,
     from thousands of innovations (to ~2 %; the first quarter of the stretch, where the filter
-    is still converging, is left out). The rendered spots of the demo scatter 0.93-0.96x the
+    is still converging, is left out). The rendered spots of the demo scatter 0.94-0.96x the
     calibrated 0.03 px. Clipped to :data:`NOISE_SCALE_RANGE`."""
     lo, hi = info.get("fit_span_s", (data.t_frame_s[0], data.t_frame_s[-1] + 1e-9))
     ev = make_events(data, lo, hi)
