@@ -15,8 +15,7 @@ from scipy.spatial.transform import Rotation
 from pipeline.camera import Camera, Laser, Reflector
 from pipeline.errors import InputError
 
-__all__ = ["Camera", "Laser", "Reflector", "SideCalibration", "check_beam_geometry",
-           "MIN_BEAM_INCIDENCE_COS"]
+__all__ = ["Camera", "Laser", "Reflector", "SideCalibration", "check_beam_geometry", "MIN_BEAM_INCIDENCE_COS"]
 
 #: Smallest accepted |n_cam . direction|: below it the beam is within ~3 deg of parallel
 #: to the reflector plate and the range (ICD section 2) is ill-conditioned.
@@ -66,9 +65,14 @@ class SideCalibration:
     t_tgt_ant: np.ndarray
 
 
-def check_beam_geometry(side: SideCalibration, R_cam_tgt: Rotation, *, name: str = "side",
-                        file: str = "<calibration>",
-                        min_cos: float = MIN_BEAM_INCIDENCE_COS) -> np.ndarray:
+def check_beam_geometry(
+    side: SideCalibration,
+    R_cam_tgt: Rotation,
+    *,
+    name: str = "side",
+    file: str = "<calibration>",
+    min_cos: float = MIN_BEAM_INCIDENCE_COS,
+) -> np.ndarray:
     """Check that the laser beam is not nearly parallel to the reflector plate.
 
     The plate orientation in the camera frame is only known once `R_cam_tgt` is
@@ -103,7 +107,9 @@ def check_beam_geometry(side: SideCalibration, R_cam_tgt: Rotation, *, name: str
     worst = float(np.min(cos))
     if worst < min_cos:
         raise InputError(
-            file, f"{name}.lrf.direction", [float(v) for v in side.laser.direction],
+            file,
+            f"{name}.lrf.direction",
+            [float(v) for v in side.laser.direction],
             f"beam nearly parallel to the reflector plate: |n_cam . direction| = {worst:.4g} "
             f"< {min_cos} (within {np.degrees(np.arcsin(min_cos)):.1f} deg of the plate)",
             fix="check lrf.direction, target.reflector.normal and the target orientation",

@@ -105,9 +105,7 @@ def project_jacobian(camera: Camera, p_cam: np.ndarray) -> tuple[np.ndarray, np.
     # d(x, y)/d(X, Y, Z)
     inv_z = 1.0 / Z
     zero = np.zeros_like(X)
-    dxy = np.stack(
-        [np.stack([inv_z, zero, -x * inv_z], -1), np.stack([zero, inv_z, -y * inv_z], -1)], -2
-    )
+    dxy = np.stack([np.stack([inv_z, zero, -x * inv_z], -1), np.stack([zero, inv_z, -y * inv_z], -1)], -2)
     dd = np.stack([np.stack([dxd_dx, dxd_dy], -1), np.stack([dyd_dx, dyd_dy], -1)], -2)
     dd = dd * np.array([camera.fx, camera.fy])[:, None]
     uv = np.stack([camera.fx * xd + camera.cx, camera.fy * yd + camera.cy], -1)

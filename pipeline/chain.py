@@ -20,8 +20,9 @@ from scipy.spatial.transform import Rotation
 from pipeline.camera import skew
 
 
-def chain_to_body(R_body_cam: Rotation, t_body_cam, R_cam_tgt: Rotation, t_cam_tgt,
-                  R_tgt_ant: Rotation, t_tgt_ant, cov_cam_tgt=None):
+def chain_to_body(
+    R_body_cam: Rotation, t_body_cam, R_cam_tgt: Rotation, t_cam_tgt, R_tgt_ant: Rotation, t_tgt_ant, cov_cam_tgt=None
+):
     """Antenna pose in the body frame for N frames.
 
     Parameters
@@ -39,17 +40,17 @@ def chain_to_body(R_body_cam: Rotation, t_body_cam, R_cam_tgt: Rotation, t_cam_t
     """
     t_cam_tgt = np.atleast_2d(np.asarray(t_cam_tgt, float))
     t_tgt_ant = np.asarray(t_tgt_ant, float)
-    r_cam = R_cam_tgt.apply(t_tgt_ant)                       # R_cam_tgt @ t_tgt_ant, (N, 3)
-    p_body_ant = np.asarray(t_body_cam, float) + R_body_cam.apply(t_cam_tgt + r_cam)   # eq (1)
-    R_body_ant = R_body_cam * R_cam_tgt * R_tgt_ant                                    # eq (3)
+    r_cam = R_cam_tgt.apply(t_tgt_ant)  # R_cam_tgt @ t_tgt_ant, (N, 3)
+    p_body_ant = np.asarray(t_body_cam, float) + R_body_cam.apply(t_cam_tgt + r_cam)  # eq (1)
+    R_body_ant = R_body_cam * R_cam_tgt * R_tgt_ant  # eq (3)
     if cov_cam_tgt is None:
         return p_body_ant, R_body_ant, None
     M = R_body_cam.as_matrix()
     n = len(t_cam_tgt)
     J = np.zeros((n, 6, 6))
     J[:, :3, :3] = M
-    J[:, :3, 3:] = -M @ skew(r_cam)          # d p / d theta: M @ (theta x r_cam)
-    J[:, 3:, 3:] = M                          # phi_body = R_body_cam @ theta_cam
+    J[:, :3, 3:] = -M @ skew(r_cam)  # d p / d theta: M @ (theta x r_cam)
+    J[:, 3:, 3:] = M  # phi_body = R_body_cam @ theta_cam
     cov = J @ np.asarray(cov_cam_tgt, float) @ J.transpose(0, 2, 1)
     return p_body_ant, R_body_ant, cov
 

@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import subprocess
 import sys
 import time
@@ -42,9 +41,21 @@ def cmd_simulate(args) -> int:
 def snakemake_cmd(flight, cores, extra=()) -> list[str]:
     """The Snakemake command line that processes a flight (run from the repository root)."""
     exe = Path(sys.executable).with_name("snakemake")
-    return [str(exe), "--snakefile", str(REPO / "Snakefile"), "--directory", str(REPO),
-            "--cores", str(cores), "--configfile", str(Path(flight).resolve()),
-            "--rerun-incomplete", "--printshellcmds", "--show-failed-logs", *extra]
+    return [
+        str(exe),
+        "--snakefile",
+        str(REPO / "Snakefile"),
+        "--directory",
+        str(REPO),
+        "--cores",
+        str(cores),
+        "--configfile",
+        str(Path(flight).resolve()),
+        "--rerun-incomplete",
+        "--printshellcmds",
+        "--show-failed-logs",
+        *extra,
+    ]
 
 
 def _unlock_if_stale(flight, extra) -> None:
@@ -55,10 +66,13 @@ def _unlock_if_stale(flight, extra) -> None:
     stale = stale_locks(REPO)
     if not stale:
         return
-    _progress(f"removing the stale Snakemake lock of an interrupted run ({len(stale)} lock files in "
-              f"{REPO / '.snakemake' / 'locks'}; no Snakemake process is running there)")
-    subprocess.call(snakemake_cmd(flight, 1, [*extra, "--unlock"]), cwd=REPO,
-                    stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    _progress(
+        f"removing the stale Snakemake lock of an interrupted run ({len(stale)} lock files in "
+        f"{REPO / '.snakemake' / 'locks'}; no Snakemake process is running there)"
+    )
+    subprocess.call(
+        snakemake_cmd(flight, 1, [*extra, "--unlock"]), cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+    )
 
 
 def _input_error_logged(output_dir, since: float) -> bool:
@@ -73,7 +87,7 @@ def _input_error_logged(output_dir, since: float) -> bool:
             continue
         for line in text.splitlines():
             i = line.find(" ERROR pipeline: ")
-            if i >= 0 and not line[i + 17:].startswith("stage "):
+            if i >= 0 and not line[i + 17 :].startswith("stage "):
                 return True
     return False
 
@@ -91,8 +105,11 @@ def cmd_run(args) -> int:
     flight = plan_from_file(Path(args.flight).resolve(), repo_root=REPO).flight
     holder = output_dir_busy(flight.output_dir)
     if holder:
-        print(f"error: {args.flight}: output_dir = {flight.raw['output_dir']!r}: another run is "
-              f"using this output_dir ({holder})", file=sys.stderr)
+        print(
+            f"error: {args.flight}: output_dir = {flight.raw['output_dir']!r}: another run is "
+            f"using this output_dir ({holder})",
+            file=sys.stderr,
+        )
         return EXIT_INPUT
     cores = "all" if args.cores in (None, "all") else str(args.cores)
     extra = []
@@ -195,6 +212,7 @@ def _int_in(lo: int, hi: int):
         if not lo <= v <= hi:
             raise argparse.ArgumentTypeError(f"{value!r}: expected {lo} to {hi}")
         return v
+
     return parse
 
 
@@ -215,14 +233,12 @@ class _Parser(argparse.ArgumentParser):
 def main(argv=None) -> int:
     from pipeline.errors import InputError
 
-    ap = _Parser(prog="insar-baseline", description=__doc__,
-                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = _Parser(prog="insar-baseline", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="cmd", required=True, parser_class=_Parser)
     p = sub.add_parser("run", help="process a flight (the Snakemake DAG)")
     p.add_argument("flight", help="flight config YAML (ICD section 4)")
     p.add_argument("--cores", default="all", type=_cores, help="cores to use (default: all)")
-    p.add_argument("--profile", type=_directory,
-                   help="Snakemake workflow profile directory (e.g. profiles/slurm)")
+    p.add_argument("--profile", type=_directory, help="Snakemake workflow profile directory (e.g. profiles/slurm)")
     p.set_defaults(func=cmd_run)
     p = sub.add_parser("simulate", help="simulate a flight with its truth")
     p.add_argument("scenario", help="scenario YAML (docs/simulator.md)")
@@ -240,7 +256,9 @@ def main(argv=None) -> int:
     p = sub.add_parser("inspect", help="topics, counts, rates, time spans and gaps of a recording")
     p.add_argument("bags", nargs="+", help="ROS 1 .bag files or ROS 2 bag folders (parts of one recording)")
     p.add_argument("--json", action="store_true", help="print JSON instead of text")
-    p.add_argument("--gps-week", type=_int_in(0, 9999), help="GPS week for the seconds of week (default: from the stamps)")
+    p.add_argument(
+        "--gps-week", type=_int_in(0, 9999), help="GPS week for the seconds of week (default: from the stamps)"
+    )
     p.add_argument("--leap-seconds", type=_int_in(0, 100), help="GPS-UTC, s (default: from the table)")
     p.set_defaults(func=cmd_inspect)
     p = sub.add_parser("report", help="write OUTPUT_DIR/report/index.html for a processed flight")

@@ -75,13 +75,15 @@ def check_wing_side(side: str, p_body_ant, *, calibration_file, topics) -> None:
     wing, other = ("left", "right") if want_left else ("right", "left")
     other_side = "ant2" if k == 1 else "ant1"
     raise InputError(
-        calibration_file, f"{side}.camera.T_body_cam",
+        calibration_file,
+        f"{side}.camera.T_body_cam",
         {"measured antenna body position": [round(float(v), 4) for v in p_body_ant], "topics": dict(topics)},
         f"antenna {k} measured on the {other} wing (body y = {y:+.3f} m), but the ICD puts antenna {k} "
         f"on the {wing} wing (body frame FRD, y to the right wing: y {'<' if want_left else '>'} 0; "
         f"camera 1 looks along the left wing)",
         f"check that the {side} and {other_side} blocks of the calibration are not swapped, and that "
-        f"topics.{side}.image is camera {k}'s topic")
+        f"topics.{side}.image is camera {k}'s topic",
+    )
 
 
 def range_z2(chi2, dof, status) -> np.ndarray:
@@ -115,18 +117,21 @@ def check_range_agreement(side: str, z2, *, file, topics) -> float:
     if n < MIN_FRAMES_FOR_FLIGHT_CHECK or not s > MAX_RANGE_DISAGREEMENT_SCALE:
         return s
     raise InputError(
-        file, f"topics.{side}.image, topics.{side}.range, {side}.lrf",
+        file,
+        f"topics.{side}.image, topics.{side}.range, {side}.lrf",
         dict(topics),
         f"the laser range of {side} disagrees with the range its images predict over the whole flight: "
         f"robust RMS {s:.2f} sigma over {n} frames (a consistent side: about 1; the limit "
         f"{MAX_RANGE_DISAGREEMENT_SCALE}): the image and range topics are not of the same antenna "
         "(swapped between the sides?), or the laser calibration (lrf.origin, direction, range_offset) "
         "or the sigmas (camera.centroid_sigma, lrf.sigma) are wrong",
-        "check topics.ant1/ant2 against the recording and the lrf and sigma keys of the calibration")
+        "check topics.ant1/ant2 against the recording and the lrf and sigma keys of the calibration",
+    )
 
 
-def range_disagreement_windows(t_s, z2, *, window_s: float = WINDOW_S, min_frames: int = MIN_WINDOW_FRAMES,
-                               max_mean: float = MAX_WINDOW_MEAN_Z2):
+def range_disagreement_windows(
+    t_s, z2, *, window_s: float = WINDOW_S, min_frames: int = MIN_WINDOW_FRAMES, max_mean: float = MAX_WINDOW_MEAN_Z2
+):
     """Frames in a window of ``window_s`` where the laser and the images disagree.
 
     For every frame with a range, the window centred on it holds the frames with a range within

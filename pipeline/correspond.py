@@ -143,8 +143,16 @@ def assign_without_prior(
     if len(trip) == 0:
         return none
     trip = idx_ok[trip]
-    sol = solve_poses(camera, laser, reflector, leds_tgt, spots[trip], np.full(len(trip), range_m),
-                      sigma_px=sigma_px, sigma_range_m=sigma_range_m)
+    sol = solve_poses(
+        camera,
+        laser,
+        reflector,
+        leds_tgt,
+        spots[trip],
+        np.full(len(trip), range_m),
+        sigma_px=sigma_px,
+        sigma_range_m=sigma_range_m,
+    )
     bad = PoseStatus.TOO_FEW_LEDS | PoseStatus.DEGENERATE | PoseStatus.NOT_CONVERGED | PoseStatus.RANGE_OUTLIER
     usable = (sol.status & np.uint8(bad)) == 0
     # plausibility: the plate must face the camera within max_tilt (glint triples often fit the
@@ -163,6 +171,7 @@ def assign_without_prior(
     if chi2[best] > range_gate_sigma**2:
         return none
     ambiguous = bool(sol.status[best] & PoseStatus.AMBIGUOUS) or (
-        len(order) > 1 and chi2[order[1]] - chi2[best] < ambiguity_dchi2)
+        len(order) > 1 and chi2[order[1]] - chi2[best] < ambiguity_dchi2
+    )
     index = trip[best].copy()
     return Correspondence(spots[index], index, int(spots.shape[0] - 3), ambiguous, float(chi2[best]))

@@ -10,33 +10,40 @@ import enum
 
 
 class Flag(enum.IntFlag):
-    ANT1_NO_MEASUREMENT = 1 << 0   # no antenna-1 pose within the gap limit around this time
-    ANT2_NO_MEASUREMENT = 1 << 1   # same for antenna 2
-    POS_NO_DATA = 1 << 2           # outside the SBET span or inside an SBET gap
+    ANT1_NO_MEASUREMENT = 1 << 0  # no antenna-1 pose within the gap limit around this time
+    ANT2_NO_MEASUREMENT = 1 << 1  # same for antenna 2
+    POS_NO_DATA = 1 << 2  # outside the SBET span or inside an SBET gap
     OUTSIDE_MEASURED_SPAN = 1 << 3  # before the first / after the last measurement of any input
-    ANT1_NO_TRAJECTORY = 1 << 4    # measured, but the antenna-1 orbit of trajectories.h5 cannot be interpolated here
-    ANT2_NO_TRAJECTORY = 1 << 5    # same for antenna 2
+    ANT1_NO_TRAJECTORY = 1 << 4  # measured, but the antenna-1 orbit of trajectories.h5 cannot be interpolated here
+    ANT2_NO_TRAJECTORY = 1 << 5  # same for antenna 2
     ANT1_RANGE_INCONSISTENT = 1 << 6  # antenna-1 laser and images disagree here (pipeline.consistency)
     ANT2_RANGE_INCONSISTENT = 1 << 7
-    ANT1_RANGE_NOT_USED = 1 << 8   # nearest antenna-1 frame: range missing/invalid/outlier, image-only pose
+    ANT1_RANGE_NOT_USED = 1 << 8  # nearest antenna-1 frame: range missing/invalid/outlier, image-only pose
     ANT2_RANGE_NOT_USED = 1 << 9
-    ANT1_AMBIGUOUS = 1 << 10       # nearest antenna-1 frame: two P3P roots fit the data equally well
+    ANT1_AMBIGUOUS = 1 << 10  # nearest antenna-1 frame: two P3P roots fit the data equally well
     ANT2_AMBIGUOUS = 1 << 11
     ANT1_FRAMES_DROPPED = 1 << 12  # an antenna-1 frame was missing or rejected next to this time
     ANT2_FRAMES_DROPPED = 1 << 13
-    ANT1_SATURATED = 1 << 14       # a neighbouring antenna-1 frame had saturated LED spots
+    ANT1_SATURATED = 1 << 14  # a neighbouring antenna-1 frame had saturated LED spots
     ANT2_SATURATED = 1 << 15
     ANT1_REPEATED_FRAMES = 1 << 16  # an antenna-1 frame next to this time repeated the previous picture
     ANT2_REPEATED_FRAMES = 1 << 17
-    ANT1_BRIDGED = 1 << 18          # no antenna-1 frame within max_gap_s: bridged by pipeline.smoother
+    ANT1_BRIDGED = 1 << 18  # no antenna-1 frame within max_gap_s: bridged by pipeline.smoother
     ANT2_BRIDGED = 1 << 19
-    ANT1_PER_FRAME = 1 << 20        # antenna-1 motion model not fitted: per-frame interpolation (fallback)
+    ANT1_PER_FRAME = 1 << 20  # antenna-1 motion model not fitted: per-frame interpolation (fallback)
     ANT2_PER_FRAME = 1 << 21
 
 
-INVALIDATING = (Flag.ANT1_NO_MEASUREMENT | Flag.ANT2_NO_MEASUREMENT | Flag.POS_NO_DATA | Flag.OUTSIDE_MEASURED_SPAN
-                | Flag.ANT1_NO_TRAJECTORY | Flag.ANT2_NO_TRAJECTORY
-                | Flag.ANT1_RANGE_INCONSISTENT | Flag.ANT2_RANGE_INCONSISTENT)
+INVALIDATING = (
+    Flag.ANT1_NO_MEASUREMENT
+    | Flag.ANT2_NO_MEASUREMENT
+    | Flag.POS_NO_DATA
+    | Flag.OUTSIDE_MEASURED_SPAN
+    | Flag.ANT1_NO_TRAJECTORY
+    | Flag.ANT2_NO_TRAJECTORY
+    | Flag.ANT1_RANGE_INCONSISTENT
+    | Flag.ANT2_RANGE_INCONSISTENT
+)
 
 DESCRIPTIONS = {
     Flag.ANT1_NO_MEASUREMENT: "invalid: no antenna-1 pose within processing.max_gap_s of this time (processing.estimator: per_frame); with the smoother: antenna 1's predicted share of the length or roll sigma, or of both sides' sigma, exceeds processing.max_length_sigma_m or max_roll_sigma_rad",

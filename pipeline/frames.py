@@ -29,9 +29,7 @@ def geodetic2ecef(lat_rad, lon_rad, alt_m) -> np.ndarray:
     s = np.sin(lat)
     n = WGS84_A_M / np.sqrt(1.0 - WGS84_E2 * s * s)
     c = np.cos(lat)
-    return np.stack(
-        [(n + alt) * c * np.cos(lon), (n + alt) * c * np.sin(lon), (n * (1.0 - WGS84_E2) + alt) * s], -1
-    )
+    return np.stack([(n + alt) * c * np.cos(lon), (n + alt) * c * np.sin(lon), (n * (1.0 - WGS84_E2) + alt) * s], -1)
 
 
 def ecef2geodetic(p_ecef) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -69,8 +67,7 @@ def R_ecef_ned(lat_rad, lon_rad) -> Rotation:
 def R_ned_body(roll_rad, pitch_rad, heading_rad) -> Rotation:
     """POS attitude, ICD section 4: ``R_ned_body = Rz(heading) @ Ry(pitch) @ Rx(roll)``."""
     return Rotation.from_euler(
-        "ZYX", np.stack([np.asarray(heading_rad, float), np.asarray(pitch_rad, float),
-                         np.asarray(roll_rad, float)], -1)
+        "ZYX", np.stack([np.asarray(heading_rad, float), np.asarray(pitch_rad, float), np.asarray(roll_rad, float)], -1)
     )
 
 
@@ -82,16 +79,22 @@ def R_ned_body(roll_rad, pitch_rad, heading_rad) -> Rotation:
 # arithmetic), ``Rotation.from_matrix`` 1 us; the same Hamilton product in numpy is 20x faster.
 # These helpers are used only where the row count scales with the pulses or epochs.
 
+
 def quat_mul(a, b) -> np.ndarray:
     """Hamilton product ``a * b`` of (..., 4) xyzw quaternions: ``R(a b) = R(a) @ R(b)``,
     the same as ``Rotation.from_quat(a) * Rotation.from_quat(b)``."""
     a, b = np.asarray(a, float), np.asarray(b, float)
     ax, ay, az, aw = a[..., 0], a[..., 1], a[..., 2], a[..., 3]
     bx, by, bz, bw = b[..., 0], b[..., 1], b[..., 2], b[..., 3]
-    return np.stack([aw * bx + ax * bw + ay * bz - az * by,
-                     aw * by - ax * bz + ay * bw + az * bx,
-                     aw * bz + ax * by - ay * bx + az * bw,
-                     aw * bw - ax * bx - ay * by - az * bz], -1)
+    return np.stack(
+        [
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
+            aw * bw - ax * bx - ay * by - az * bz,
+        ],
+        -1,
+    )
 
 
 def quat_conj(q) -> np.ndarray:
@@ -106,9 +109,14 @@ def quat_matrix(q) -> np.ndarray:
     x, y, z, w = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
     xx, yy, zz = x * x, y * y, z * z
     xy, xz, yz, wx, wy, wz = x * y, x * z, y * z, w * x, w * y, w * z
-    return np.stack([np.stack([1 - 2 * (yy + zz), 2 * (xy - wz), 2 * (xz + wy)], -1),
-                     np.stack([2 * (xy + wz), 1 - 2 * (xx + zz), 2 * (yz - wx)], -1),
-                     np.stack([2 * (xz - wy), 2 * (yz + wx), 1 - 2 * (xx + yy)], -1)], -2)
+    return np.stack(
+        [
+            np.stack([1 - 2 * (yy + zz), 2 * (xy - wz), 2 * (xz + wy)], -1),
+            np.stack([2 * (xy + wz), 1 - 2 * (xx + zz), 2 * (yz - wx)], -1),
+            np.stack([2 * (xz - wy), 2 * (yz + wx), 1 - 2 * (xx + yy)], -1),
+        ],
+        -2,
+    )
 
 
 def quat_ecef_ned(lat_rad, lon_rad) -> np.ndarray:

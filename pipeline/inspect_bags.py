@@ -30,10 +30,8 @@ import datetime as _dt
 
 import numpy as np
 
-from pipeline.io.bags import (RECEIVE_MARGIN_NS, as_paths, mcap_storage, open_bags, raw_stamp_ns,
-                               read_messages)
-from pipeline.timebase import (GPS_EPOCH_UNIX_S, SECONDS_PER_WEEK, leap_seconds_for,
-                               unix_ns_to_gps_s)
+from pipeline.io.bags import RECEIVE_MARGIN_NS, as_paths, mcap_storage, open_bags, raw_stamp_ns, read_messages
+from pipeline.timebase import GPS_EPOCH_UNIX_S, SECONDS_PER_WEEK, leap_seconds_for, unix_ns_to_gps_s
 
 __all__ = ["inspect", "format_inspection", "GAP_FACTOR"]
 
@@ -157,23 +155,30 @@ def inspect(paths, gps_week: int | None = None, leap_seconds: int | None = None)
         out_topics[t] = d
     storage = {}
     for p in paths:
-        for f in ([p] if p.is_file() else sorted(p.glob("*.mcap"))):
+        for f in [p] if p.is_file() else sorted(p.glob("*.mcap")):
             if f.suffix == ".mcap":
                 try:
                     storage[str(f)] = mcap_storage(f)
                 except Exception:  # noqa: BLE001 - reading above already reported a damaged file
                     pass
-    return {"bags": [str(p) for p in paths], "format": "ROS 2" if is2 else "ROS 1",
-            "mcap_storage": storage,
-            "gps_week": int(gps_week), "leap_seconds": int(leap_seconds),
-            "messages": int(sum(len(v[0]) for v in per.values())), "topics": out_topics}
+    return {
+        "bags": [str(p) for p in paths],
+        "format": "ROS 2" if is2 else "ROS 1",
+        "mcap_storage": storage,
+        "gps_week": int(gps_week),
+        "leap_seconds": int(leap_seconds),
+        "messages": int(sum(len(v[0]) for v in per.values())),
+        "topics": out_topics,
+    }
 
 
 def format_inspection(info: dict) -> str:
     """Human-readable text of :func:`inspect`'s result, one block per topic."""
-    lines = [f"recording: {', '.join(info['bags'])} ({info['format']}), "
-             f"{info['messages']} messages, {len(info['topics'])} topics",
-             f"GPS seconds of week {info['gps_week']}, leap seconds {info['leap_seconds']}"]
+    lines = [
+        f"recording: {', '.join(info['bags'])} ({info['format']}), "
+        f"{info['messages']} messages, {len(info['topics'])} topics",
+        f"GPS seconds of week {info['gps_week']}, leap seconds {info['leap_seconds']}",
+    ]
     for f, m in info.get("mcap_storage", {}).items():
         comp = ", ".join(c or "none" for c in m["compression"]) or "none"
         notes = []
@@ -183,16 +188,20 @@ def format_inspection(info: dict) -> str:
             notes.append(f"{m['without_crc']} without CRC: damage there cannot be detected")
         if not m["message_index"]:
             notes.append("no message index records: read from the chunk records")
-        lines.append(f"MCAP {f}: {m['chunks']} chunks (compression {comp})"
-                     + ("; " + "; ".join(notes) if notes else ""))
+        lines.append(
+            f"MCAP {f}: {m['chunks']} chunks (compression {comp})" + ("; " + "; ".join(notes) if notes else "")
+        )
     for t, d in info["topics"].items():
         lines.append("")
         lines.append(f"{t}  [{d['msgtype']}]")
         if d["count"] == 0:
             lines.append("  no messages")
             continue
-        rate = (f"{d['rate_hz']:.3f} Hz (median spacing {1e3 * d['median_dt_s']:.3f} ms = "
-                f"{d['median_rate_hz']:.3f} Hz)" if "rate_hz" in d else "n/a (one stamp)")
+        rate = (
+            f"{d['rate_hz']:.3f} Hz (median spacing {1e3 * d['median_dt_s']:.3f} ms = {d['median_rate_hz']:.3f} Hz)"
+            if "rate_hz" in d
+            else "n/a (one stamp)"
+        )
         lines += [
             f"  messages    {d['count']}  (distinct stamps {d['unique']}, duplicates "
             f"{d['duplicates']}, out of order {d['out_of_order']}; time from {d['time_source']})",
@@ -204,12 +213,15 @@ def format_inspection(info: dict) -> str:
         g = d.get("gaps")
         if g is not None:
             if g["count"]:
-                lines.append(f"  gaps        {g['count']} > {1e3 * g['threshold_s']:.3f} ms; largest "
-                             f"{1e3 * g['largest_s']:.3f} ms at {g['largest_at_utc']}")
+                lines.append(
+                    f"  gaps        {g['count']} > {1e3 * g['threshold_s']:.3f} ms; largest "
+                    f"{1e3 * g['largest_s']:.3f} ms at {g['largest_at_utc']}"
+                )
             else:
                 lines.append(f"  gaps        none > {1e3 * g['threshold_s']:.3f} ms")
         lag = d["receive_lag_max_s"]
-        note = "  (beyond the reader's margin: windowed reads can miss messages)" \
-            if lag * 1e9 > RECEIVE_MARGIN_NS else ""
+        note = (
+            "  (beyond the reader's margin: windowed reads can miss messages)" if lag * 1e9 > RECEIVE_MARGIN_NS else ""
+        )
         lines.append(f"  receive lag max {lag:.6f} s{note}")
     return "\n".join(lines)

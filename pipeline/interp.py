@@ -156,8 +156,7 @@ class SegmentInterpolator:
             b = min(a + block, tq.size)
             idx, w = self.noise_weights(tq[a:b])
             m, k = idx.shape
-            W = csr_matrix(((w * w).ravel(), idx.ravel(), np.arange(0, m * k + 1, k)),
-                           shape=(m, flat.shape[0]))
+            W = csr_matrix(((w * w).ravel(), idx.ravel(), np.arange(0, m * k + 1, k)), shape=(m, flat.shape[0]))
             out[a:b] = (W @ flat).reshape((m,) + d)
         _, inside = self.locate(tq)
         out[~inside] = np.nan

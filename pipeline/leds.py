@@ -48,8 +48,7 @@ import cv2
 import numpy as np
 from scipy.special import ndtr
 
-__all__ = ["Spots", "detect_spots", "detect_in_windows", "detect_in_windows_batch", "estimate_background",
-           "METHODS"]
+__all__ = ["Spots", "detect_spots", "detect_in_windows", "detect_in_windows_batch", "estimate_background", "METHODS"]
 
 METHODS = ("windowed_centroid", "gauss_fit", "centroid")
 _NOISE_FLOOR_DN = 1.0 / math.sqrt(12.0)  # quantisation noise of a noiseless integer image
@@ -100,10 +99,19 @@ class Spots:
     def invalid(cls, n):
         """n rows of 'nothing found' (NaN, False, 0)."""
         nan = np.full(n, np.nan)
-        return cls(uv_px=np.full((n, 2), np.nan), flux_dn=nan.copy(), peak_dn=nan.copy(),
-                   size_px=nan.copy(), area_px=np.zeros(n, np.int64),
-                   saturated=np.zeros(n, bool), border=np.zeros(n, bool), snr=nan.copy(),
-                   background_dn=nan.copy(), noise_dn=nan.copy(), valid=np.zeros(n, bool))
+        return cls(
+            uv_px=np.full((n, 2), np.nan),
+            flux_dn=nan.copy(),
+            peak_dn=nan.copy(),
+            size_px=nan.copy(),
+            area_px=np.zeros(n, np.int64),
+            saturated=np.zeros(n, bool),
+            border=np.zeros(n, bool),
+            snr=nan.copy(),
+            background_dn=nan.copy(),
+            noise_dn=nan.copy(),
+            valid=np.zeros(n, bool),
+        )
 
     def select(self, idx):
         """Rows ``idx`` (index array or boolean mask) as a new Spots."""
@@ -121,8 +129,7 @@ def _check_image(image):
     if image.ndim != 2:
         raise ValueError(f"image: expected a 2-D (H, W) array, got shape {image.shape}")
     if image.dtype not in (np.uint8, np.uint16):
-        raise ValueError(f"image: expected dtype uint8 or uint16 (mono8/mono16), "
-                         f"got {image.dtype}")
+        raise ValueError(f"image: expected dtype uint8 or uint16 (mono8/mono16), got {image.dtype}")
     return image
 
 
@@ -137,9 +144,9 @@ def _median_last(x, axis=-1, keepdims=True):
     n = x.shape[-1]
     k = n // 2
     if n % 2:
-        return np.partition(x, k, axis=-1)[..., k:k + 1]
+        return np.partition(x, k, axis=-1)[..., k : k + 1]
     p = np.partition(x, (k - 1, k), axis=-1)
-    return (p[..., k - 1:k] + p[..., k:k + 1]) / 2.0
+    return (p[..., k - 1 : k] + p[..., k : k + 1]) / 2.0
 
 
 def _clipped_mean_std(x, axis=-1):
@@ -176,6 +183,7 @@ def estimate_background(image, step=8):
 
 # ---------------------------------------------------------------------------------------------
 # window gathering and the three centre estimators (all vectorised over spots)
+
 
 class _Frames:
     """Several frames of one size and dtype, with the frame of each window (``which``).
@@ -228,8 +236,9 @@ def _gather(image, cu, cv, h):
     else:
         iu = (uu >= 0) & (uu < W)
         iv = (vv >= 0) & (vv < H)
-        win = _read(image, np.minimum(np.maximum(vv, 0), H - 1)[:, :, None],
-                    np.minimum(np.maximum(uu, 0), W - 1)[:, None, :])
+        win = _read(
+            image, np.minimum(np.maximum(vv, 0), H - 1)[:, :, None], np.minimum(np.maximum(uu, 0), W - 1)[:, None, :]
+        )
         inside = iv[:, :, None] & iu[:, None, :]
     return win.astype(np.float64), inside, x.astype(np.float64)
 
@@ -290,11 +299,11 @@ def _windowed_centroid(sig, w, x, du, dv, s, n_iter=12, tol_px=_XWIN_TOL_PX):
     with np.errstate(invalid="ignore", divide="ignore"):
         for _ in range(n_iter):
             c[0], c[1] = du, dv
-            xr = xx - c[:, :, None]                      # (2, M, n): x - du, x - dv
-            g = np.exp(xr * xr * inv2s2)                 # gu, gv
+            xr = xx - c[:, :, None]  # (2, M, n): x - du, x - dv
+            g = np.exp(xr * xr * inv2s2)  # gu, gv
             rhs[:, :, 0] = g[0]
             np.multiply(g[0], xr[0], out=rhs[:, :, 1])
-            col = np.matmul(a, rhs)                      # (M, n rows, 2)
+            col = np.matmul(a, rhs)  # (M, n rows, 2)
             row = np.matmul(g[1][:, None, :], col)[:, 0, :]
             tot = row[:, 0]
             ddu = 2.0 * row[:, 1] / tot
@@ -363,8 +372,7 @@ def _gauss_fit(win, w, x, p0, n_iter=12):
         JTJ = np.einsum("mpi,mpj->mij", Jw, J)
         g = np.einsum("mpi,mp->mi", Jw, r)
         diag = np.einsum("mii->mi", JTJ)
-        Al = JTJ + (lam[:, None] * diag + 1e-9 * (diag.sum(axis=1, keepdims=True) + 1e-12)
-                    )[:, :, None] * eye
+        Al = JTJ + (lam[:, None] * diag + 1e-9 * (diag.sum(axis=1, keepdims=True) + 1e-12))[:, :, None] * eye
         Al[~active] = eye
         g[~active] = 0.0
         try:
@@ -389,8 +397,14 @@ def _gauss_fit(win, w, x, p0, n_iter=12):
             break
         m, J = model_and_jac(p)
         r = d - m
-    ok = (np.all(np.isfinite(p), axis=1) & (np.abs(p[:, 0]) < h) & (np.abs(p[:, 1]) < h)
-          & (p[:, 2] > 0.3) & (p[:, 2] < 2.0 * h) & (p[:, 3] > 0))
+    ok = (
+        np.all(np.isfinite(p), axis=1)
+        & (np.abs(p[:, 0]) < h)
+        & (np.abs(p[:, 1]) < h)
+        & (p[:, 2] > 0.3)
+        & (p[:, 2] < 2.0 * h)
+        & (p[:, 3] > 0)
+    )
     return p, ok
 
 
@@ -434,10 +448,19 @@ def _measure(image, cu, cv, h, bg, noise, sat_dn, method, threshold_sigma):
     valid = ok0 & np.isfinite(du) & np.isfinite(dv)
     uv = np.stack([cu + du, cv + dv], axis=1)
     uv[~valid] = np.nan
-    return dict(uv_px=uv, flux_dn=flux, peak_dn=peak, size_px=s, area_px=area,
-                saturated=sat.any(axis=(1, 2)),
-                border=np.zeros(len(cu), bool) if full else ~inside.all(axis=(1, 2)),
-                snr=(peak - bg) / noise, background_dn=bg, noise_dn=noise, valid=valid)
+    return dict(
+        uv_px=uv,
+        flux_dn=flux,
+        peak_dn=peak,
+        size_px=s,
+        area_px=area,
+        saturated=sat.any(axis=(1, 2)),
+        border=np.zeros(len(cu), bool) if full else ~inside.all(axis=(1, 2)),
+        snr=(peak - bg) / noise,
+        background_dn=bg,
+        noise_dn=noise,
+        valid=valid,
+    )
 
 
 def _half_size(area_px):
@@ -449,8 +472,8 @@ def _half_size(area_px):
 # ---------------------------------------------------------------------------------------------
 # public API
 
-def _search_windows(image, cu, cv, hs, bg, noise, threshold_sigma, min_area_px, sat_dn, method,
-                    gathered=None):
+
+def _search_windows(image, cu, cv, hs, bg, noise, threshold_sigma, min_area_px, sat_dn, method, gathered=None):
     """Find the brightest spot in each (2 hs + 1)^2 window at integer (cu, cv) and centre it.
 
     bg, noise (M,) DN. Returns Spots with M rows (invalid where fewer than min_area_px
@@ -475,8 +498,19 @@ def _search_windows(image, cu, cv, hs, bg, noise, threshold_sigma, min_area_px, 
     # frame; the windows of several frames (_Frames) are measured in one call per half size
     hmax = max(hs, _H_MIN)
     if not isinstance(image, _Frames):  # one frame: the same, without the per-frame grouping
-        res = Spots(**_measure(image, pu, pv, int(min(_half_size(area[found]).max(), hmax)), bg[found],
-                               noise[found], sat_dn, method, threshold_sigma))
+        res = Spots(
+            **_measure(
+                image,
+                pu,
+                pv,
+                int(min(_half_size(area[found]).max(), hmax)),
+                bg[found],
+                noise[found],
+                sat_dn,
+                method,
+                threshold_sigma,
+            )
+        )
         res.area_px = area[found]
         return _scatter(res, found, M)
     sub = image.take(found)
@@ -487,8 +521,11 @@ def _search_windows(image, cu, cv, hs, bg, noise, threshold_sigma, min_area_px, 
     out = Spots.invalid(M)
     for h in np.unique(h_of):
         m = np.flatnonzero(h_of == h)
-        res = Spots(**_measure(sub.take(m), pu[m], pv[m], int(h), bg[found[m]], noise[found[m]],
-                               sat_dn, method, threshold_sigma))
+        res = Spots(
+            **_measure(
+                sub.take(m), pu[m], pv[m], int(h), bg[found[m]], noise[found[m]], sat_dn, method, threshold_sigma
+            )
+        )
         res.area_px = area[found[m]]
         for name in _FIELDS:
             getattr(out, name)[found[m]] = getattr(res, name)
@@ -508,8 +545,9 @@ def _scatter(res: Spots, idx, n: int) -> Spots:
 _POOL = 4  # block size of the mean-pooled image that detect_spots segments
 
 
-def detect_spots(image, *, max_spots=16, threshold_sigma=5.0, min_area_px=3, roi=None,
-                 method="windowed_centroid", saturation_dn=None):
+def detect_spots(
+    image, *, max_spots=16, threshold_sigma=5.0, min_area_px=3, roi=None, method="windowed_centroid", saturation_dn=None
+):
     """Find bright spots in a mono8/mono16 frame and measure their subpixel centres.
 
     Segmentation runs on a 4x4 mean-pooled copy (frames of at least 256x256 px; smaller ones
@@ -547,9 +585,8 @@ def detect_spots(image, *, max_spots=16, threshold_sigma=5.0, min_area_px=3, roi
     if roi is not None:
         u_off, v_off, rw, rh = (int(x) for x in roi)
         if rw <= 0 or rh <= 0 or u_off < 0 or v_off < 0 or u_off + rw > W or v_off + rh > H:
-            raise ValueError(f"roi: expected (u_min, v_min, width, height) inside the "
-                             f"{W}x{H} image, got {roi!r}")
-        sub = image[v_off:v_off + rh, u_off:u_off + rw]
+            raise ValueError(f"roi: expected (u_min, v_min, width, height) inside the {W}x{H} image, got {roi!r}")
+        sub = image[v_off : v_off + rh, u_off : u_off + rw]
     if sub.size == 0:
         return Spots.invalid(0)
     bg, noise = estimate_background(sub)
@@ -558,17 +595,16 @@ def detect_spots(image, *, max_spots=16, threshold_sigma=5.0, min_area_px=3, roi
     f = _POOL if min(sub.shape) >= 256 else 1
     if f > 1:
         hp, wp = sub.shape[0] // f, sub.shape[1] // f
-        seg = cv2.resize(sub[:hp * f, :wp * f], (wp, hp), interpolation=cv2.INTER_AREA)
+        seg = cv2.resize(sub[: hp * f, : wp * f], (wp, hp), interpolation=cv2.INTER_AREA)
         bg_p, noise_p = estimate_background(seg, step=2)
     else:
         seg, bg_p, noise_p = sub, bg, noise
     mask = (seg > bg_p + threshold_sigma * noise_p).view(np.uint8)
-    n_lab, _, stats, centroids = cv2.connectedComponentsWithStats(mask, connectivity=8,
-                                                                  ltype=cv2.CV_32S)
+    n_lab, _, stats, centroids = cv2.connectedComponentsWithStats(mask, connectivity=8, ltype=cv2.CV_32S)
     area_p = stats[1:, cv2.CC_STAT_AREA].astype(np.int64)
     min_area_p = 1 if f > 1 else min_area_px
     keep = np.flatnonzero(area_p >= min_area_p)
-    keep = keep[np.argsort(-area_p[keep], kind="stable")][:4 * max_spots]
+    keep = keep[np.argsort(-area_p[keep], kind="stable")][: 4 * max_spots]
     if len(keep) == 0:
         return Spots.invalid(0)
     # pooled pixel j covers full pixels f j .. f j + f - 1 (centre f j + (f - 1)/2)
@@ -579,9 +615,18 @@ def detect_spots(image, *, max_spots=16, threshold_sigma=5.0, min_area_px=3, roi
     out = Spots.invalid(len(keep))
     for hv in np.unique(hs):
         idx = np.flatnonzero(hs == hv)
-        res = _search_windows(image, cu[idx], cv[idx], int(hv), np.full(len(idx), bg),
-                              np.full(len(idx), noise), threshold_sigma, min_area_px, sat_dn,
-                              method)
+        res = _search_windows(
+            image,
+            cu[idx],
+            cv[idx],
+            int(hv),
+            np.full(len(idx), bg),
+            np.full(len(idx), noise),
+            threshold_sigma,
+            min_area_px,
+            sat_dn,
+            method,
+        )
         for name in _FIELDS:
             getattr(out, name)[idx] = getattr(res, name)
     out = out.select(np.flatnonzero(out.valid))
@@ -590,13 +635,21 @@ def detect_spots(image, *, max_spots=16, threshold_sigma=5.0, min_area_px=3, roi
     # closer than 1.5 px.
     if len(out) > 1:
         d2 = ((out.uv_px[:, None, :] - out.uv_px[None, :, :]) ** 2).sum(-1)
-        dup = np.any(np.triu(d2 < 1.5 ** 2, k=1), axis=0)
+        dup = np.any(np.triu(d2 < 1.5**2, k=1), axis=0)
         out = out.select(np.flatnonzero(~dup))
     return out.select(slice(0, max_spots))
 
 
-def detect_in_windows(image, centres_uv_px, half_size_px, *, threshold_sigma=5.0,
-                      min_area_px=3, method="windowed_centroid", saturation_dn=None):
+def detect_in_windows(
+    image,
+    centres_uv_px,
+    half_size_px,
+    *,
+    threshold_sigma=5.0,
+    min_area_px=3,
+    method="windowed_centroid",
+    saturation_dn=None,
+):
     """Find one spot in each of K small windows around predicted centres (tracking path).
 
     Only the pixels of the K windows (and of the centring windows around the found peaks)
@@ -616,12 +669,19 @@ def detect_in_windows(image, centres_uv_px, half_size_px, *, threshold_sigma=5.0
     of at least ``min_area_px`` pixels above threshold is in the window.
     """
     image = _check_image(image)
-    return _windows(image, centres_uv_px, half_size_px, threshold_sigma, min_area_px, method,
-                    saturation_dn)
+    return _windows(image, centres_uv_px, half_size_px, threshold_sigma, min_area_px, method, saturation_dn)
 
 
-def detect_in_windows_batch(images, centres_uv_px, half_size_px, *, threshold_sigma=5.0,
-                            min_area_px=3, method="windowed_centroid", saturation_dn=None):
+def detect_in_windows_batch(
+    images,
+    centres_uv_px,
+    half_size_px,
+    *,
+    threshold_sigma=5.0,
+    min_area_px=3,
+    method="windowed_centroid",
+    saturation_dn=None,
+):
     """:func:`detect_in_windows` on B frames at once, the same K windows in each.
 
     The same measurement as B calls (window by window the same arithmetic), in one vectorised
@@ -647,8 +707,7 @@ def detect_in_windows_batch(images, centres_uv_px, half_size_px, *, threshold_si
         raise ValueError(f"centres_uv_px: expected shape (K, 2), got {c.shape}")
     B, K = len(images), len(c)
     frames = _Frames(images, np.repeat(np.arange(B), K))
-    return _windows(frames, np.tile(c, (B, 1)), half_size_px, threshold_sigma, min_area_px, method,
-                    saturation_dn)
+    return _windows(frames, np.tile(c, (B, 1)), half_size_px, threshold_sigma, min_area_px, method, saturation_dn)
 
 
 def _windows(image, centres_uv_px, half_size_px, threshold_sigma, min_area_px, method, saturation_dn):
@@ -664,8 +723,7 @@ def _windows(image, centres_uv_px, half_size_px, threshold_sigma, min_area_px, m
     K = len(c)
     H, W = image.shape
     with np.errstate(invalid="ignore"):
-        fin = ((c[:, 0] > -hs) & (c[:, 0] < W - 1 + hs) & (c[:, 1] > -hs)
-               & (c[:, 1] < H - 1 + hs))  # False for NaN
+        fin = (c[:, 0] > -hs) & (c[:, 0] < W - 1 + hs) & (c[:, 1] > -hs) & (c[:, 1] < H - 1 + hs)  # False for NaN
     idx = np.flatnonzero(fin)
     if len(idx) == 0 or image.size == 0:
         return Spots.invalid(K)
@@ -686,8 +744,7 @@ def _windows(image, centres_uv_px, half_size_px, threshold_sigma, min_area_px, m
         bg = np.where(np.isfinite(bg), bg, 0.0)
     sat_dn = _saturation_dn(image, saturation_dn)
     with np.errstate(invalid="ignore", divide="ignore"):
-        res = _search_windows(image, cu, cv, hs, bg, noise, threshold_sigma, min_area_px, sat_dn,
-                              method, gathered)
+        res = _search_windows(image, cu, cv, hs, bg, noise, threshold_sigma, min_area_px, sat_dn, method, gathered)
     return _scatter(res, idx, K)
 
 
@@ -708,6 +765,7 @@ def _ring(n):
 # ---------------------------------------------------------------------------------------------
 # precision study (a command, not a test): python -m pipeline.leds [n_spots]
 
+
 def _precision_study(n_spots=2000, seed=1, render_kw=None, methods=METHODS, tile_px=32):
     """Monte Carlo of centre errors vs the CRB on rendered spots; returns a dict per method."""
     from pipeline import render
@@ -719,16 +777,23 @@ def _precision_study(n_spots=2000, seed=1, render_kw=None, methods=METHODS, tile
     grid = np.stack(np.meshgrid(np.arange(side), np.arange(side)), -1).reshape(-1, 2)[:n_spots]
     truth = (grid + 0.5) * tile_px + rng.uniform(-0.5, 0.5, (n_spots, 2))
     img = render.render_spots(truth, (side * tile_px, side * tile_px), rng=rng, **kw)
-    crb = render.centroid_crb_px(kw["psf_sigma_px"], kw["flux_e"], kw["background_e"],
-                                 kw["read_noise_e"], kw["gain_e_per_dn"])
+    crb = render.centroid_crb_px(
+        kw["psf_sigma_px"], kw["flux_e"], kw["background_e"], kw["read_noise_e"], kw["gain_e_per_dn"]
+    )
     out = {}
     for m in methods:
         sp = detect_spots(img, max_spots=2 * n_spots + 10, method=m)
         # match each truth to the nearest detection (a miss shows up as a huge error)
         d2 = ((sp.uv_px[None, :, :] - truth[:, None, :]) ** 2).sum(-1)
         err = sp.uv_px[np.argmin(d2, axis=1)] - truth
-        out[m] = dict(crb_px=crb, std_px=np.std(err, axis=0), bias_px=np.mean(err, axis=0),
-                      ratio=np.std(err, axis=0) / crb, n=n_spots, n_found=len(sp))
+        out[m] = dict(
+            crb_px=crb,
+            std_px=np.std(err, axis=0),
+            bias_px=np.mean(err, axis=0),
+            ratio=np.std(err, axis=0) / crb,
+            n=n_spots,
+            n_found=len(sp),
+        )
     return out
 
 
@@ -739,8 +804,9 @@ if __name__ == "__main__":  # pragma: no cover
     n = int(sys.argv[1]) if len(sys.argv) > 1 else 2000
     t0 = time.perf_counter()
     res = _precision_study(n)
-    print(f"paper-like spots, n = {n}, CRB = {res['gauss_fit']['crb_px']:.4f} px "
-          f"({time.perf_counter() - t0:.1f} s)")
+    print(f"paper-like spots, n = {n}, CRB = {res['gauss_fit']['crb_px']:.4f} px ({time.perf_counter() - t0:.1f} s)")
     for m, r in res.items():
-        print(f"{m:20s} std/CRB u,v = {r['ratio'][0]:.3f}, {r['ratio'][1]:.3f}   "
-              f"bias u,v = {r['bias_px'][0]:+.4f}, {r['bias_px'][1]:+.4f} px")
+        print(
+            f"{m:20s} std/CRB u,v = {r['ratio'][0]:.3f}, {r['ratio'][1]:.3f}   "
+            f"bias u,v = {r['bias_px'][0]:+.4f}, {r['bias_px'][1]:+.4f} px"
+        )

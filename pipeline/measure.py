@@ -49,31 +49,48 @@ log = logging.getLogger(__name__)
 class FrameTable:
     """Per-frame results of one side, frames along axis 0 (see docs/processing.md)."""
 
-    stamp_ns: np.ndarray        # (N,) int64, header.stamp as recorded
-    t_gps_s: np.ndarray         # (N,) measurement time, GPS s of week, time_offset applied
-    uv_px: np.ndarray           # (N, 3, 2) LED centres, NaN where not found
-    peak_dn: np.ndarray         # (N, 3)
-    size_px: np.ndarray         # (N, 3)
-    saturated: np.ndarray       # (N, 3) bool
-    n_spots: np.ndarray         # (N,) spots found in a full search (-1: windowed frame)
-    n_rejected: np.ndarray      # (N,) spots found but not assigned to an LED
-    full_search: np.ndarray     # (N,) bool
-    range_m: np.ndarray         # (N,) range interpolated to the frame time, NaN if none
-    range_sigma_m: np.ndarray   # (N,)
-    q_cam_tgt: np.ndarray       # (N, 4) xyzw, NaN rows without pose
-    t_cam_tgt: np.ndarray       # (N, 3)
-    cov_cam_tgt: np.ndarray     # (N, 6, 6) in (t m, theta_cam rad)
-    chi2: np.ndarray            # (N,)
-    dof: np.ndarray             # (N,)
-    n_iter: np.ndarray          # (N,)
-    status: np.ndarray          # (N,) uint8 PoseStatus bits
+    stamp_ns: np.ndarray  # (N,) int64, header.stamp as recorded
+    t_gps_s: np.ndarray  # (N,) measurement time, GPS s of week, time_offset applied
+    uv_px: np.ndarray  # (N, 3, 2) LED centres, NaN where not found
+    peak_dn: np.ndarray  # (N, 3)
+    size_px: np.ndarray  # (N, 3)
+    saturated: np.ndarray  # (N, 3) bool
+    n_spots: np.ndarray  # (N,) spots found in a full search (-1: windowed frame)
+    n_rejected: np.ndarray  # (N,) spots found but not assigned to an LED
+    full_search: np.ndarray  # (N,) bool
+    range_m: np.ndarray  # (N,) range interpolated to the frame time, NaN if none
+    range_sigma_m: np.ndarray  # (N,)
+    q_cam_tgt: np.ndarray  # (N, 4) xyzw, NaN rows without pose
+    t_cam_tgt: np.ndarray  # (N, 3)
+    cov_cam_tgt: np.ndarray  # (N, 6, 6) in (t m, theta_cam rad)
+    chi2: np.ndarray  # (N,)
+    dof: np.ndarray  # (N,)
+    n_iter: np.ndarray  # (N,)
+    status: np.ndarray  # (N,) uint8 PoseStatus bits
 
     @classmethod
     def empty(cls) -> "FrameTable":
         z = np.zeros
-        return cls(z(0, np.int64), z(0), z((0, 3, 2)), z((0, 3)), z((0, 3)), z((0, 3), bool),
-                   z(0, np.int64), z(0, np.int64), z(0, bool), z(0), z(0), z((0, 4)), z((0, 3)),
-                   z((0, 6, 6)), z(0), z(0, np.int64), z(0, np.int64), z(0, np.uint8))
+        return cls(
+            z(0, np.int64),
+            z(0),
+            z((0, 3, 2)),
+            z((0, 3)),
+            z((0, 3)),
+            z((0, 3), bool),
+            z(0, np.int64),
+            z(0, np.int64),
+            z(0, bool),
+            z(0),
+            z(0),
+            z((0, 4)),
+            z((0, 3)),
+            z((0, 6, 6)),
+            z(0),
+            z(0, np.int64),
+            z(0, np.int64),
+            z(0, np.uint8),
+        )
 
     def to_dict(self) -> dict:
         return {f.name: getattr(self, f.name) for f in fields(self)}
@@ -118,8 +135,17 @@ def _take(spots: Spots, idx) -> tuple:
     return uv, peak, size, sat
 
 
-def match_spots(image, side, range_m: float, range_sigma_m: float, *, prior=None, nominal=None,
-                prior_gate_m: float = 0.06, nominal_gate_m: float = 0.15):
+def match_spots(
+    image,
+    side,
+    range_m: float,
+    range_sigma_m: float,
+    *,
+    prior=None,
+    nominal=None,
+    prior_gate_m: float = 0.06,
+    nominal_gate_m: float = 0.15,
+):
     """A full search of one frame: its spots (:func:`pipeline.leds.detect_spots`) and which of
     them are LEDs 0, 1, 2 (:mod:`pipeline.correspond`).
 
@@ -135,9 +161,17 @@ def match_spots(image, side, range_m: float, range_sigma_m: float, *, prior=None
     cam, leds = side.camera, side.leds_tgt
     sp = detect_spots(image)
     if prior is None and (nominal is None or np.isfinite(range_m)):
-        m = assign_without_prior(cam, side.laser, side.reflector, leds, sp.uv_px, range_m,
-                                 sigma_px=side.centroid_sigma_px, sigma_range_m=range_sigma_m,
-                                 nominal_R_cam_tgt=None if nominal is None else nominal[0])
+        m = assign_without_prior(
+            cam,
+            side.laser,
+            side.reflector,
+            leds,
+            sp.uv_px,
+            range_m,
+            sigma_px=side.centroid_sigma_px,
+            sigma_range_m=range_sigma_m,
+            nominal_R_cam_tgt=None if nominal is None else nominal[0],
+        )
     elif prior is None:  # no range: gate around the nominal pose instead
         gate_px = max(cam.fx, cam.fy) * nominal_gate_m / float(np.linalg.norm(nominal[1]))
         m = assign_with_prior(cam, leds, sp.uv_px, nominal[0], nominal[1], gate_px=gate_px)
@@ -165,9 +199,20 @@ def track_windows(images, prev_uv, window_half_px: int):
     return lead, sp, b_uv, found
 
 
-def measure_segment(frames, t_gps_s, range_m, range_sigma_m, side, *, nominal=None,
-                    window_half_px: int = 12, prior_gate_m: float = 0.06,
-                    nominal_gate_m: float = 0.15, solve: bool = True, track_batch: int = 8):
+def measure_segment(
+    frames,
+    t_gps_s,
+    range_m,
+    range_sigma_m,
+    side,
+    *,
+    nominal=None,
+    window_half_px: int = 12,
+    prior_gate_m: float = 0.06,
+    nominal_gate_m: float = 0.15,
+    solve: bool = True,
+    track_batch: int = 8,
+):
     """Measure one track segment.
 
     Parameters
@@ -204,7 +249,7 @@ def measure_segment(frames, t_gps_s, range_m, range_sigma_m, side, *, nominal=No
     n_spots = np.full(n, -1, np.int64)
     n_rej = np.zeros(n, np.int64)
     full = np.zeros(n, bool)
-    last_pose = None   # (Rotation, t) of the last frame matched by a full search
+    last_pose = None  # (Rotation, t) of the last frame matched by a full search
     prev_uv = None
     i = 0
     while i < n:
@@ -223,18 +268,26 @@ def measure_segment(frames, t_gps_s, range_m, range_sigma_m, side, *, nominal=No
             lead, sp, b_uv, found = track_windows(imgs, prev_uv, window_half_px)
             if lead:
                 r = slice(0, 3 * lead)
-                uv[i:i + lead] = b_uv[:lead]
-                peak[i:i + lead] = sp.peak_dn[r].reshape(lead, 3)
-                size[i:i + lead] = sp.size_px[r].reshape(lead, 3)
-                sat[i:i + lead] = sp.saturated[r].reshape(lead, 3)
+                uv[i : i + lead] = b_uv[:lead]
+                peak[i : i + lead] = sp.peak_dn[r].reshape(lead, 3)
+                size[i : i + lead] = sp.size_px[r].reshape(lead, 3)
+                sat[i : i + lead] = sp.saturated[r].reshape(lead, 3)
                 i += lead
                 prev_uv = uv[i - 1]
                 continue
             if found[0]:  # frame i, windows around frame i-1: the per-frame criterion
                 got = (b_uv[0], sp.peak_dn[:3], sp.size_px[:3], sp.saturated[:3])  # row k is LED k
         if got is None:
-            sp, m = match_spots(image, side, range_m[i], range_sigma_m[i], prior=last_pose, nominal=nominal,
-                                prior_gate_m=prior_gate_m, nominal_gate_m=nominal_gate_m)
+            sp, m = match_spots(
+                image,
+                side,
+                range_m[i],
+                range_sigma_m[i],
+                prior=last_pose,
+                nominal=nominal,
+                prior_gate_m=prior_gate_m,
+                nominal_gate_m=nominal_gate_m,
+            )
             got = _take(sp, m.index)
             full[i] = True
             n_spots[i] = len(sp)
@@ -242,9 +295,18 @@ def measure_segment(frames, t_gps_s, range_m, range_sigma_m, side, *, nominal=No
             # the segment's prior: the first frame matched with all 3 LEDs AND a range (an
             # image-only P3P solution can be an exact wrong root; the range tells them apart)
             if last_pose is None and np.all(m.index >= 0) and np.isfinite(range_m[i]):
-                one = solve_poses(cam, side.laser, side.reflector, leds, got[0][None], range_m[i:i + 1],
-                                  sigma_px=side.centroid_sigma_px, sigma_range_m=range_sigma_m[i:i + 1],
-                                  prior=None if nominal is None else _repeat(nominal, 1), n_threads=1)
+                one = solve_poses(
+                    cam,
+                    side.laser,
+                    side.reflector,
+                    leds,
+                    got[0][None],
+                    range_m[i : i + 1],
+                    sigma_px=side.centroid_sigma_px,
+                    sigma_range_m=range_sigma_m[i : i + 1],
+                    prior=None if nominal is None else _repeat(nominal, 1),
+                    n_threads=1,
+                )
                 if one.valid[0] and not one.status[0] & int(PoseStatus.AMBIGUOUS | PoseStatus.RANGE_OUTLIER):
                     last_pose = (one.R_cam_tgt[0], one.t_cam_tgt[0])
         uv[i], peak[i], size[i], sat[i] = got
@@ -253,10 +315,19 @@ def measure_segment(frames, t_gps_s, range_m, range_sigma_m, side, *, nominal=No
     if last_pose is None:
         last_pose = nominal
     seg = DetectedSegment(
-        stamp_ns=np.array([f[0] for f in frames], np.int64), t_gps_s=np.asarray(t_gps_s, float),
-        uv_px=uv, peak_dn=peak, size_px=size, saturated=sat, n_spots=n_spots, n_rejected=n_rej,
-        full_search=full, range_m=np.asarray(range_m, float), range_sigma_m=np.asarray(range_sigma_m, float),
-        prior=last_pose)
+        stamp_ns=np.array([f[0] for f in frames], np.int64),
+        t_gps_s=np.asarray(t_gps_s, float),
+        uv_px=uv,
+        peak_dn=peak,
+        size_px=size,
+        saturated=sat,
+        n_spots=n_spots,
+        n_rejected=n_rej,
+        full_search=full,
+        range_m=np.asarray(range_m, float),
+        range_sigma_m=np.asarray(range_sigma_m, float),
+        prior=last_pose,
+    )
     return solve_segments([seg], side)[0] if solve else seg
 
 
@@ -305,32 +376,53 @@ def solve_segments(segments, side) -> list:
         return out
     cam, leds = side.camera, side.leds_tgt
     segs = [segments[i] for i in keep]
-    cat = {f.name: np.concatenate([getattr(s, f.name) for s in segs])
-           for f in fields(DetectedSegment) if f.name != "prior"}
+    cat = {
+        f.name: np.concatenate([getattr(s, f.name) for s in segs]) for f in fields(DetectedSegment) if f.name != "prior"
+    }
     n = cat["stamp_ns"].size
     prior = None
     if any(s.prior is not None for s in segs):
-        q = np.concatenate([np.tile(s.prior[0].as_quat() if s.prior is not None else [0.0, 0.0, 0.0, 1.0],
-                                    (len(s), 1)) for s in segs])
-        t = np.concatenate([np.repeat(np.atleast_2d(s.prior[1]) if s.prior is not None
-                                      else np.full((1, 3), np.nan), len(s), 0) for s in segs])
+        q = np.concatenate(
+            [np.tile(s.prior[0].as_quat() if s.prior is not None else [0.0, 0.0, 0.0, 1.0], (len(s), 1)) for s in segs]
+        )
+        t = np.concatenate(
+            [
+                np.repeat(np.atleast_2d(s.prior[1]) if s.prior is not None else np.full((1, 3), np.nan), len(s), 0)
+                for s in segs
+            ]
+        )
         prior = (Rotation.from_quat(q), t)
     # a saturated spot is centred on its flat top: unbiased but less precise than the
     # calibration's centroid_sigma (docs/leds.md: < 0.1 px for a spot 6x over the ceiling)
     sigma_px = np.where(cat["saturated"].any(axis=1), SATURATED_SIGMA_FACTOR, 1.0) * side.centroid_sigma_px
-    sol = solve_poses(cam, side.laser, side.reflector, leds, cat["uv_px"], cat["range_m"],
-                      sigma_px=sigma_px, sigma_range_m=cat["range_sigma_m"], prior=prior, n_threads=1)
+    sol = solve_poses(
+        cam,
+        side.laser,
+        side.reflector,
+        leds,
+        cat["uv_px"],
+        cat["range_m"],
+        sigma_px=sigma_px,
+        sigma_range_m=cat["range_sigma_m"],
+        prior=prior,
+        n_threads=1,
+    )
     q = sol.R_cam_tgt.as_quat()
     q[~sol.valid] = np.nan
     t = np.where(sol.valid[:, None], sol.t_cam_tgt, np.nan)
     table = FrameTable(
-        **cat, q_cam_tgt=q, t_cam_tgt=t, cov_cam_tgt=np.where(sol.valid[:, None, None], sol.cov, np.nan),
-        chi2=sol.chi2, dof=np.asarray(sol.dof, np.int64), n_iter=np.asarray(sol.n_iter, np.int64),
+        **cat,
+        q_cam_tgt=q,
+        t_cam_tgt=t,
+        cov_cam_tgt=np.where(sol.valid[:, None, None], sol.cov, np.nan),
+        chi2=sol.chi2,
+        dof=np.asarray(sol.dof, np.int64),
+        n_iter=np.asarray(sol.n_iter, np.int64),
         status=np.asarray(sol.status, np.uint8),
     )
     a = 0
     for i, s in zip(keep, segs):
-        out[i] = FrameTable(**{f.name: getattr(table, f.name)[a:a + len(s)] for f in fields(FrameTable)})
+        out[i] = FrameTable(**{f.name: getattr(table, f.name)[a : a + len(s)] for f in fields(FrameTable)})
         a += len(s)
     assert a == n
     return out
@@ -358,9 +450,17 @@ def _lagrange_weights(dt_nodes):
     return w
 
 
-def range_outliers(t_s, range_m, valid, sigma_m: float, max_gap_s: float, *,
-                   k_sigma: float = RANGE_OUTLIER_K, k_side: float = RANGE_OUTLIER_K_SIDE,
-                   rounds: int = RANGE_OUTLIER_ROUNDS):
+def range_outliers(
+    t_s,
+    range_m,
+    valid,
+    sigma_m: float,
+    max_gap_s: float,
+    *,
+    k_sigma: float = RANGE_OUTLIER_K,
+    k_side: float = RANGE_OUTLIER_K_SIDE,
+    rounds: int = RANGE_OUTLIER_ROUNDS,
+):
     """Laser readings inconsistent with their neighbours (spikes), found before interpolation.
 
     A spike in one reading would otherwise leak into the cubic-interpolated ranges of the
@@ -446,9 +546,14 @@ def range_outliers(t_s, range_m, valid, sigma_m: float, max_gap_s: float, *,
         zl, zr = zs
         with np.errstate(invalid="ignore"):
             side_ok = (np.isnan(zl) | (zl > k_side)) & (np.isnan(zr) | (zr > k_side))
-            cand = np.where(np.isfinite(z2), (z2 > k_sigma) & side_ok,
-                            long_run & (np.isfinite(zl) | np.isfinite(zr))
-                            & (np.isnan(zl) | (zl > k_sigma)) & (np.isnan(zr) | (zr > k_sigma)))
+            cand = np.where(
+                np.isfinite(z2),
+                (z2 > k_sigma) & side_ok,
+                long_run
+                & (np.isfinite(zl) | np.isfinite(zr))
+                & (np.isnan(zl) | (zl > k_sigma))
+                & (np.isnan(zr) | (zr > k_sigma)),
+            )
         if not cand.any():
             break
         # of candidates within 3 readings of each other (the reach of the stencils) the worst
@@ -498,8 +603,17 @@ def nominal_pose(frames, range_m, range_sigma_m, side, *, cluster_rad: float = 0
         return nominal_pose_from_images(frames, side, cluster_rad=cluster_rad, info=info)
     if not uv:
         return None, info
-    sol = solve_poses(cam, side.laser, side.reflector, side.leds_tgt, np.array(uv), np.array(rng),
-                      sigma_px=side.centroid_sigma_px, sigma_range_m=np.array(rs), n_threads=1)
+    sol = solve_poses(
+        cam,
+        side.laser,
+        side.reflector,
+        side.leds_tgt,
+        np.array(uv),
+        np.array(rng),
+        sigma_px=side.centroid_sigma_px,
+        sigma_range_m=np.array(rs),
+        n_threads=1,
+    )
     ok = sol.valid & ((sol.status & int(PoseStatus.AMBIGUOUS)) == 0)
     if not ok.any():
         return None, info
@@ -605,6 +719,7 @@ def nominal_pose_from_images(frames, side, *, cluster_rad: float = 0.05, info=No
 
 # ------------------------------------------------------------------ the range at each frame
 
+
 def range_at(ranges: dict, t_gps_s, sigma_m: float, max_gap_s: float):
     """Laser range at the frame times: cubic spline of the valid readings within gaps.
 
@@ -632,8 +747,13 @@ def range_table(stamp_ns, range_m, valid, side, *, gps_week: int, leap_seconds: 
     stamp_ns = np.asarray(stamp_ns, np.int64)
     t = gps_times(stamp_ns, gps_week, leap_seconds, side.laser_time_offset_s)
     outlier = range_outliers(t, range_m, valid, side.laser.sigma, max_gap_s)
-    return {"/stamp_ns": stamp_ns, "/t_gps_s": t, "/range_m": np.asarray(range_m, float),
-            "/valid": np.asarray(valid, bool), "/outlier": outlier}
+    return {
+        "/stamp_ns": stamp_ns,
+        "/t_gps_s": t,
+        "/range_m": np.asarray(range_m, float),
+        "/valid": np.asarray(valid, bool),
+        "/outlier": outlier,
+    }
 
 
 def frame_ranges(stamp_ns, side, ranges: dict, *, gps_week: int, leap_seconds: int, max_gap_s: float):
@@ -677,17 +797,36 @@ def track_segments(frames, reset_ns: int, check=None):
         yield seg
 
 
-def detect_frames(frames, side, ranges: dict, *, gps_week: int, leap_seconds: int, reset_ns: int,
-                  range_max_gap_s: float, nominal=None, check_size=None, progress=None) -> list:
+def detect_frames(
+    frames,
+    side,
+    ranges: dict,
+    *,
+    gps_week: int,
+    leap_seconds: int,
+    reset_ns: int,
+    range_max_gap_s: float,
+    nominal=None,
+    check_size=None,
+    progress=None,
+) -> list:
     """LED centres of every frame, per track segment, before the pose solve (:func:`measure_frames`
     without its last step). Returns a list of :class:`DetectedSegment`."""
     if check_size is None:
+
         def check_size(stamp_ns, image):
             check_image_size(["<frames>"], "<image topic>", stamp_ns, image, side, "<calibration>")
+
     out, n_done = [], 0
     for seg in track_segments(frames, reset_ns, check_size):
-        t, r, rs = frame_ranges(np.array([f[0] for f in seg], np.int64), side, ranges, gps_week=gps_week,
-                                leap_seconds=leap_seconds, max_gap_s=range_max_gap_s)
+        t, r, rs = frame_ranges(
+            np.array([f[0] for f in seg], np.int64),
+            side,
+            ranges,
+            gps_week=gps_week,
+            leap_seconds=leap_seconds,
+            max_gap_s=range_max_gap_s,
+        )
         out.append(measure_segment(seg, t, r, rs, side, nominal=nominal, solve=False))
         n_done += len(seg)
         if progress is not None:
@@ -695,8 +834,19 @@ def detect_frames(frames, side, ranges: dict, *, gps_week: int, leap_seconds: in
     return out
 
 
-def measure_frames(frames, side, ranges: dict, *, gps_week: int, leap_seconds: int, reset_ns: int,
-                   range_max_gap_s: float, nominal=None, check_size=None, progress=None) -> FrameTable:
+def measure_frames(
+    frames,
+    side,
+    ranges: dict,
+    *,
+    gps_week: int,
+    leap_seconds: int,
+    reset_ns: int,
+    range_max_gap_s: float,
+    nominal=None,
+    check_size=None,
+    progress=None,
+) -> FrameTable:
     """The measurement engine: every frame of one side measured, in one table.
 
     Parameters
@@ -719,7 +869,16 @@ def measure_frames(frames, side, ranges: dict, *, gps_week: int, leap_seconds: i
     FrameTable, frames in the order given; every segment's frames solved in one batched call
     (the same poses as one call per segment, :func:`solve_segments`).
     """
-    segs = detect_frames(frames, side, ranges, gps_week=gps_week, leap_seconds=leap_seconds, reset_ns=reset_ns,
-                         range_max_gap_s=range_max_gap_s, nominal=nominal, check_size=check_size,
-                         progress=progress)
+    segs = detect_frames(
+        frames,
+        side,
+        ranges,
+        gps_week=gps_week,
+        leap_seconds=leap_seconds,
+        reset_ns=reset_ns,
+        range_max_gap_s=range_max_gap_s,
+        nominal=nominal,
+        check_size=check_size,
+        progress=progress,
+    )
     return FrameTable.concat(solve_segments(segs, side))

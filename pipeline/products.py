@@ -25,8 +25,16 @@ from scipy.spatial.transform import Rotation
 from pipeline.chain import height_error, length_and_roll
 from pipeline.errors import InputError
 from pipeline.flags import INVALIDATING, Flag
-from pipeline.frames import (R_ecef_ned, ecef2geodetic, geodetic2ecef, quat_conj, quat_ecef_ned, quat_heading,
-                             quat_matrix, quat_mul)
+from pipeline.frames import (
+    R_ecef_ned,
+    ecef2geodetic,
+    geodetic2ecef,
+    quat_conj,
+    quat_ecef_ned,
+    quat_heading,
+    quat_matrix,
+    quat_mul,
+)
 from pipeline.interp import SegmentInterpolator, segment_bounds
 from pipeline.timebase import leap_second_problem
 
@@ -49,7 +57,7 @@ class AntennaTrack:
     status: np.ndarray
     t_dropped_gps_s: np.ndarray
     range_not_used: np.ndarray  # (N,) bool
-    ambiguous: np.ndarray       # (N,) bool
+    ambiguous: np.ndarray  # (N,) bool
     saturated: np.ndarray | None = None  # (N,) bool, a saturated LED spot in the frame
     # times of dropped frames (among t_dropped_gps_s) that repeated the previous picture, and
     # that were dropped because their laser disagreed with the images (pipeline.consistency)
@@ -61,16 +69,16 @@ class AntennaTrack:
 class Sampled:
     """An antenna track sampled at query times."""
 
-    p_body: np.ndarray       # (M, 3)
-    q_body: np.ndarray       # (M, 4) xyzw
-    pos_cov: np.ndarray      # (M, 3, 3) covariance of p_body, m^2
-    att_var: np.ndarray      # (M, 3) variances of the attitude error (body axes), rad^2
-    inside: np.ndarray       # (M,)
+    p_body: np.ndarray  # (M, 3)
+    q_body: np.ndarray  # (M, 4) xyzw
+    pos_cov: np.ndarray  # (M, 3, 3) covariance of p_body, m^2
+    att_var: np.ndarray  # (M, 3) variances of the attitude error (body axes), rad^2
+    inside: np.ndarray  # (M,)
     near_range_not_used: np.ndarray
     near_ambiguous: np.ndarray
     near_dropped: np.ndarray
     near_saturated: np.ndarray
-    near_repeated: np.ndarray | None = None      # a repeated picture between the bracketing frames
+    near_repeated: np.ndarray | None = None  # a repeated picture between the bracketing frames
     near_inconsistent: np.ndarray | None = None  # a frame whose laser disagreed with its images
     # continuous-time estimate (pipeline.smoother): no frame within max_gap_s, the pose bridged
     # across by the motion model; fallback: the side's motion model could not be fitted
@@ -89,8 +97,7 @@ class TrackSampler:
         self.track = track
         self.it = SegmentInterpolator(track.t_gps_s, track.p_body_ant, track.R_body_ant, max_gap_s=max_gap_s)
         c = np.asarray(track.cov_body_ant, float).reshape(-1, 6, 6)
-        self.cov12 = np.concatenate([c[:, :3, :3].reshape(-1, 9),
-                                     np.diagonal(c[:, 3:, 3:], axis1=1, axis2=2)], axis=1)
+        self.cov12 = np.concatenate([c[:, :3, :3].reshape(-1, 9), np.diagonal(c[:, 3:, 3:], axis1=1, axis2=2)], axis=1)
 
     def __call__(self, t_query) -> Sampled:
         track = self.track
@@ -98,8 +105,7 @@ class TrackSampler:
         p, q, inside = self.it(tq)
         if q is None:  # no frame of this side has a pose: every query is outside
             q = np.full(tq.shape + (4,), np.nan)
-        c12 = (self.it.propagate_cov(tq, self.cov12) if track.t_gps_s.size
-               else np.full((tq.size, 12), np.nan))
+        c12 = self.it.propagate_cov(tq, self.cov12) if track.t_gps_s.size else np.full((tq.size, 12), np.nan)
         f = self.frame_flags(tq, inside)
         return Sampled(p, q, c12[:, :9].reshape(-1, 3, 3), c12[:, 9:], inside, **f)
 
@@ -149,10 +155,14 @@ def frame_flags(track: AntennaTrack, t_query, inside) -> dict:
         return (k < t_dropped.size) & (t_dropped[np.clip(k, 0, t_dropped.size - 1)] < hi)
 
     sat = track.saturated if track.saturated is not None else np.zeros(track.t_gps_s.shape, bool)
-    return {"near_range_not_used": near(track.range_not_used), "near_ambiguous": near(track.ambiguous),
-            "near_dropped": between(track.t_dropped_gps_s), "near_saturated": near(sat),
-            "near_repeated": between_any(track.t_repeated_gps_s),
-            "near_inconsistent": between_any(track.t_inconsistent_gps_s)}
+    return {
+        "near_range_not_used": near(track.range_not_used),
+        "near_ambiguous": near(track.ambiguous),
+        "near_dropped": between(track.t_dropped_gps_s),
+        "near_saturated": near(sat),
+        "near_repeated": between_any(track.t_repeated_gps_s),
+        "near_inconsistent": between_any(track.t_inconsistent_gps_s),
+    }
 
 
 def sample_track(track: AntennaTrack, t_query, max_gap_s: float) -> Sampled:
@@ -216,8 +226,16 @@ def as_sampler(side, max_gap_s: float):
 BLOCK_PULSES = 1 << 13
 
 
-def baseline_at(t_gps_s, side1, side2, pos: PosInterpolator, radar: dict, max_gap_s: float,
-                coverage=None, sigma_policy: SigmaPolicy | None = None) -> dict:
+def baseline_at(
+    t_gps_s,
+    side1,
+    side2,
+    pos: PosInterpolator,
+    radar: dict,
+    max_gap_s: float,
+    coverage=None,
+    sigma_policy: SigmaPolicy | None = None,
+) -> dict:
     """All per-pulse quantities of ``baseline.h5`` (arrays keyed by dataset path).
 
     ``side1``, ``side2``: :class:`AntennaTrack` or (to evaluate many blocks of pulses without
@@ -236,8 +254,9 @@ def baseline_at(t_gps_s, side1, side2, pos: PosInterpolator, radar: dict, max_ga
     q_ecef_body = _unit(q_ecef_body)
     # rows without a POS value (masked below) get a point on the equator, not the Earth's
     # centre, where the geodetic latitude is undefined
-    p_geo = np.where(pos_in[:, None] & np.isfinite(p_ecef_body).all(-1, keepdims=True), p_ecef_body,
-                     np.array([6378137.0, 0.0, 0.0]))
+    p_geo = np.where(
+        pos_in[:, None] & np.isfinite(p_ecef_body).all(-1, keepdims=True), p_ecef_body, np.array([6378137.0, 0.0, 0.0])
+    )
     lat, lon, _ = ecef2geodetic(p_geo)
     q_ned_body = quat_mul(quat_conj(quat_ecef_ned(lat, lon)), q_ecef_body)
     heading = quat_heading(q_ned_body)
@@ -269,16 +288,18 @@ def baseline_at(t_gps_s, side1, side2, pos: PosInterpolator, radar: dict, max_ga
         measured = (flags & np.uint32(INVALIDATING)) == 0
         for cov, bit in zip(coverage, (Flag.ANT1_NO_TRAJECTORY, Flag.ANT2_NO_TRAJECTORY)):
             flags[measured & ~cov(t)] |= np.uint32(bit)
-    for s, bits in ((s1, (Flag.ANT1_RANGE_NOT_USED, Flag.ANT1_AMBIGUOUS, Flag.ANT1_FRAMES_DROPPED,
-                          Flag.ANT1_SATURATED)),
-                    (s2, (Flag.ANT2_RANGE_NOT_USED, Flag.ANT2_AMBIGUOUS, Flag.ANT2_FRAMES_DROPPED,
-                          Flag.ANT2_SATURATED))):
+    for s, bits in (
+        (s1, (Flag.ANT1_RANGE_NOT_USED, Flag.ANT1_AMBIGUOUS, Flag.ANT1_FRAMES_DROPPED, Flag.ANT1_SATURATED)),
+        (s2, (Flag.ANT2_RANGE_NOT_USED, Flag.ANT2_AMBIGUOUS, Flag.ANT2_FRAMES_DROPPED, Flag.ANT2_SATURATED)),
+    ):
         flags[s.near_range_not_used] |= np.uint32(bits[0])
         flags[s.near_ambiguous] |= np.uint32(bits[1])
         flags[s.near_dropped] |= np.uint32(bits[2])
         flags[s.near_saturated] |= np.uint32(bits[3])
-    for s, rep, inc in ((s1, Flag.ANT1_REPEATED_FRAMES, Flag.ANT1_RANGE_INCONSISTENT),
-                        (s2, Flag.ANT2_REPEATED_FRAMES, Flag.ANT2_RANGE_INCONSISTENT)):
+    for s, rep, inc in (
+        (s1, Flag.ANT1_REPEATED_FRAMES, Flag.ANT1_RANGE_INCONSISTENT),
+        (s2, Flag.ANT2_REPEATED_FRAMES, Flag.ANT2_RANGE_INCONSISTENT),
+    ):
         if s.near_repeated is not None:
             flags[s.near_repeated] |= np.uint32(rep)
         if s.near_inconsistent is not None:
@@ -312,8 +333,7 @@ def baseline_at(t_gps_s, side1, side2, pos: PosInterpolator, radar: dict, max_ga
     out["/baseline/roll_angle"] = roll
     out["/baseline/length_sigma"] = s_len
     out["/baseline/roll_angle_sigma"] = s_roll
-    out["/baseline/height_error"] = height_error(length, roll, s_len, s_roll,
-                                                 radar["look_angle"], radar["slant_range"])
+    out["/baseline/height_error"] = height_error(length, roll, s_len, s_roll, radar["look_angle"], radar["slant_range"])
     for k, v in out.items():
         v = np.array(v, dtype=np.float64)
         v[~valid] = np.nan
@@ -323,8 +343,17 @@ def baseline_at(t_gps_s, side1, side2, pos: PosInterpolator, radar: dict, max_ga
     return out
 
 
-def baseline_blocks(t_gps_s, side1, side2, pos: PosInterpolator, radar: dict, max_gap_s: float,
-                    block: int = BLOCK_PULSES, coverage=None, sigma_policy: SigmaPolicy | None = None):
+def baseline_blocks(
+    t_gps_s,
+    side1,
+    side2,
+    pos: PosInterpolator,
+    radar: dict,
+    max_gap_s: float,
+    block: int = BLOCK_PULSES,
+    coverage=None,
+    sigma_policy: SigmaPolicy | None = None,
+):
     """:func:`baseline_at` over ``block`` pulses at a time: yields ``(start, arrays)`` in order.
 
     The interpolants are built once; memory is bounded by one block, not the flight (every
@@ -334,7 +363,7 @@ def baseline_blocks(t_gps_s, side1, side2, pos: PosInterpolator, radar: dict, ma
     t = np.asarray(t_gps_s, float)
     s1, s2 = as_sampler(side1, max_gap_s), as_sampler(side2, max_gap_s)
     for a in range(0, t.size, block):
-        yield a, baseline_at(t[a:a + block], s1, s2, pos, radar, max_gap_s, coverage, sigma_policy)
+        yield a, baseline_at(t[a : a + block], s1, s2, pos, radar, max_gap_s, coverage, sigma_policy)
 
 
 #: the SBET's median record interval must be within this fraction of a nominal one (1/n s or n s)
@@ -386,16 +415,26 @@ def pos_grid(t_gps_s, path="SBET") -> PosGrid:
     med = float(np.median(np.diff(t)))
     dt = nominal_interval(med)
     if abs(med - dt) > NOMINAL_RTOL * dt:
-        raise InputError(path, "time", med, f"the median record interval is not a nominal one (nearest "
-                         f"{dt:g} s = {1.0 / dt:g} Hz is {abs(med - dt) / dt:.2e} off, more than "
-                         f"{NOMINAL_RTOL:g}): the trajectories need a uniform grid of the records")
+        raise InputError(
+            path,
+            "time",
+            med,
+            f"the median record interval is not a nominal one (nearest "
+            f"{dt:g} s = {1.0 / dt:g} Hz is {abs(med - dt) / dt:.2e} off, more than "
+            f"{NOMINAL_RTOL:g}): the trajectories need a uniform grid of the records",
+        )
     k = np.rint((t - t[0]) / dt)
     same = np.flatnonzero(np.diff(k) < 1)
     if same.size:
         i = int(same[0]) + 1
-        raise InputError(path, f"record {i} time", float(t[i]), f"falls on the grid row of record {i - 1} "
-                         f"({float(t[i - 1])!r}) with the nominal interval {dt:g} s: the records are not "
-                         "on a uniform grid")
+        raise InputError(
+            path,
+            f"record {i} time",
+            float(t[i]),
+            f"falls on the grid row of record {i - 1} "
+            f"({float(t[i - 1])!r}) with the nominal interval {dt:g} s: the records are not "
+            "on a uniform grid",
+        )
     off = np.abs(t - (t[0] + k * dt))
     w = int(np.argmax(off))
     return PosGrid(float(t[0]), dt, int(k[-1]) + 1, float(off[w]), w)
@@ -435,8 +474,9 @@ class OrbitCoverage:
         return ok
 
 
-def trajectories_at(grid: PosGrid, side1, side2, pos: PosInterpolator, max_gap_s: float,
-                    sigma_policy: SigmaPolicy | None = None) -> dict:
+def trajectories_at(
+    grid: PosGrid, side1, side2, pos: PosInterpolator, max_gap_s: float, sigma_policy: SigmaPolicy | None = None
+) -> dict:
     """Antenna ECEF positions, velocities and ``R_ecef_ant`` at the rows of ``grid``.
 
     Per antenna ``k``: ``row0`` (first grid row), and from there ``position``, ``velocity``,
@@ -453,8 +493,11 @@ def trajectories_at(grid: PosGrid, side1, side2, pos: PosInterpolator, max_gap_s
     samples = [as_sampler(sd, max_gap_s)(t) for sd in (side1, side2)]
     estimated = [sm.inside.copy() for sm in samples]
     if sigma_policy is not None:
-        p_geo = np.where(pos_in[:, None] & np.isfinite(p_ecef_body).all(-1, keepdims=True), p_ecef_body,
-                         np.array([6378137.0, 0.0, 0.0]))
+        p_geo = np.where(
+            pos_in[:, None] & np.isfinite(p_ecef_body).all(-1, keepdims=True),
+            p_ecef_body,
+            np.array([6378137.0, 0.0, 0.0]),
+        )
         lat, lon, _ = ecef2geodetic(p_geo)
         q_ned_body = quat_mul(quat_conj(quat_ecef_ned(lat, lon)), q_ecef_body)
         heading = quat_heading(q_ned_body)
@@ -486,8 +529,7 @@ def trajectories_at(grid: PosGrid, side1, side2, pos: PosInterpolator, max_gap_s
             arr[~ok] = np.nan
         idx = np.flatnonzero(ok)
         r0, r1 = (int(idx[0]), int(idx[-1]) + 1) if idx.size else (0, 0)
-        out[k] = {"row0": r0, "position": p[r0:r1], "velocity": v[r0:r1], "quat_xyzw": q[r0:r1],
-                  "valid": ok[r0:r1]}
+        out[k] = {"row0": r0, "position": p[r0:r1], "velocity": v[r0:r1], "quat_xyzw": q[r0:r1], "valid": ok[r0:r1]}
     return out
 
 
@@ -508,11 +550,11 @@ def products_epoch(grid: PosGrid, traj: dict, t_pulse, gps_week: int, leap_secon
 
 def orbit_coverage(grid: PosGrid, traj: dict, offset_s: int) -> tuple:
     """:class:`OrbitCoverage` of both antennas of :func:`trajectories_at`."""
-    return tuple(OrbitCoverage(orbit_time_utc(grid, traj[k], offset_s), traj[k]["valid"], offset_s)
-                 for k in (1, 2))
+    return tuple(OrbitCoverage(orbit_time_utc(grid, traj[k], offset_s), traj[k]["valid"], offset_s) for k in (1, 2))
 
 
 # ------------------------------------------------------------------ the time base and the SBET's coverage
+
 
 def check_time_base(fl, t_sbet, t_pulse):
     """The trajectories' grid of the SBET records (:func:`pipeline.products.pos_grid`), after
@@ -525,9 +567,15 @@ def check_time_base(fl, t_sbet, t_pulse):
         raise InputError(fl.sbet, "time", [min(ends), max(ends)], problem)
     grid = pos_grid(t_sbet, fl.sbet)
     if grid.max_offset_s > OFF_GRID_WARN_S:
-        log.warning("SBET %s: records up to %.3g s off the uniform grid of %g s (record %d at %.9f s); the "
-                    "trajectories are interpolated at the grid", fl.sbet, grid.max_offset_s, grid.dt_s,
-                    grid.worst_record, t_sbet[grid.worst_record])
+        log.warning(
+            "SBET %s: records up to %.3g s off the uniform grid of %g s (record %d at %.9f s); the "
+            "trajectories are interpolated at the grid",
+            fl.sbet,
+            grid.max_offset_s,
+            grid.dt_s,
+            grid.worst_record,
+            t_sbet[grid.worst_record],
+        )
     return grid
 
 
@@ -540,6 +588,10 @@ def sbet_coverage(t_sbet, t_pulse, pos_max_gap_s: float) -> dict:
     outside = (t_pulse < t_sbet[0]) | (t_pulse > t_sbet[-1])
     k = np.searchsorted(t_sbet, t_pulse, side="right") - 1
     in_gap = np.isin(k, gaps) & (t_pulse > t_sbet[np.clip(k, 0, t_sbet.size - 1)]) & ~outside
-    return {"gaps": [[float(t_sbet[i]), float(t_sbet[i + 1])] for i in gaps[:100]], "n_gaps": int(gaps.size),
-            "largest_gap_s": float(np.max(np.diff(t_sbet)[gaps])) if gaps.size else 0.0,
-            "pulses_outside": int(outside.sum()), "pulses_in_gaps": int(in_gap.sum())}
+    return {
+        "gaps": [[float(t_sbet[i]), float(t_sbet[i + 1])] for i in gaps[:100]],
+        "n_gaps": int(gaps.size),
+        "largest_gap_s": float(np.max(np.diff(t_sbet)[gaps])) if gaps.size else 0.0,
+        "pulses_outside": int(outside.sum()),
+        "pulses_in_gaps": int(in_gap.sum()),
+    }

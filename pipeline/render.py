@@ -80,8 +80,7 @@ def _spot_window(u0, v0, sigma, shape):
     return u_lo, u_hi, v_lo, v_hi
 
 
-def spot_mean_e(uv_px, shape, *, psf_sigma_px=PAPER_LIKE["psf_sigma_px"],
-                flux_e=PAPER_LIKE["flux_e"]):
+def spot_mean_e(uv_px, shape, *, psf_sigma_px=PAPER_LIKE["psf_sigma_px"], flux_e=PAPER_LIKE["flux_e"]):
     """Noise-free signal image (electrons, float64, no background) of Gaussian spots.
 
     Parameters
@@ -109,16 +108,22 @@ def spot_mean_e(uv_px, shape, *, psf_sigma_px=PAPER_LIKE["psf_sigma_px"],
     return img
 
 
-def render_spots(uv_px, shape=(1200, 1600), *,
-                 psf_sigma_px=PAPER_LIKE["psf_sigma_px"],
-                 flux_e=PAPER_LIKE["flux_e"],
-                 background_e=PAPER_LIKE["background_e"],
-                 read_noise_e=PAPER_LIKE["read_noise_e"],
-                 gain_e_per_dn=PAPER_LIKE["gain_e_per_dn"],
-                 bit_depth=PAPER_LIKE["bit_depth"],
-                 full_well_e=None,
-                 rng=None,
-                 glints_uv_px=None, glint_flux_e=None, glint_sigma_px=None):
+def render_spots(
+    uv_px,
+    shape=(1200, 1600),
+    *,
+    psf_sigma_px=PAPER_LIKE["psf_sigma_px"],
+    flux_e=PAPER_LIKE["flux_e"],
+    background_e=PAPER_LIKE["background_e"],
+    read_noise_e=PAPER_LIKE["read_noise_e"],
+    gain_e_per_dn=PAPER_LIKE["gain_e_per_dn"],
+    bit_depth=PAPER_LIKE["bit_depth"],
+    full_well_e=None,
+    rng=None,
+    glints_uv_px=None,
+    glint_flux_e=None,
+    glint_sigma_px=None,
+):
     """Render a noisy LED frame.
 
     Parameters
@@ -157,24 +162,26 @@ def render_spots(uv_px, shape=(1200, 1600), *,
         G = len(g_uv)
         mean_flux = float(np.mean(flux)) if K else PAPER_LIKE["flux_e"]
         mean_sig = float(np.mean(sig)) if K else PAPER_LIKE["psf_sigma_px"]
-        g_flux = np.broadcast_to(np.asarray(5.0 * mean_flux if glint_flux_e is None
-                                            else glint_flux_e, dtype=float), (G,))
-        g_sig = np.broadcast_to(np.asarray(2.5 * mean_sig if glint_sigma_px is None
-                                           else glint_sigma_px, dtype=float), (G,))
+        g_flux = np.broadcast_to(
+            np.asarray(5.0 * mean_flux if glint_flux_e is None else glint_flux_e, dtype=float), (G,)
+        )
+        g_sig = np.broadcast_to(
+            np.asarray(2.5 * mean_sig if glint_sigma_px is None else glint_sigma_px, dtype=float), (G,)
+        )
         uv = np.concatenate([uv, g_uv])
         sig = np.concatenate([sig, g_sig])
         flux = np.concatenate([flux, g_flux])
 
     dtype = np.uint8 if bit_depth == 8 else np.uint16
-    max_dn = 2 ** bit_depth - 1
+    max_dn = 2**bit_depth - 1
 
     # Background everywhere: Gaussian with the Poisson + read variance, quantised by rounding
     # and saturated by cv2.randn itself (~5 ms for 1600x1200; numpy's normal is ~4x slower).
     # OpenCV's generator is seeded from `rng`, so the frame is reproducible from `rng`.
     img = np.empty((H, W), dtype=dtype)
-    bg_std_e = math.sqrt(background_e + read_noise_e ** 2)
+    bg_std_e = math.sqrt(background_e + read_noise_e**2)
     bg_e = background_e if full_well_e is None else min(background_e, full_well_e)
-    cv2.setRNGSeed(int(rng.integers(1, 2 ** 31 - 1)))
+    cv2.setRNGSeed(int(rng.integers(1, 2**31 - 1)))
     cv2.randn(img, bg_e / gain_e_per_dn, bg_std_e / gain_e_per_dn)
 
     # Spot windows: exact Poisson(signal + background) + read noise, each pixel drawn once.
@@ -230,11 +237,18 @@ def _overlap_clusters(windows):
     return list(groups.values())
 
 
-def centroid_crb_px(psf_sigma_px=PAPER_LIKE["psf_sigma_px"], flux_e=PAPER_LIKE["flux_e"],
-                    background_e=PAPER_LIKE["background_e"],
-                    read_noise_e=PAPER_LIKE["read_noise_e"],
-                    gain_e_per_dn=PAPER_LIKE["gain_e_per_dn"], *,
-                    quantisation=True, phase_px=None, nuisance=False, n_phase=8):
+def centroid_crb_px(
+    psf_sigma_px=PAPER_LIKE["psf_sigma_px"],
+    flux_e=PAPER_LIKE["flux_e"],
+    background_e=PAPER_LIKE["background_e"],
+    read_noise_e=PAPER_LIKE["read_noise_e"],
+    gain_e_per_dn=PAPER_LIKE["gain_e_per_dn"],
+    *,
+    quantisation=True,
+    phase_px=None,
+    nuisance=False,
+    n_phase=8,
+):
     """Cramér-Rao lower bound (one sigma, px) of one centre coordinate of a spot.
 
     Pixel-integrated Gaussian spot (the ``render_spots`` model) with mean
@@ -268,8 +282,8 @@ def centroid_crb_px(psf_sigma_px=PAPER_LIKE["psf_sigma_px"], flux_e=PAPER_LIKE["
         phases = np.stack(np.meshgrid(ph, ph, indexing="ij"), -1).reshape(-1, 2)
     else:
         phases = np.asarray(phase_px, dtype=float).reshape(1, 2)
-    q = gain_e_per_dn ** 2 / 12.0 if quantisation else 0.0
-    var0 = background_e + read_noise_e ** 2 + q
+    q = gain_e_per_dn**2 / 12.0 if quantisation else 0.0
+    var0 = background_e + read_noise_e**2 + q
     crb2 = []
     for du, dv in phases:
         ex = spot_profile_1d(pix, du, s)
@@ -286,10 +300,11 @@ def centroid_crb_px(psf_sigma_px=PAPER_LIKE["psf_sigma_px"], flux_e=PAPER_LIKE["
         var = np.maximum(var, 1e-12 * max(flux_e, 1.0))
         if not nuisance:
             d_u = flux_e * np.outer(ey, dex)
-            crb2.append(1.0 / np.sum(d_u ** 2 / var))
+            crb2.append(1.0 / np.sum(d_u**2 / var))
         else:
-            J = np.stack([flux_e * np.outer(ey, dex), flux_e * np.outer(dey, ex),
-                          np.outer(ey, ex), np.ones_like(mu)], -1).reshape(-1, 4)
+            J = np.stack(
+                [flux_e * np.outer(ey, dex), flux_e * np.outer(dey, ex), np.outer(ey, ex), np.ones_like(mu)], -1
+            ).reshape(-1, 4)
             F = J.T @ (J / var.reshape(-1, 1))
             crb2.append(np.linalg.inv(F)[0, 0])
     return float(math.sqrt(np.mean(crb2)))

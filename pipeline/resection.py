@@ -34,7 +34,7 @@ import cv2
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from pipeline.camera import Camera, Laser, Reflector, project_jacobian
+from pipeline.camera import Camera, Laser, Reflector
 
 __all__ = ["PoseStatus", "PoseSolution", "solve_poses", "exp_so3"]
 
@@ -188,7 +188,9 @@ def _model_soa(camera, laser, reflector, leds_tgt, R, t):
     iden = 1.0 / (nc[0] * d[0] + nc[1] * d[1] + nc[2] * d[2])
     h[6] = num * iden - laser.range_offset
     J[6, :3] = nc * iden
-    c_rel = np.stack([nc[1] * rel[2] - nc[2] * rel[1], nc[2] * rel[0] - nc[0] * rel[2], nc[0] * rel[1] - nc[1] * rel[0]])
+    c_rel = np.stack(
+        [nc[1] * rel[2] - nc[2] * rel[1], nc[2] * rel[0] - nc[0] * rel[2], nc[0] * rel[1] - nc[1] * rel[0]]
+    )
     c_d = np.stack([nc[1] * d[2] - nc[2] * d[1], nc[2] * d[0] - nc[0] * d[2], nc[0] * d[1] - nc[1] * d[0]])
     J[6, 3:] = c_rel * iden - (num * iden * iden) * c_d
     return h, J
@@ -312,8 +314,16 @@ def _gauss_newton(model, R, t, z, w, max_iter, tol, prior=None, prior_scale=(1.0
     def run(b):
         s, e = b
         return _gn_chunk(
-            model, RS[:, :, s:e], tS[:, s:e], zS[:, s:e], wS[:, s:e], max_iter, tol,
-            None if RpS is None else RpS[:, :, s:e], None if tpS is None else tpS[:, s:e], prior_scale,
+            model,
+            RS[:, :, s:e],
+            tS[:, s:e],
+            zS[:, s:e],
+            wS[:, s:e],
+            max_iter,
+            tol,
+            None if RpS is None else RpS[:, :, s:e],
+            None if tpS is None else tpS[:, s:e],
+            prior_scale,
         )
 
     if n_threads > 1 and len(bounds) > 1:
@@ -323,12 +333,30 @@ def _gauss_newton(model, R, t, z, w, max_iter, tol, prior=None, prior_scale=(1.0
         parts = [run(b) for b in bounds]
     if not parts:
         e = np.zeros((0,))
-        return (np.zeros((0, 3, 3)), np.zeros((0, 3)), e, np.zeros((0, 6, 6)), np.zeros((0, 6, 6)),
-                e.astype(int), e.astype(bool), e.astype(bool), None if prior is None else e)
+        return (
+            np.zeros((0, 3, 3)),
+            np.zeros((0, 3)),
+            e,
+            np.zeros((0, 6, 6)),
+            np.zeros((0, 6, 6)),
+            e.astype(int),
+            e.astype(bool),
+            e.astype(bool),
+            None if prior is None else e,
+        )
     cat = [np.concatenate([p[i] for p in parts], axis=-1) for i in range(8)]
     ptm = None if prior is None else np.concatenate([p[8] for p in parts])
-    return (np.moveaxis(cat[0], -1, 0), cat[1].T, cat[2], np.moveaxis(cat[3], -1, 0),
-            np.moveaxis(cat[4], -1, 0), cat[5], cat[6], cat[7], ptm)
+    return (
+        np.moveaxis(cat[0], -1, 0),
+        cat[1].T,
+        cat[2],
+        np.moveaxis(cat[3], -1, 0),
+        np.moveaxis(cat[4], -1, 0),
+        cat[5],
+        cat[6],
+        cat[7],
+        ptm,
+    )
 
 
 # ----------------------------------------------------------------------------- P3P enumeration
@@ -443,12 +471,25 @@ def solve_poses(
     w = np.empty((N, 7))
     w[:, :6] = (1.0 / sig_px)[:, None]
     w[:, 6] = np.where(have_range, 1.0 / sig_r, 0.0)
-    ctx = dict(model=model, z=z, w=w, tol=tol, gate=range_gate_sigma**2, max_iter=max_iter,
-               ambiguity_dchi2=ambiguity_dchi2, prior_sigma=prior_sigma, n_threads=n_threads)
+    ctx = dict(
+        model=model,
+        z=z,
+        w=w,
+        tol=tol,
+        gate=range_gate_sigma**2,
+        max_iter=max_iter,
+        ambiguity_dchi2=ambiguity_dchi2,
+        prior_sigma=prior_sigma,
+        n_threads=n_threads,
+    )
 
     out = dict(
-        R=np.tile(np.eye(3), (N, 1, 1)), t=np.full((N, 3), np.nan), cov=np.full((N, 6, 6), np.nan),
-        chi2=np.full(N, np.nan), n_iter=np.zeros(N, int), n_roots=np.zeros(N, int),
+        R=np.tile(np.eye(3), (N, 1, 1)),
+        t=np.full((N, 3), np.nan),
+        cov=np.full((N, 6, 6), np.nan),
+        chi2=np.full(N, np.nan),
+        n_iter=np.zeros(N, int),
+        n_roots=np.zeros(N, int),
         status=np.zeros(N, np.uint8),
     )
     status = out["status"]
@@ -470,13 +511,25 @@ def solve_poses(
     fast = np.flatnonzero(have_leds & has_prior)
     if fast.size:
         R1, t1, c1, _, C1, it1, conv1, ok1, pt1 = _gauss_newton(
-            model, Rp[fast], tp[fast], z[fast], w[fast], max_iter_prior, tol,
-            prior=(Rp[fast], tp[fast]), prior_scale=prior_sigma, n_threads=n_threads,
+            model,
+            Rp[fast],
+            tp[fast],
+            z[fast],
+            w[fast],
+            max_iter_prior,
+            tol,
+            prior=(Rp[fast], tp[fast]),
+            prior_scale=prior_sigma,
+            n_threads=n_threads,
         )
         accept = conv1 & ok1 & (c1 <= ctx["gate"]) & (pt1 <= prior_gate)
         acc = fast[accept]
         out["R"][acc], out["t"][acc], out["chi2"][acc], out["cov"][acc] = (
-            R1[accept], t1[accept], c1[accept], C1[accept])
+            R1[accept],
+            t1[accept],
+            c1[accept],
+            C1[accept],
+        )
         out["n_iter"][fast] = it1
         todo[acc] = False
 
@@ -491,8 +544,14 @@ def solve_poses(
     out["cov"][nopose] = np.nan
     return PoseSolution(
         # every R is a product of Rodrigues rotations (orthonormal to rounding): no re-orthogonalisation
-        R_cam_tgt=Rotation.from_matrix(out["R"], assume_valid=True), t_cam_tgt=out["t"], cov=out["cov"],
-        chi2=out["chi2"], dof=dof, n_iter=out["n_iter"], status=status, n_roots=out["n_roots"],
+        R_cam_tgt=Rotation.from_matrix(out["R"], assume_valid=True),
+        t_cam_tgt=out["t"],
+        cov=out["cov"],
+        chi2=out["chi2"],
+        dof=dof,
+        n_iter=out["n_iter"],
+        status=status,
+        n_roots=out["n_roots"],
     )
 
 
@@ -515,9 +574,16 @@ def _full_path(camera, leds_tgt, uv_px, full, ctx, out):
 
     def refine(wmat, sel):
         return _gauss_newton(
-            model, R0[fi[sel], ri[sel]], t0[fi[sel], ri[sel]], z[g[sel]], wmat, ctx["max_iter"], tol,
+            model,
+            R0[fi[sel], ri[sel]],
+            t0[fi[sel], ri[sel]],
+            z[g[sel]],
+            wmat,
+            ctx["max_iter"],
+            tol,
             prior=None if prior is None else (prior[0][sel], prior[1][sel]),
-            prior_scale=ctx["prior_sigma"], n_threads=ctx["n_threads"],
+            prior_scale=ctx["prior_sigma"],
+            n_threads=ctx["n_threads"],
         )
 
     allr = np.ones(fi.size, bool)

@@ -86,6 +86,7 @@ class FitError(RuntimeError):
 
 # --------------------------------------------------------------------------- the model
 
+
 @dataclass
 class MotionModel:
     """One side's motion model: channel basis and, per channel, OU + resonators.
@@ -144,7 +145,7 @@ def transition_blocks(dt, ou_var, ou_tau, freqs, zeta, var, batch_first: bool = 
     if batch_first:
         F = np.zeros((E, B, K + 1, 2, 2))
         Q = np.zeros((E, B, K + 1, 2, 2))
-        Fv, Qv = np.moveaxis(F, 1, -1), np.moveaxis(Q, 1, -1)   # views in the (E, K1, 2, 2, B) order
+        Fv, Qv = np.moveaxis(F, 1, -1), np.moveaxis(Q, 1, -1)  # views in the (E, K1, 2, 2, B) order
     else:
         F = Fv = np.zeros((E, K + 1, 2, 2, B))
         Q = Qv = np.zeros((E, K + 1, 2, 2, B))
@@ -185,8 +186,9 @@ def band(F, Q):
 def _block_diagonal(P):
     """Writable view (K1, 2, 2, B) of the diagonal blocks of P (K1, 2, K1, 2, B), C-contiguous."""
     s = P.strides
-    return np.lib.stride_tricks.as_strided(P, shape=(P.shape[0], 2, 2, P.shape[-1]),
-                                           strides=(s[0] + s[2], s[1], s[3], s[4]))
+    return np.lib.stride_tricks.as_strided(
+        P, shape=(P.shape[0], 2, 2, P.shape[-1]), strides=(s[0] + s[2], s[1], s[3], s[4])
+    )
 
 
 def dense(blocks) -> np.ndarray:
@@ -194,7 +196,7 @@ def dense(blocks) -> np.ndarray:
     nb = blocks.shape[-3]
     out = np.zeros(blocks.shape[:-3] + (2 * nb, 2 * nb))
     for k in range(nb):
-        out[..., 2 * k:2 * k + 2, 2 * k:2 * k + 2] = blocks[..., k, :, :]
+        out[..., 2 * k : 2 * k + 2, 2 * k : 2 * k + 2] = blocks[..., k, :, :]
     return out
 
 
@@ -217,6 +219,7 @@ def stationary_cov(ou_var, var) -> np.ndarray:
 
 
 # --------------------------------------------------------------------------- measurements
+
 
 @dataclass
 class SideData:
@@ -288,6 +291,7 @@ def channel_basis(cal, R_nom: Rotation, t_nom):
 
 
 # --------------------------------------------------------------------------- modes
+
 
 def _ls_fit(t, Y, wts, freqs):
     """Weighted least squares of a mean + sinusoids at ``freqs`` per channel.
@@ -385,7 +389,7 @@ def _refine_freqs(t, W, wts, freqs, rounds: int = 2):
     g = (np.sqrt(5) - 1) / 2
     for _ in range(rounds):
         for m in range(len(freqs)):
-            others = freqs[:m] + freqs[m + 1:]
+            others = freqs[:m] + freqs[m + 1 :]
 
             def pw(f):
                 _, model = _ls_fit(t, W, wts, others + [f])
@@ -408,6 +412,7 @@ def _refine_freqs(t, W, wts, freqs, rounds: int = 2):
 
 
 # --------------------------------------------------------------------------- Kalman / RTS
+
 
 @dataclass
 class Events:
@@ -464,7 +469,7 @@ def _update(x, P, z, r, gain):
     """Scalar measurement ``z`` (B,) of every member's position with noise variance ``r``; ``gain``
     (B,) is 1 where the member is measured, 0 where not. P is updated in place. Returns x, S,
     innovation."""
-    PH = P[:, :, :, 0].sum(2)                    # P h, (K1, 2, B)
+    PH = P[:, :, :, 0].sum(2)  # P h, (K1, 2, B)
     S = PH[:, 0].sum(0) + r
     inn = z - x[:, 0].sum(0)
     Kg = PH * (gain / S)
@@ -496,13 +501,13 @@ def kalman_loglik(ev: Events, ou_var, ou_tau, freqs, zeta, var, channels, innova
     inn_all = np.zeros((E, B))
     dts = np.diff(ev.t_s, prepend=ev.t_s[0])
     for a in range(0, E, _BLOCK):
-        d, o, Q = band(*transition_blocks(dts[a:a + _BLOCK], ou_var, ou_tau, freqs, zeta, var))
+        d, o, Q = band(*transition_blocks(dts[a : a + _BLOCK], ou_var, ou_tau, freqs, zeta, var))
         for e in range(d.shape[0]):
             i = a + e
             x = _predict(x, P, d[e], o[e], Q[e], P_diag)
             if any_meas[i]:
                 x, S_all[i], inn_all[i] = _update(x, P, z[i], r[i], gain[i])
-    ll = -0.5 * np.sum(np.where(meas, np.log(2 * np.pi * S_all) + inn_all ** 2 / S_all, 0.0), axis=0)
+    ll = -0.5 * np.sum(np.where(meas, np.log(2 * np.pi * S_all) + inn_all**2 / S_all, 0.0), axis=0)
     if innovations:
         return ll, np.where(meas, inn_all, np.nan), np.where(meas, S_all, np.nan)
     return ll
@@ -524,8 +529,9 @@ class Knots:
     @classmethod
     def concat(cls, parts):
         parts = list(parts)
-        return cls(*(np.concatenate([getattr(p, f) for p in parts]) for f in
-                     ("t_s", "mean", "cov", "cross", "is_frame")))
+        return cls(
+            *(np.concatenate([getattr(p, f) for p in parts]) for f in ("t_s", "mean", "cov", "cross", "is_frame"))
+        )
 
     def __len__(self):
         return int(self.t_s.size)
@@ -555,9 +561,10 @@ def rts_smooth(ev: Events, model: MotionModel, knot_mask):
     any_meas = meas.any(axis=1)
     dts = np.diff(ev.t_s, prepend=ev.t_s[0] if E else 0.0)
     for a in range(0, E, _BLOCK):
-        F, Q = transition_blocks(dts[a:a + _BLOCK], model.ou_var, model.ou_tau_s, model.freqs_hz,
-                                 model.zeta, model.var)
-        Fs[a:a + F.shape[0]] = F
+        F, Q = transition_blocks(
+            dts[a : a + _BLOCK], model.ou_var, model.ou_tau_s, model.freqs_hz, model.zeta, model.var
+        )
+        Fs[a : a + F.shape[0]] = F
         d, o, Q = band(F, Q)
         for e in range(F.shape[0]):
             i = a + e
@@ -590,11 +597,11 @@ def rts_smooth(ev: Events, model: MotionModel, knot_mask):
     next_Ps = None
     for i in range(E - 1, -1, -1):
         if i < E - 1:
-            Fb = Fs[i + 1]                                             # (K1, 2, 2, C)
+            Fb = Fs[i + 1]  # (K1, 2, 2, C)
             d = np.stack([Fb[:, 0, 0], Fb[:, 1, 1]], 1).reshape(n, C).T  # (C, n): F[i, i]
             o = np.stack([Fb[:, 0, 1], Fb[:, 1, 0]], 1).reshape(n, C).T  # F[i, partner(i)]
             FPf = d[:, :, None] * Pf[i] + o[:, :, None] * Pf[i][:, pa]  # F Pf
-            Gt = np.linalg.solve(Pp[i + 1], FPf)                       # G^T = Pp^-1 F Pf
+            Gt = np.linalg.solve(Pp[i + 1], FPf)  # G^T = Pp^-1 F Pf
             G = np.swapaxes(Gt, 1, 2)
             xs = xf[i] + np.einsum("bij,bj->bi", G, xs - xp[i + 1])
             Ps = Pf[i] + G @ (Ps - Pp[i + 1]) @ Gt
@@ -634,8 +641,16 @@ def _loglik_channels(ev: Events, ou_var, ou_tau, freqs, zeta, var, innovations: 
     Arguments are (S, 6) and (S, 6, K)."""
     S = ou_var.shape[0]
     K = len(freqs)
-    out = kalman_loglik(ev, ou_var.ravel(), ou_tau.ravel(), freqs, zeta.reshape(-1, K), var.reshape(-1, K),
-                        np.tile(np.arange(6), S), innovations)
+    out = kalman_loglik(
+        ev,
+        ou_var.ravel(),
+        ou_tau.ravel(),
+        freqs,
+        zeta.reshape(-1, K),
+        var.reshape(-1, K),
+        np.tile(np.arange(6), S),
+        innovations,
+    )
     if innovations:
         return out[0].reshape(S, 6), out[1], out[2]
     return out.reshape(S, 6)
@@ -703,8 +718,10 @@ def fit_model(data: SideData, basis, *, freqs_hz=None, use_frame=None, use_laser
     fm = np.ones(data.t_frame_s.size, bool) if use_frame is None else use_frame
     tf = data.t_frame_s[fm]
     if tf.size < MIN_FRAMES or tf[-1] - tf[0] < MIN_SPAN_S:
-        raise FitError(f"{tf.size} usable frames over {tf[-1] - tf[0] if tf.size else 0:.3f} s "
-                       f"(at least {MIN_FRAMES} over {MIN_SPAN_S} s needed)")
+        raise FitError(
+            f"{tf.size} usable frames over {tf[-1] - tf[0] if tf.size else 0:.3f} s "
+            f"(at least {MIN_FRAMES} over {MIN_SPAN_S} s needed)"
+        )
     # the fitting stretch: the middle of the flight, FIT_SPAN_S and FIT_MAX_EVENTS at most
     mid = 0.5 * (tf[0] + tf[-1])
     lo, hi = max(tf[0], mid - FIT_SPAN_S / 2), min(tf[-1], mid + FIT_SPAN_S / 2) + 1e-9
@@ -731,19 +748,30 @@ def fit_model(data: SideData, basis, *, freqs_hz=None, use_frame=None, use_laser
     cands = [(z, tau, sc) for z in _ZETA_GRID for tau in _TAU_GRID_S for sc in _OU_SCALE_GRID]
     S = len(cands)
     zz, tt, ss = (np.array([c[i] for c in cands]) for i in range(3))
-    ll = _loglik_channels(ev, ss[:, None] * ou0[None], np.repeat(tt[:, None], 6, 1), freqs,
-                          np.broadcast_to(zz[:, None, None], (S, 6, K)).copy(), np.repeat(var[None], S, 0))
+    ll = _loglik_channels(
+        ev,
+        ss[:, None] * ou0[None],
+        np.repeat(tt[:, None], 6, 1),
+        freqs,
+        np.broadcast_to(zz[:, None, None], (S, 6, K)).copy(),
+        np.repeat(var[None], S, 0),
+    )
     b = np.argmax(ll, axis=0)
     zeta = np.repeat(zz[b][:, None], K, axis=1)
     ou_tau, ou_var = tt[b], ss[b] * ou0
     for _ in range(2):
         zeta, var, ou_var, ou_tau, llc = _one_at_a_time(ev, freqs, zeta, var, ou_var, ou_tau)
-    info = {"modes_hz": [round(float(f), 4) for f in freqs], "fit_span_s": [float(lo), float(hi)],
-            "fit_events": int(len(ev.t_s)), "loglik": float(llc.sum())}
+    info = {
+        "modes_hz": [round(float(f), 4) for f in freqs],
+        "fit_span_s": [float(lo), float(hi)],
+        "fit_events": int(len(ev.t_s)),
+        "loglik": float(llc.sum()),
+    }
     return MotionModel(R_nom, t_nom, M, M_inv, gain, freqs, zeta, var, ou_var, ou_tau, info)
 
 
 # --------------------------------------------------------------------------- one side
+
 
 @dataclass
 class SmoothedSide:
@@ -755,7 +783,7 @@ class SmoothedSide:
     knots: Knots
     t_frames_s: np.ndarray
     t_laser_s: np.ndarray
-    chain: tuple          # (R_body_cam, t_body_cam, R_tgt_ant, t_tgt_ant)
+    chain: tuple  # (R_body_cam, t_body_cam, R_tgt_ant, t_tgt_ant)
     info: dict = field(default_factory=dict)
 
 
@@ -775,8 +803,10 @@ def side_data(cal, frames: dict, ranges: dict):
     t_all = np.asarray(frames["/t_gps_s"], float)
     tf = t_all[ok]
     if tf.size < MIN_FRAMES or tf[-1] - tf[0] < MIN_SPAN_S:
-        raise FitError(f"{tf.size} usable frames over {tf[-1] - tf[0] if tf.size else 0.0:.3f} s "
-                       f"(at least {MIN_FRAMES} over {MIN_SPAN_S} s needed)")
+        raise FitError(
+            f"{tf.size} usable frames over {tf[-1] - tf[0] if tf.size else 0.0:.3f} s "
+            f"(at least {MIN_FRAMES} over {MIN_SPAN_S} s needed)"
+        )
     R_hat = Rotation.from_quat(frames["/q_cam_tgt"][ok])
     t_hat = frames["/t_cam_tgt"][ok]
     sat = np.asarray(frames["/saturated"], bool)[ok].any(axis=1)
@@ -796,8 +826,9 @@ def side_data(cal, frames: dict, ranges: dict):
     bad_t = t_all[(np.asarray(frames["/status"]) & RANGE_INCONSISTENT) != 0]
     if bad_t.size:
         k = np.searchsorted(bad_t, tl)
-        near = np.minimum(np.abs(tl - bad_t[np.clip(k - 1, 0, bad_t.size - 1)]),
-                          np.abs(tl - bad_t[np.clip(k, 0, bad_t.size - 1)]))
+        near = np.minimum(
+            np.abs(tl - bad_t[np.clip(k - 1, 0, bad_t.size - 1)]), np.abs(tl - bad_t[np.clip(k, 0, bad_t.size - 1)])
+        )
         use &= near > dt_med
     y_hat = pose_to_y(R_hat, t_hat, R_nom, t_nom)
     ref = CubicSpline(tf - tf[0], y_hat, axis=0)
@@ -824,8 +855,7 @@ def laser_knots(data: SideData, dt_frame_s: float) -> np.ndarray:
     return np.minimum(np.abs(d_prev), np.abs(d_next)) > KNOT_GAP_FRAMES * dt_frame_s
 
 
-def smooth_windows(data: SideData, model: MotionModel, dt_frame_s: float, used_frame, used_laser,
-                   info=None):
+def smooth_windows(data: SideData, model: MotionModel, dt_frame_s: float, used_frame, used_laser, info=None):
     """The knots of the flight, window by window (:data:`WINDOW_S`, overlaps of
     :data:`OVERLAP_S`: memory bounded by a window), as a generator of :class:`Knots`.
 
@@ -845,8 +875,9 @@ def smooth_windows(data: SideData, model: MotionModel, dt_frame_s: float, used_f
         last = wi == len(starts) - 1
         ev = make_events(data, a - OVERLAP_S, b + OVERLAP_S)
         li = np.where(ev.is_frame, 0, ev.index)
-        used = np.where(ev.is_frame, used_frame[np.where(ev.is_frame, ev.index, 0)],
-                        used_laser[li] if used_laser.size else False)
+        used = np.where(
+            ev.is_frame, used_frame[np.where(ev.is_frame, ev.index, 0)], used_laser[li] if used_laser.size else False
+        )
         ev.z[~used] = np.nan
         cand = ev.is_frame | (~ev.is_frame & (lk[li] if lk.size else False))
         in_w = (ev.t_s >= a) & ((ev.t_s < b) | last)
@@ -860,7 +891,7 @@ def smooth_windows(data: SideData, model: MotionModel, dt_frame_s: float, used_f
             if attempt:
                 break
             with np.errstate(invalid="ignore", divide="ignore"):
-                zf = np.nansum(res ** 2 / np.where(rv > 0, rv, np.nan), axis=1)
+                zf = np.nansum(res**2 / np.where(rv > 0, rv, np.nan), axis=1)
                 zl = np.abs(res[:, 0]) / np.sqrt(np.where(rv[:, 0] > 0, rv[:, 0], np.nan))
             bad_f = ev.is_frame & in_w & (zf > FRAME_GATE_CHI2)
             bad_l = ~ev.is_frame & in_w & (zl > RANGE_GATE_SIGMA)
@@ -925,7 +956,7 @@ def channel_positions(knots: Knots, model: MotionModel, t_query):
         var[sel] = np.einsum("i,cij,j->c", h, np.asarray(knots.cov[0]), h)
         return mean, var, inside
     for s in range(0, idx.size, QUERY_BLOCK):
-        q = idx[s:s + QUERY_BLOCK]
+        q = idx[s : s + QUERY_BLOCK]
         t = tq[q]
         j = np.clip(np.searchsorted(tk, t, side="right") - 1, 0, tk.size - 2)
         j0, j1 = int(j.min()), int(j.max()) + 2
@@ -944,12 +975,20 @@ def channel_positions(knots: Knots, model: MotionModel, t_query):
         Pr, _ = transition_blocks(tk[j + 1] - t, *par, batch_first=True)
         Qd[..., 0, 1, 1] = 1.0  # the unobserved constant: no process noise, A = 1
         det = Qd[..., 0, 0] * Qd[..., 1, 1] - Qd[..., 0, 1] * Qd[..., 1, 0]
-        q0 = Qt[..., 0, :]                                            # Q(tau)[0, :]
+        q0 = Qt[..., 0, :]  # Q(tau)[0, :]
         u = np.stack([(q0 * Pr[..., 0, :]).sum(-1), (q0 * Pr[..., 1, :]).sum(-1)], -1)  # q0 Pr^T
-        P0 = np.stack([u[..., 0] * Qd[..., 1, 1] - u[..., 1] * Qd[..., 1, 0],
-                       -u[..., 0] * Qd[..., 0, 1] + u[..., 1] * Qd[..., 0, 0]], -1) / det[..., None]
+        P0 = (
+            np.stack(
+                [
+                    u[..., 0] * Qd[..., 1, 1] - u[..., 1] * Qd[..., 1, 0],
+                    -u[..., 0] * Qd[..., 0, 1] + u[..., 1] * Qd[..., 0, 0],
+                ],
+                -1,
+            )
+            / det[..., None]
+        )
         A0 = Pt[..., 0, :] - (P0[..., :, None] * Pd).sum(-2)
-        w_ = (Pr * Qt[..., None, :, 0]).sum(-1)                       # Phi(d - tau) Q(tau)[:, 0]
+        w_ = (Pr * Qt[..., None, :, 0]).sum(-1)  # Phi(d - tau) Q(tau)[:, 0]
         Qc00 = Qt[..., 0, 0] - (P0 * w_).sum(-1)
         nq = t.size
         hA = A0.reshape(nq, 6, -1)
@@ -997,14 +1036,21 @@ def noise_scales(data: SideData, model: MotionModel, info: dict) -> tuple[float,
     calibrated 0.03 px. Clipped to :data:`NOISE_SCALE_RANGE`."""
     lo, hi = info.get("fit_span_s", (data.t_frame_s[0], data.t_frame_s[-1] + 1e-9))
     ev = make_events(data, lo, hi)
-    _, inn, S = _loglik_channels(ev, model.ou_var[None], model.ou_tau_s[None], model.freqs_hz, model.zeta[None],
-                                 model.var[None], innovations=True)
+    _, inn, S = _loglik_channels(
+        ev,
+        model.ou_var[None],
+        model.ou_tau_s[None],
+        model.freqs_hz,
+        model.zeta[None],
+        model.var[None],
+        innovations=True,
+    )
     late = (np.arange(len(ev.t_s)) >= len(ev.t_s) // 4)[:, None]
     r = ev.r[:, None]
     out = []
     for sel in (ev.is_frame[:, None] & late, ~ev.is_frame[:, None] & late):
         m = sel & np.isfinite(inn)
-        s2 = float(np.sum((inn ** 2 - (S - r))[m]) / np.sum(np.broadcast_to(r, m.shape)[m])) if m.sum() >= 30 else 1.0
+        s2 = float(np.sum((inn**2 - (S - r))[m]) / np.sum(np.broadcast_to(r, m.shape)[m])) if m.sum() >= 30 else 1.0
         out.append(float(np.clip(np.sqrt(max(s2, 0.0)), *NOISE_SCALE_RANGE)))
     return out[0], out[1]
 
@@ -1025,15 +1071,21 @@ def prepare(cal, frames: dict, ranges: dict, *, model: MotionModel | None = None
     return data, model, info
 
 
-def smooth_side(cal, frames: dict, ranges: dict, *, model: MotionModel | None = None,
-                estimate_noise: bool = True) -> SmoothedSide:
+def smooth_side(
+    cal, frames: dict, ranges: dict, *, model: MotionModel | None = None, estimate_noise: bool = True
+) -> SmoothedSide:
     """The smoother of one side in memory (tests, studies): ``frames.h5`` and ``ranges.h5`` as
     dicts. ``model``: given (the study's bound), else fitted. Raises :class:`FitError`."""
     data, model, info = prepare(cal, frames, ranges, model=model, estimate_noise=estimate_noise)
     knots, used_f, used_l = smooth(data, model, info["frame_interval_s"], info)
-    return SmoothedSide(model, knots, data.t_frame_s[used_f], data.t_laser_s[used_l],
-                        (cal.R_body_cam, np.asarray(cal.t_body_cam, float), cal.R_tgt_ant,
-                         np.asarray(cal.t_tgt_ant, float)), info)
+    return SmoothedSide(
+        model,
+        knots,
+        data.t_frame_s[used_f],
+        data.t_laser_s[used_l],
+        (cal.R_body_cam, np.asarray(cal.t_body_cam, float), cal.R_tgt_ant, np.asarray(cal.t_tgt_ant, float)),
+        info,
+    )
 
 
 class SmoothedSampler:
@@ -1060,8 +1112,9 @@ class SmoothedSampler:
         tq = np.asarray(t_query, float)
         R, t, cov, inside = pose_at(self.side.knots, self.side.model, tq)
         R_body_cam, t_body_cam, R_tgt_ant, t_tgt_ant = self.side.chain
-        p, R_ba, c = chain_to_body(R_body_cam, t_body_cam, R, np.nan_to_num(t), R_tgt_ant, t_tgt_ant,
-                                   np.nan_to_num(cov))
+        p, R_ba, c = chain_to_body(
+            R_body_cam, t_body_cam, R, np.nan_to_num(t), R_tgt_ant, t_tgt_ant, np.nan_to_num(cov)
+        )
         q = R_ba.as_quat() if len(tq) else np.zeros((0, 4))
         p[~inside], q[~inside], c[~inside] = np.nan, np.nan, np.nan
         flags = frame_flags(self.track, tq, inside)
@@ -1075,8 +1128,9 @@ class SmoothedSampler:
             flags["near_range_not_used"] = inside & (d > 0.5 * self.max_gap_s)
         else:
             flags["near_range_not_used"] = inside.copy()
-        return Sampled(p, q, c[:, :3, :3], np.diagonal(c[:, 3:, 3:], axis1=1, axis2=2).copy(), inside, **flags,
-                       bridged=bridged)
+        return Sampled(
+            p, q, c[:, :3, :3], np.diagonal(c[:, 3:, 3:], axis1=1, axis2=2).copy(), inside, **flags, bridged=bridged
+        )
 
 
 class FallbackSampler:
@@ -1102,8 +1156,9 @@ def open_samplers(tracks, motion_paths, cal: dict, max_gap_s: float) -> list:
     for side, track, path in zip(("ant1", "ant2"), tracks, motion_paths):
         sm_side, reason = open_motion(path, cal[side])
         if sm_side is None:
-            log.warning("%s: no motion model (%s): interpolated per frame, flag ANT%s_PER_FRAME", side, reason,
-                        side[-1])
+            log.warning(
+                "%s: no motion model (%s): interpolated per frame, flag ANT%s_PER_FRAME", side, reason, side[-1]
+            )
             out.append(FallbackSampler(track, max_gap_s))
         else:
             out.append(SmoothedSampler(track, sm_side, max_gap_s))
@@ -1130,8 +1185,13 @@ def write_motion(path, cal, frames: dict, ranges: dict, log_name: str = "") -> d
         data, model, info = prepare(cal, frames, ranges)
     except (FitError, np.linalg.LinAlgError, ValueError, FloatingPointError) as err:
         reason = f"{type(err).__name__}: {err}"
-        log.warning("%s: no motion model (%s); this side falls back to per-frame interpolation, its pulses "
-                    "flagged ANT%s_PER_FRAME", log_name, reason, log_name[-1:] or "k")
+        log.warning(
+            "%s: no motion model (%s); this side falls back to per-frame interpolation, its pulses "
+            "flagged ANT%s_PER_FRAME",
+            log_name,
+            reason,
+            log_name[-1:] or "k",
+        )
         with H5Writer(path, {"version": MOTION_VERSION, "fallback": reason}) as w:
             w.create("/knots/t_s", None, None, data=np.zeros(0))
         return {"fallback": reason}
@@ -1191,11 +1251,20 @@ def open_motion(path, cal):
         f.close()
         return None, reason
     g = f["model"]
-    model = MotionModel(Rotation.from_quat(g["q_nom_xyzw"][()]), *(g[k][()] for k in _MODEL_FIELDS[:3]),
-                        float(g["laser_gain"][()]), *(g[k][()] for k in _MODEL_FIELDS[3:]))
+    model = MotionModel(
+        Rotation.from_quat(g["q_nom_xyzw"][()]),
+        *(g[k][()] for k in _MODEL_FIELDS[:3]),
+        float(g["laser_gain"][()]),
+        *(g[k][()] for k in _MODEL_FIELDS[3:]),
+    )
     info = json.loads(f["info"][()].decode())
-    side = SmoothedSide(model, _LazyKnots(f), f["t_frames_s"][()], f["t_laser_s"][()],
-                        (cal.R_body_cam, np.asarray(cal.t_body_cam, float), cal.R_tgt_ant,
-                         np.asarray(cal.t_tgt_ant, float)), info)
+    side = SmoothedSide(
+        model,
+        _LazyKnots(f),
+        f["t_frames_s"][()],
+        f["t_laser_s"][()],
+        (cal.R_body_cam, np.asarray(cal.t_body_cam, float), cal.R_tgt_ant, np.asarray(cal.t_tgt_ant, float)),
+        info,
+    )
     side.file = f
     return side, ""

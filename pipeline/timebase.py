@@ -80,10 +80,7 @@ LEAP_SECONDS_KNOWN_UNTIL = _dt.date(2026, 7, 1)
 
 # The same table as Unix seconds (UTC) of each step, for integer look-ups.
 _STEP_UNIX_S = np.array(
-    [
-        int(_dt.datetime(d.year, d.month, d.day, tzinfo=_dt.timezone.utc).timestamp())
-        for d, _ in LEAP_SECONDS_TABLE
-    ],
+    [int(_dt.datetime(d.year, d.month, d.day, tzinfo=_dt.timezone.utc).timestamp()) for d, _ in LEAP_SECONDS_TABLE],
     dtype=np.int64,
 )
 _STEP_LEAP_S = np.array([v for _, v in LEAP_SECONDS_TABLE], dtype=np.int64)
@@ -133,14 +130,11 @@ def leap_seconds_for(stamp_ns_or_date) -> int:
         unix_s = int(x) // _NS
     else:
         raise TypeError(
-            "leap_seconds_for: expected int stamp_ns, date, datetime or ISO string, "
-            f"got {type(x).__name__}"
+            f"leap_seconds_for: expected int stamp_ns, date, datetime or ISO string, got {type(x).__name__}"
         )
     i = int(np.searchsorted(_STEP_UNIX_S, unix_s, side="right")) - 1
     if i < 0:
-        raise ValueError(
-            f"leap_seconds_for: {stamp_ns_or_date!r} is before the GPS epoch 1980-01-06"
-        )
+        raise ValueError(f"leap_seconds_for: {stamp_ns_or_date!r} is before the GPS epoch 1980-01-06")
     return int(_STEP_LEAP_S[i])
 
 
@@ -289,8 +283,9 @@ def product_epoch(t_gps_s: float, gps_week: int, leap_seconds: int) -> ProductEp
     return ProductEpoch(iso, midnight - to_unix)
 
 
-def leap_second_problem(t_first_gps_s: float, t_last_gps_s: float, gps_week: int, leap_seconds: int,
-                        from_table: bool) -> str | None:
+def leap_second_problem(
+    t_first_gps_s: float, t_last_gps_s: float, gps_week: int, leap_seconds: int, from_table: bool
+) -> str | None:
     """Why a flight's UTC times cannot be written with one ``leap_seconds``, or None.
 
     - a step of :data:`LEAP_SECONDS_TABLE` inside ``[t_first, t_last]``: UTC repeats a second
@@ -305,14 +300,18 @@ def leap_second_problem(t_first_gps_s: float, t_last_gps_s: float, gps_week: int
     i = np.flatnonzero((_STEP_UNIX_S > u0) & (_STEP_UNIX_S <= u1 + 1))
     if i.size:
         step = _dt.datetime.fromtimestamp(int(_STEP_UNIX_S[i[0]]), _dt.timezone.utc)
-        return (f"the flight [{t_first_gps_s:.3f}, {t_last_gps_s:.3f}] s of GPS week {gps_week} crosses "
-                f"the leap second before {step:%Y-%m-%dT%H:%M:%S} UTC (GPS-UTC "
-                f"{int(_STEP_LEAP_S[i[0]]) - 1} -> {int(_STEP_LEAP_S[i[0]])} s): not supported, "
-                "process the parts before and after it as two flights")
+        return (
+            f"the flight [{t_first_gps_s:.3f}, {t_last_gps_s:.3f}] s of GPS week {gps_week} crosses "
+            f"the leap second before {step:%Y-%m-%dT%H:%M:%S} UTC (GPS-UTC "
+            f"{int(_STEP_LEAP_S[i[0]]) - 1} -> {int(_STEP_LEAP_S[i[0]])} s): not supported, "
+            "process the parts before and after it as two flights"
+        )
     if from_table:
         at_flight = leap_seconds_for(u0 * _NS)
         if at_flight != int(leap_seconds):
-            return (f"leap_seconds = {leap_seconds} (the table at the start of GPS week {gps_week}) but "
-                    f"GPS-UTC is {at_flight} s during the flight: give leap_seconds: {at_flight} in the "
-                    "flight config")
+            return (
+                f"leap_seconds = {leap_seconds} (the table at the start of GPS week {gps_week}) but "
+                f"GPS-UTC is {at_flight} s during the flight: give leap_seconds: {at_flight} in the "
+                "flight config"
+            )
     return None

@@ -102,8 +102,16 @@ def _stamps_and_first(reader, conns, is2):
 
 def _check_bags(msgs, bags, topics, calib, gps_week, leap, flight=None, calib_path=None) -> dict:
     """Bag checks; returns ``{side: t_gps_s of the images}`` where they could be read."""
-    from pipeline.io.bags import (RECEIVE_MARGIN_NS, check_image_size, decode_image, open_bags, read_ranges,
-                                  recording_error, stamp_ns, topics_of)
+    from pipeline.io.bags import (
+        RECEIVE_MARGIN_NS,
+        check_image_size,
+        decode_image,
+        open_bags,
+        read_ranges,
+        recording_error,
+        stamp_ns,
+        topics_of,
+    )
     from pipeline.io.checks import recording_label, topic_problem
     from pipeline.timebase import leap_seconds_for, unix_ns_to_gps_s
     from pipeline.workflow import plan
@@ -138,9 +146,12 @@ def _check_bags(msgs, bags, topics, calib, gps_week, leap, flight=None, calib_pa
                 lag = np.abs(rv - st)
                 n_far = int(np.sum(lag > RECEIVE_MARGIN_NS))
                 if n_far:
-                    _warn(msgs, f"{label}: {topic}: {n_far} of {st.size} messages have a stamp more than "
-                                f"{RECEIVE_MARGIN_NS / 1e9:g} s from their receive time (largest "
-                                f"{lag.max() / 1e9:.3f} s): windowed reads will miss them")
+                    _warn(
+                        msgs,
+                        f"{label}: {topic}: {n_far} of {st.size} messages have a stamp more than "
+                        f"{RECEIVE_MARGIN_NS / 1e9:g} s from their receive time (largest "
+                        f"{lag.max() / 1e9:.3f} s): windowed reads will miss them",
+                    )
                 if leap is not None and not checked_leap and st.size:
                     checked_leap = True
                     try:
@@ -148,8 +159,11 @@ def _check_bags(msgs, bags, topics, calib, gps_week, leap, flight=None, calib_pa
                         if table != leap and flight is not None:  # the run's own check
                             plan.check_leap_at(flight, flight.config_path, int(st.min()))
                         if table != leap:
-                            _warn(msgs, f"leap_seconds = {leap}, but GPS-UTC at the first stamp of "
-                                        f"{topic} is {table} s by the table")
+                            _warn(
+                                msgs,
+                                f"leap_seconds = {leap}, but GPS-UTC at the first stamp of "
+                                f"{topic} is {table} s by the table",
+                            )
                     except InputError as err:
                         _err(msgs, str(err))
                     except (ValueError, TypeError) as err:
@@ -176,8 +190,11 @@ def _check_bags(msgs, bags, topics, calib, gps_week, leap, flight=None, calib_pa
                     else:
                         bad = int((~rs.valid).sum())
                         if bad:
-                            _warn(msgs, f"{label}: {topic}: {bad} of {len(rs)} range readings invalid "
-                                        "(NaN, infinite or outside [min_range, max_range])")
+                            _warn(
+                                msgs,
+                                f"{label}: {topic}: {bad} of {len(rs)} range readings invalid "
+                                "(NaN, infinite or outside [min_range, max_range])",
+                            )
     finally:
         ctx.__exit__(None, None, None)
     return spans
@@ -191,19 +208,28 @@ def _coverage(msgs, t_pulse, sbet, spans, pos_max_gap_s):
         ts = sbet.t_gps_s
         c = sbet_coverage(ts, t_pulse, pos_max_gap_s if pos_max_gap_s is not None else np.inf)
         if c["pulses_outside"]:
-            _warn(msgs, f"{c['pulses_outside']} of {n} pulses outside the SBET span [{ts[0]:.6f}, {ts[-1]:.6f}] s "
-                        "(they will be invalid)")
+            _warn(
+                msgs,
+                f"{c['pulses_outside']} of {n} pulses outside the SBET span [{ts[0]:.6f}, {ts[-1]:.6f}] s "
+                "(they will be invalid)",
+            )
         if c["n_gaps"]:
-            _warn(msgs, f"SBET has {c['n_gaps']} gaps wider than processing.pos_max_gap_s = "
-                        f"{pos_max_gap_s} s (largest {c['largest_gap_s']:.3f} s); "
-                        f"{c['pulses_in_gaps']} pulses fall in them")
+            _warn(
+                msgs,
+                f"SBET has {c['n_gaps']} gaps wider than processing.pos_max_gap_s = "
+                f"{pos_max_gap_s} s (largest {c['largest_gap_s']:.3f} s); "
+                f"{c['pulses_in_gaps']} pulses fall in them",
+            )
     for side, t in sorted(spans.items()):
         if t.size == 0:
             continue
         out = int(np.sum((t_pulse < t.min()) | (t_pulse > t.max())))
         if out:
-            _warn(msgs, f"{out} of {n} pulses outside the {side} camera span "
-                        f"[{t.min():.6f}, {t.max():.6f}] s (they will be invalid)")
+            _warn(
+                msgs,
+                f"{out} of {n} pulses outside the {side} camera span "
+                f"[{t.min():.6f}, {t.max():.6f}] s (they will be invalid)",
+            )
 
 
 def validate(flight_path, repo_root=None) -> list[str]:
@@ -243,12 +269,19 @@ def validate(flight_path, repo_root=None) -> list[str]:
                 _err(msgs, str(err))
         holder = output_dir_busy(fl.output_dir)
         if holder:
-            _warn(msgs, f"{path}: output_dir = {fl.raw['output_dir']!r}: another run is using this "
-                        f"output_dir now ({holder})")
-        inputs = {"sbet": fl.sbet, "pulses": fl.pulses, "calibration": fl.calibration,
-                  "bags": list(fl.bags),
-                  "topics": {s: {"image": t.image, "range": t.range} for s, t in fl.topics.items()},
-                  "gps_week": fl.gps_week, "leap_seconds": fl.leap_seconds}
+            _warn(
+                msgs,
+                f"{path}: output_dir = {fl.raw['output_dir']!r}: another run is using this output_dir now ({holder})",
+            )
+        inputs = {
+            "sbet": fl.sbet,
+            "pulses": fl.pulses,
+            "calibration": fl.calibration,
+            "bags": list(fl.bags),
+            "topics": {s: {"image": t.image, "range": t.range} for s, t in fl.topics.items()},
+            "gps_week": fl.gps_week,
+            "leap_seconds": fl.leap_seconds,
+        }
         pos_max_gap_s = fl.processing.pos_max_gap_s
     else:
         inputs = _lenient_paths(path)
@@ -277,13 +310,22 @@ def validate(flight_path, repo_root=None) -> list[str]:
             _err(msgs, str(err))
     spans = {}
     if inputs.get("bags") and all(b.exists() for b in inputs["bags"]):
-        spans = _check_bags(msgs, inputs["bags"], inputs.get("topics", {}), calib,
-                            inputs.get("gps_week"), inputs.get("leap_seconds"), fl, inputs.get("calibration"))
+        spans = _check_bags(
+            msgs,
+            inputs["bags"],
+            inputs.get("topics", {}),
+            calib,
+            inputs.get("gps_week"),
+            inputs.get("leap_seconds"),
+            fl,
+            inputs.get("calibration"),
+        )
     if t_pulse is not None:
         _coverage(msgs, t_pulse, sbet, spans, pos_max_gap_s)
     if not probs and sbet is not None and t_pulse is not None:
         # the trajectories' time base (product version 1.1): nominal SBET grid, no leap second
         from pipeline.products import check_time_base
+
         try:
             check_time_base(fl, sbet.t_gps_s, t_pulse)
         except InputError as err:

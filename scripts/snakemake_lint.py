@@ -36,8 +36,21 @@ def main(argv) -> int:
             sc["duration_s"] = 0.3
             return main([str(simulate(sc, Path(tmp) / "sim", output_dir=Path(tmp) / "out"))])
     exe = Path(sys.executable).with_name("snakemake")
-    proc = subprocess.run([str(exe), "--lint", "--snakefile", str(REPO / "Snakefile"), "--directory", str(REPO),
-                           "--configfile", str(Path(argv[0]).resolve())], capture_output=True, text=True, cwd=REPO)
+    proc = subprocess.run(
+        [
+            str(exe),
+            "--lint",
+            "--snakefile",
+            str(REPO / "Snakefile"),
+            "--directory",
+            str(REPO),
+            "--configfile",
+            str(Path(argv[0]).resolve()),
+        ],
+        capture_output=True,
+        text=True,
+        cwd=REPO,
+    )
     text = proc.stdout + proc.stderr
     if proc.returncode not in (0, 1) or ("Lints for" not in text and proc.returncode):
         print(text[-4000:], file=sys.stderr)

@@ -16,8 +16,9 @@ SMALL = REPO / "tests" / "data" / "small_scenario.yaml"
 
 def run_dag(flight_yaml, cores=2, check=True, extra=()):
     """Run the Snakemake DAG on a flight config; returns the CompletedProcess."""
-    proc = subprocess.run(snakemake_cmd(flight_yaml, cores, ["--quiet", "all", *extra]), cwd=REPO,
-                          capture_output=True, text=True)
+    proc = subprocess.run(
+        snakemake_cmd(flight_yaml, cores, ["--quiet", "all", *extra]), cwd=REPO, capture_output=True, text=True
+    )
     if check and proc.returncode:
         raise AssertionError(f"snakemake failed ({proc.returncode}):\n{proc.stdout[-4000:]}\n{proc.stderr[-8000:]}")
     return proc
@@ -49,13 +50,17 @@ def variant_flight(tmp_path_factory):
     """ROS 1, split in 3 parts, PNG images, crossing a GPS week boundary: (simdir, outdir)."""
     root = tmp_path_factory.mktemp("variant")
     sim, out = root / "sim", root / "out"
-    sc = merge(load_scenario(SMALL), {
-        "flight_id": "variant", "seed": 11,
-        # GPS week 2316 starts 2024-05-26T00:00:00 GPS = 2024-05-25T23:59:42 UTC
-        "start_utc": "2024-05-25T23:59:41",
-        "bag": {"format": "ros1", "parts": 3, "encoding": "png"},
-        "write_leap_seconds": False,
-    })
+    sc = merge(
+        load_scenario(SMALL),
+        {
+            "flight_id": "variant",
+            "seed": 11,
+            # GPS week 2316 starts 2024-05-26T00:00:00 GPS = 2024-05-25T23:59:42 UTC
+            "start_utc": "2024-05-25T23:59:41",
+            "bag": {"format": "ros1", "parts": 3, "encoding": "png"},
+            "write_leap_seconds": False,
+        },
+    )
     flight = simulate(sc, sim, output_dir=out)
     run_dag(flight)
     return sim, out
@@ -70,9 +75,10 @@ import os as _os
 
 from hypothesis import HealthCheck as _HealthCheck, settings as _settings
 
-_FUZZ_COMMON = dict(deadline=None, suppress_health_check=[_HealthCheck.function_scoped_fixture,
-                                                          _HealthCheck.too_slow,
-                                                          _HealthCheck.data_too_large])
+_FUZZ_COMMON = dict(
+    deadline=None,
+    suppress_health_check=[_HealthCheck.function_scoped_fixture, _HealthCheck.too_slow, _HealthCheck.data_too_large],
+)
 _settings.register_profile("insar-suite", max_examples=40, derandomize=True, database=None, **_FUZZ_COMMON)
 _settings.register_profile("insar-fuzz", max_examples=1500, **_FUZZ_COMMON)
 FUZZ_PROFILE = "insar-" + _os.environ.get("INSAR_FUZZ_PROFILE", "suite")

@@ -60,7 +60,7 @@ def get_ref_epoch(dataset) -> dt.datetime:
     utc_ref = ""
     pos = units.rfind("-")  # find_last_of('-')
     if pos != -1:
-        utc_ref = units[pos - 7:pos - 7 + 30].rstrip(" ")
+        utc_ref = units[pos - 7 : pos - 7 + 30].rstrip(" ")
     if not re.fullmatch(ISOFMT8601, utc_ref):  # std::regex_match: the whole string
         raise Isce3Error(f"ISO-8601 incompatible or bad value for datetime string! ({utc_ref!r} from {units!r})")
     if ":" not in utc_ref:
@@ -129,9 +129,11 @@ class Orbit:
         bad = np.flatnonzero(~(np.abs(d) < TOL_SECONDS))
         if bad.size:
             i = int(bad[0])
-            raise Isce3Error(f"non-uniform spacing between state vectors encountered - interval between "
-                             f"state vector at position {i} and state vector at position {i + 1} is "
-                             f"{time[i + 1] - time[i]:f} s, expected {spacing:f} s")
+            raise Isce3Error(
+                f"non-uniform spacing between state vectors encountered - interval between "
+                f"state vector at position {i} and state vector at position {i + 1} is "
+                f"{time[i + 1] - time[i]:f} s, expected {spacing:f} s"
+            )
         first = float(_delta(_split(time[0]), _split(0.0)))  # BuildOrbit.cpp 43-45
         method = "Hermite"  # 101-115
         if "interpMethod" in group:
@@ -158,11 +160,13 @@ class Orbit:
             raise Isce3Error("OrbitInterpSizeError")
         out = (t < self.start_time) | (t > self.end_time)
         if out.any() and border == "error":
-            raise Isce3Error(f"OrbitInterpDomainError: {t[out][0]!r} outside "
-                             f"[{self.start_time!r}, {self.end_time!r}]")
+            raise Isce3Error(f"OrbitInterpDomainError: {t[out][0]!r} outside [{self.start_time!r}, {self.end_time!r}]")
         # Linspace.icc 77-89: search; InterpolateOrbit.icc 18-19
-        search = np.where(t < self.start_time, 0, np.where(t > self.end_time, n,
-                          ((t - self.first) / self.spacing + 1).astype(np.int64)))
+        search = np.where(
+            t < self.start_time,
+            0,
+            np.where(t > self.end_time, n, ((t - self.first) / self.spacing + 1).astype(np.int64)),
+        )
         idx = np.clip(search - 2, 0, n - 4)
         ti = self.time(idx[:, None] + np.arange(4))  # (M, 4)
         f1 = t[:, None] - ti
@@ -210,7 +214,7 @@ class Attitude:
         time = group["time"][()].astype(np.float64).ravel()
         packed = group["quaternions"][()].astype(np.float64).ravel()  # read flattened
         n = packed.size // 4
-        q = packed[:4 * n].reshape(n, 4)  # rows of (w, x, y, z)
+        q = packed[: 4 * n].reshape(n, 4)  # rows of (w, x, y, z)
         with np.errstate(invalid="ignore"):
             q = q / np.linalg.norm(q, axis=1, keepdims=True)  # normalised on construction
         if time.size < 2:
@@ -226,7 +230,7 @@ class Attitude:
         n = self.time.size
         if t < self.time[0] or t > self.time[n - 1]:
             raise Isce3Error("time out of bounds")
-        i = int(np.searchsorted(self.time[1:n - 1], t, side="left")) + 1  # lower_bound(begin+1, end-1)
+        i = int(np.searchsorted(self.time[1 : n - 1], t, side="left")) + 1  # lower_bound(begin+1, end-1)
         tq = (t - self.time[i - 1]) / (self.time[i] - self.time[i - 1])
         q0, q1 = self.quaternions[i - 1], self.quaternions[i]
         return _slerp(q0, q1, tq)

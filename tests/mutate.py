@@ -49,8 +49,11 @@ def load_records(bag_paths) -> list[Record]:
             msg = reader.deserialize(raw, conn.msgtype)
             stamp = int(msg.header.stamp.sec) * 10**9 + int(msg.header.stamp.nanosec)
             if conn.msgtype.endswith("/Range"):
-                out.append(Record(conn.topic, "range", stamp, int(t), float(msg.range),
-                                  float(msg.min_range), float(msg.max_range)))
+                out.append(
+                    Record(
+                        conn.topic, "range", stamp, int(t), float(msg.range), float(msg.min_range), float(msg.max_range)
+                    )
+                )
             else:
                 out.append(Record(conn.topic, "image", stamp, int(t), decode_image(msg, conn.msgtype)))
     return out
@@ -66,8 +69,7 @@ def write_records(records, path, kind="ros2-sqlite3") -> list[Path]:
             if r.kind == "range":
                 w.add_range(r.topic, r.stamp_ns, r.data, r.min_range, r.max_range, receive_ns=r.receive_ns)
             else:
-                w.add_image(r.topic, r.stamp_ns, r.data, encoding=r.encoding, receive_ns=r.receive_ns,
-                            **r.extra)
+                w.add_image(r.topic, r.stamp_ns, r.data, encoding=r.encoding, receive_ns=r.receive_ns, **r.extra)
     return list(w.paths)
 
 
@@ -95,8 +97,9 @@ class Flight:
     def abs(self, key):
         return str((self.sim / self.config[key]).resolve())
 
-    def variant(self, dst, output_dir, *, bags=None, sbet=None, pulses=None, calibration=None,
-                config=None, processing=None) -> Path:
+    def variant(
+        self, dst, output_dir, *, bags=None, sbet=None, pulses=None, calibration=None, config=None, processing=None
+    ) -> Path:
         """A flight config in ``dst`` naming the original inputs except those given.
 
         bags : list of paths (already written); sbet, pulses : a path, or the content (bytes);
@@ -106,8 +109,11 @@ class Flight:
         dst = Path(dst)
         dst.mkdir(parents=True, exist_ok=True)
         d = copy.deepcopy(self.config)
-        d["bags"] = [str(Path(b).resolve()) for b in bags] if bags is not None else \
-            [str((self.sim / b).resolve()) for b in self.config["bags"]]
+        d["bags"] = (
+            [str(Path(b).resolve()) for b in bags]
+            if bags is not None
+            else [str((self.sim / b).resolve()) for b in self.config["bags"]]
+        )
         for key, val, name in (("sbet", sbet, "sbet.out"), ("pulses", pulses, "pulses.csv")):
             if val is None:
                 d[key] = self.abs(key)

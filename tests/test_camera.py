@@ -8,7 +8,13 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from pipeline.camera import (
-    Laser, Reflector, laser_range, perturb, project, project_jacobian, project_leds,
+    Laser,
+    Reflector,
+    laser_range,
+    perturb,
+    project,
+    project_jacobian,
+    project_leds,
 )
 
 from pipeline.sim import geometry

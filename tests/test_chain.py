@@ -20,8 +20,13 @@ def test_chain_matches_homogeneous_matrices():
     R_bc, t_bc, R_ta, t_ta = _setup()
     R_ct = Rotation.from_rotvec([[0.1, 0.2, -0.1], [0.0, 0.3, 0.1]])
     t_ct = np.array([[0.1, 0.2, 8.0], [-0.3, 0.1, 7.5]])
+
     def H(R, t):
-        m = np.eye(4); m[:3, :3] = R.as_matrix(); m[:3, 3] = t; return m
+        m = np.eye(4)
+        m[:3, :3] = R.as_matrix()
+        m[:3, 3] = t
+        return m
+
     p, R, _ = chain_to_body(R_bc, t_bc, R_ct, t_ct, R_ta, t_ta)
     for i in range(2):
         Hb = H(R_bc, t_bc) @ H(R_ct[i], t_ct[i]) @ H(R_ta, t_ta)

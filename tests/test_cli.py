@@ -23,6 +23,7 @@ T0 = 1_717_236_000 * 10**9  # 2024-06-01T10:00:00Z
 
 # ----------------------------------------------------------------------------- inspect
 
+
 def test_inspect_simulated_flight(small_flight):
     sim, _ = small_flight
     info = inspect([sim / "raw" / "flight"])
@@ -70,6 +71,7 @@ def test_inspect_disorder_duplicates_gaps(tmp_path, kind):
 
 # ----------------------------------------------------------------------------- validate
 
+
 def _copy_flight(sim, tmp_path):
     dst = tmp_path / "sim"
     shutil.copytree(sim, dst, ignore=shutil.ignore_patterns("truth.h5"))
@@ -87,15 +89,15 @@ def test_validate_lists_every_problem(small_flight, tmp_path, capsys):
     sim, _ = small_flight
     flight = _copy_flight(sim, tmp_path)
     d = yaml.safe_load(flight.read_text())
-    d["topics"]["ant2"]["range"] = "/lrf9/range"          # missing topic
-    d["topics"]["ant1"]["range"] = "/cam1/image_raw"      # wrong message type
+    d["topics"]["ant2"]["range"] = "/lrf9/range"  # missing topic
+    d["topics"]["ant1"]["range"] = "/cam1/image_raw"  # wrong message type
     flight.write_text(yaml.safe_dump(d, sort_keys=False))
     cal_path = flight.parent / "raw" / "calibration.yaml"
     cal = yaml.safe_load(cal_path.read_text())
-    cal["ant2"]["camera"]["width"] = 640                  # image size vs calibration
+    cal["ant2"]["camera"]["width"] = 640  # image size vs calibration
     cal_path.write_text(yaml.safe_dump(cal, sort_keys=False))
     sbet = flight.parent / "raw" / "sbet.out"
-    sbet.write_bytes(sbet.read_bytes()[:-7])              # not a whole number of records
+    sbet.write_bytes(sbet.read_bytes()[:-7])  # not a whole number of records
     msgs = validate(flight)
     errs = errors_in(msgs)
     text = "\n".join(errs)
@@ -130,7 +132,7 @@ def test_validate_broken_config_still_checks_inputs(small_flight, tmp_path):
     sim, _ = small_flight
     flight = _copy_flight(sim, tmp_path)
     d = yaml.safe_load(flight.read_text())
-    d["gps_week"] = "twenty"                               # schema error in the config
+    d["gps_week"] = "twenty"  # schema error in the config
     d["unknown_key"] = 1
     flight.write_text(yaml.safe_dump(d, sort_keys=False))
     (flight.parent / "raw" / "pulses.csv").write_text("time\n1.0\n0.5\n")
@@ -141,6 +143,7 @@ def test_validate_broken_config_still_checks_inputs(small_flight, tmp_path):
 
 
 # ----------------------------------------------------------------------------- CLI
+
 
 def test_run_writes_report_and_summary(small_flight, tmp_path, capsys):
     # On a copy of the processed flight: Snakemake finds the products up to date (a rerun of
@@ -175,7 +178,7 @@ def test_report_and_inspect_commands(small_flight, tmp_path, capsys):
 
 
 def test_exit_codes(tmp_path, capsys):
-    assert main(["report", str(tmp_path)]) == EXIT_INPUT              # no baseline.h5
+    assert main(["report", str(tmp_path)]) == EXIT_INPUT  # no baseline.h5
     assert main(["inspect", str(tmp_path / "missing")]) == EXIT_INPUT
     (tmp_path / "bad.yaml").write_text("flight_id: [\n")
     assert main(["validate", str(tmp_path / "bad.yaml")]) == EXIT_INPUT

@@ -59,8 +59,9 @@ def test_without_prior_finds_leds_among_glints():
         assert np.array_equal(c.index, truth) or c.ambiguous
         n_amb += c.ambiguous
         # with the rough mounting orientation (0.3 rad) every case is resolved
-        c = assign_without_prior(GEO.camera, GEO.laser, GEO.reflector, GEO.leds_tgt, spots, r,
-                                 nominal_R_cam_tgt=GEO.R_cam_tgt, **kw)
+        c = assign_without_prior(
+            GEO.camera, GEO.laser, GEO.reflector, GEO.leds_tgt, spots, r, nominal_R_cam_tgt=GEO.R_cam_tgt, **kw
+        )
         np.testing.assert_array_equal(c.index, truth)
         assert c.n_rejected == 5 and c.chi2 < 16 and not c.ambiguous
     assert n_amb <= 8
@@ -68,7 +69,15 @@ def test_without_prior_finds_leds_among_glints():
 
 def test_without_prior_missing_led_assigns_nothing_wrong():
     _, _, spots, r, truth = _scene(11, 5, missing=(1,))
-    c = assign_without_prior(GEO.camera, GEO.laser, GEO.reflector, GEO.leds_tgt, spots, r,
-                             sigma_px=GEO.sigma_px, sigma_range_m=GEO.sigma_range_m)
+    c = assign_without_prior(
+        GEO.camera,
+        GEO.laser,
+        GEO.reflector,
+        GEO.leds_tgt,
+        spots,
+        r,
+        sigma_px=GEO.sigma_px,
+        sigma_range_m=GEO.sigma_range_m,
+    )
     # either nothing, or (if a glint triple happens to fit) flagged ambiguous; never silently wrong
     assert np.all(c.index == -1) or c.ambiguous

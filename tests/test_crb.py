@@ -12,23 +12,43 @@ GEO = default_geometry()
 
 
 def _crb(geo, **kw):
-    return crb_covariance(geo.camera, geo.laser, geo.reflector, geo.leds_tgt, geo.R_cam_tgt,
-                          geo.t_cam_tgt[None], sigma_px=geo.sigma_px, **kw)[0]
+    return crb_covariance(
+        geo.camera,
+        geo.laser,
+        geo.reflector,
+        geo.leds_tgt,
+        geo.R_cam_tgt,
+        geo.t_cam_tgt[None],
+        sigma_px=geo.sigma_px,
+        **kw,
+    )[0]
 
 
 def test_information_is_sum_of_image_and_range():
-    F_img = fisher_information(GEO.camera, None, None, GEO.leds_tgt, GEO.R_cam_tgt, GEO.t_cam_tgt[None],
-                               sigma_px=0.03, sigma_range_m=None)[0]
-    F = fisher_information(GEO.camera, GEO.laser, GEO.reflector, GEO.leds_tgt, GEO.R_cam_tgt,
-                           GEO.t_cam_tgt[None], sigma_px=0.03, sigma_range_m=1e-4)[0]
+    F_img = fisher_information(
+        GEO.camera, None, None, GEO.leds_tgt, GEO.R_cam_tgt, GEO.t_cam_tgt[None], sigma_px=0.03, sigma_range_m=None
+    )[0]
+    F = fisher_information(
+        GEO.camera,
+        GEO.laser,
+        GEO.reflector,
+        GEO.leds_tgt,
+        GEO.R_cam_tgt,
+        GEO.t_cam_tgt[None],
+        sigma_px=0.03,
+        sigma_range_m=1e-4,
+    )[0]
     assert np.linalg.matrix_rank(F_img) == 6 and np.all(np.linalg.eigvalsh(F - F_img) > -1e-6)
     # the range adds information (rank one): bounds can only shrink
     C, C_img = np.linalg.inv(F), np.linalg.inv(F_img)
     assert np.all(np.diag(C) <= np.diag(C_img) * (1 + 1e-9))
     # scaling: sigma_px doubled -> image-only bound doubles
-    C2 = _crb(GEO, sigma_range_m=None) * 0 + crb_covariance(
-        GEO.camera, None, None, GEO.leds_tgt, GEO.R_cam_tgt, GEO.t_cam_tgt[None], sigma_px=0.06,
-        sigma_range_m=None)[0]
+    C2 = (
+        _crb(GEO, sigma_range_m=None) * 0
+        + crb_covariance(
+            GEO.camera, None, None, GEO.leds_tgt, GEO.R_cam_tgt, GEO.t_cam_tgt[None], sigma_px=0.06, sigma_range_m=None
+        )[0]
+    )
     np.testing.assert_allclose(np.sqrt(np.diag(C2)), 2 * np.sqrt(np.diag(C_img)), rtol=1e-9)
 
 

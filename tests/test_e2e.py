@@ -15,15 +15,23 @@ from pipeline.io.h5 import read_h5
 from conftest import run_dag, with_processing
 
 ICD_BASELINE = {
-    "/pulse/time": ((None,), np.float64), "/pulse/time_utc": ((None,), np.float64),
+    "/pulse/time": ((None,), np.float64),
+    "/pulse/time_utc": ((None,), np.float64),
     "/pulse/index": ((None,), np.int64),
-    **{f"/antenna{k}/{n}": ((None, w), np.float64) for k in (1, 2)
-       for n, w in (("position_ecef", 3), ("position_body", 3), ("attitude_body", 4), ("attitude_ned", 4))},
-    "/baseline/vector_body": ((None, 3), np.float64), "/baseline/vector_ned": ((None, 3), np.float64),
-    "/baseline/length": ((None,), np.float64), "/baseline/roll_angle": ((None,), np.float64),
-    "/baseline/length_sigma": ((None,), np.float64), "/baseline/roll_angle_sigma": ((None,), np.float64),
+    **{
+        f"/antenna{k}/{n}": ((None, w), np.float64)
+        for k in (1, 2)
+        for n, w in (("position_ecef", 3), ("position_body", 3), ("attitude_body", 4), ("attitude_ned", 4))
+    },
+    "/baseline/vector_body": ((None, 3), np.float64),
+    "/baseline/vector_ned": ((None, 3), np.float64),
+    "/baseline/length": ((None,), np.float64),
+    "/baseline/roll_angle": ((None,), np.float64),
+    "/baseline/length_sigma": ((None,), np.float64),
+    "/baseline/roll_angle_sigma": ((None,), np.float64),
     "/baseline/height_error": ((None,), np.float64),
-    "/quality/valid": ((None,), np.bool_), "/quality/flags": ((None,), np.uint32),
+    "/quality/valid": ((None,), np.bool_),
+    "/quality/flags": ((None,), np.uint32),
 }
 
 
@@ -44,7 +52,11 @@ def test_baseline_product_layout(small_flight):
         assert f.attrs["product_version"] == "1.1"
         pt = f["/pulse/time"].attrs
         assert (pt["units"], pt["time_scale"], pt["gps_week"], pt["reference_epoch"]) == (
-            "s", "GPS", 2316, "2024-05-26T00:00:00")
+            "s",
+            "GPS",
+            2316,
+            "2024-05-26T00:00:00",
+        )
         tu = f["/pulse/time_utc"]
         assert tu.attrs["units"] == "seconds since 2024-06-01T00:00:00" and tu.attrs["calendar"] == "standard"
         # the small flight starts 2024-06-01T10:00:00 UTC; GPS-UTC 18 s
@@ -104,8 +116,7 @@ def test_trajectory_positions_match_truth(small_flight):
     # both products' UTC times share one epoch
     for k in (1, 2):
         t_traj = tr[f"/antenna{k}/orbit/time"]
-        common, i_tr, i_b = np.intersect1d(np.round(t_traj, 6), np.round(b["/pulse/time_utc"], 6),
-                                           return_indices=True)
+        common, i_tr, i_b = np.intersect1d(np.round(t_traj, 6), np.round(b["/pulse/time_utc"], 6), return_indices=True)
         assert common.size > 10
         p_tr = tr[f"/antenna{k}/orbit/position"][i_tr]
         p_b = b[f"/antenna{k}/position_ecef"][i_b]
@@ -126,8 +137,7 @@ def test_rerun_is_byte_identical(small_flight, tmp_path):
 
 def test_chunked_equals_unchunked(small_flight, tmp_path):
     sim, out = small_flight
-    flight = with_processing(sim / "flight.yaml", sim / "flight_chunked.yaml", tmp_path / "chunked",
-                             chunk_seconds=1.0)
+    flight = with_processing(sim / "flight.yaml", sim / "flight_chunked.yaml", tmp_path / "chunked", chunk_seconds=1.0)
     run_dag(flight)
     a, b = read_h5(out / "baseline.h5"), read_h5(tmp_path / "chunked" / "baseline.h5")
     assert a.keys() == b.keys()
@@ -188,8 +198,10 @@ def test_antenna_sigmas_describe_the_errors(small_flight):
         e_p = (b[f"/antenna{k}/position_body"] - t[f"/antenna{k}/position_body"])[v]
         z_p = e_p / b[f"/antenna{k}/position_body_sigma"][v]
         # attitude error as a left rotation vector in body: R_est = exp([e]x) R_true
-        e_r = (Rotation.from_quat(b[f"/antenna{k}/attitude_body"][v])
-               * Rotation.from_quat(t[f"/antenna{k}/attitude_body"][v]).inv()).as_rotvec()
+        e_r = (
+            Rotation.from_quat(b[f"/antenna{k}/attitude_body"][v])
+            * Rotation.from_quat(t[f"/antenna{k}/attitude_body"][v]).inv()
+        ).as_rotvec()
         z_r = e_r / b[f"/antenna{k}/attitude_body_sigma"][v]
         for z in (z_p, z_r):
             assert 0.7 <= np.sqrt(np.mean(z**2)) <= 1.4  # measured 0.87-1.01 per axis

@@ -19,7 +19,6 @@ from __future__ import annotations
 import os
 import re
 import signal
-import shutil
 import struct
 import subprocess
 import time
@@ -28,31 +27,46 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pytest
-import yaml
 
 from conftest import REPO
-from mutate import (Flight, copy_records, load_records, read_sbet_records, write_records,
-                    write_sbet_records)
+from mutate import Flight, copy_records, load_records, read_sbet_records, write_records, write_sbet_records
 from pipeline.cli import snakemake_cmd
-from pipeline.flags import INVALIDATING, Flag
+from pipeline.flags import Flag
 from pipeline.io.h5 import read_h5
 from pipeline.io.pulses import write_pulses
 
 PRODUCTS = ("baseline.h5", "trajectories.h5")
-FLOATS = [k for k in ("/antenna1/position_ecef", "/antenna2/position_ecef", "/antenna1/position_body",
-                      "/antenna2/position_body", "/antenna1/attitude_body", "/antenna2/attitude_body",
-                      "/antenna1/attitude_ned", "/antenna2/attitude_ned", "/baseline/vector_body",
-                      "/baseline/vector_ned", "/baseline/length", "/baseline/roll_angle",
-                      "/baseline/length_sigma", "/baseline/roll_angle_sigma", "/baseline/height_error")]
+FLOATS = [
+    k
+    for k in (
+        "/antenna1/position_ecef",
+        "/antenna2/position_ecef",
+        "/antenna1/position_body",
+        "/antenna2/position_body",
+        "/antenna1/attitude_body",
+        "/antenna2/attitude_body",
+        "/antenna1/attitude_ned",
+        "/antenna2/attitude_ned",
+        "/baseline/vector_body",
+        "/baseline/vector_ned",
+        "/baseline/length",
+        "/baseline/roll_angle",
+        "/baseline/length_sigma",
+        "/baseline/roll_angle_sigma",
+        "/baseline/height_error",
+    )
+]
 
 
 # ----------------------------------------------------------------------------- helpers
 
+
 def run(flight_yaml, out, *, check=False, timeout=600, cores=2):
     """Snakemake on the two products (not the QC report); the CompletedProcess."""
     targets = [str(Path(out) / p) for p in PRODUCTS]
-    proc = subprocess.run(snakemake_cmd(flight_yaml, cores, [*targets]), cwd=REPO,
-                          capture_output=True, text=True, timeout=timeout)
+    proc = subprocess.run(
+        snakemake_cmd(flight_yaml, cores, [*targets]), cwd=REPO, capture_output=True, text=True, timeout=timeout
+    )
     if check and proc.returncode:
         raise AssertionError(f"snakemake failed ({proc.returncode}):\n{proc.stdout[-3000:]}\n{proc.stderr[-6000:]}")
     return proc
@@ -95,11 +109,16 @@ def per_frame_reference(out, dst) -> dict:
     raw["processing"]["estimator"] = "per_frame"
     ctx = dataclasses.replace(ctx, flight_raw=raw)
     w = Path(out) / "work"
-    inputs = SimpleNamespace(hashes=sorted(str(p) for p in (w / "hashes").glob("*.json")),
-                             ant1=w / "ant1" / "frames.h5", ant2=w / "ant2" / "frames.h5", motion=[])
+    inputs = SimpleNamespace(
+        hashes=sorted(str(p) for p in (w / "hashes").glob("*.json")),
+        ant1=w / "ant1" / "frames.h5",
+        ant2=w / "ant2" / "frames.h5",
+        motion=[],
+    )
     dst = Path(dst)
-    outputs = SimpleNamespace(baseline=dst / "baseline.h5", trajectories=dst / "trajectories.h5",
-                              done=dst / "products.json")
+    outputs = SimpleNamespace(
+        baseline=dst / "baseline.h5", trajectories=dst / "trajectories.h5", done=dst / "products.json"
+    )
     write_products.run(ctx, inputs, outputs, {})
     return read_h5(outputs.baseline)
 
@@ -154,6 +173,7 @@ def flags_of(prod, bit):
 
 # ----------------------------------------------------------------------------- bag: truncated, corrupt
 
+
 def test_bag_truncated_is_error_before_any_job(base, tmp_path):
     bag = write_records(base.records, tmp_path / "bag")[0]
     db = next(bag.glob("*.db3"))
@@ -161,14 +181,14 @@ def test_bag_truncated_is_error_before_any_job(base, tmp_path):
     db.write_bytes(data[: len(data) // 2])  # mid-way through a page of image messages
     out = tmp_path / "out"
     proc = run(base.variant(tmp_path, out, bags=[bag]), out)
-    assert_error(proc, out, str(bag), "bags", "cannot open the recording", "malformed", "reindex",
-                 before_jobs=True)
+    assert_error(proc, out, str(bag), "bags", "cannot open the recording", "malformed", "reindex", before_jobs=True)
 
 
 @pytest.mark.parametrize("kind", ["ros1", "ros2-mcap"])
 def test_bag_truncated_other_formats(base, tmp_path, kind):
     from pipeline.errors import InputError
     from pipeline.workflow.plan import bag_span_ns
+
     recs = [r for r in base.records if r.stamp_ns < base.records[0].stamp_ns + 200_000_000]
     bag = write_records(recs, tmp_path / ("f.bag" if kind == "ros1" else "f"), kind)[0]
     f = bag if bag.is_file() else next(bag.glob("*.mcap"))
@@ -197,7 +217,7 @@ def test_bag_corrupt_chunk_is_error(base, tmp_path):
     data = bytearray(f.read_bytes())
     c = _mcap_chunks(bytes(data))
     k = c[len(c) // 2]
-    data[k + 39:k + 69] = b"\xaa" * 30  # the chunk's message records, not its index
+    data[k + 39 : k + 69] = b"\xaa" * 30  # the chunk's message records, not its index
     f.write_bytes(bytes(data))
     out = tmp_path / "out"
     proc = run(base.variant(tmp_path, out, bags=[bag]), out)
@@ -208,13 +228,14 @@ def test_bag_damaged_pixels_fail_the_chunk_checksum(base, tmp_path):
     """A flipped bit in image data: the zero-copy reader would not notice (it reads only the
     LED windows), the chunk CRC check of hash_inputs does, and no product is written."""
     import zlib
+
     bag = write_records(base.records, tmp_path / "bag", "ros2-mcap")[0]
     f = next(bag.glob("*.mcap"))
     data = bytearray(f.read_bytes())
     chunks = _mcap_chunks(bytes(data))
     for k in chunks:  # CRCs as ros2 bag record writes them (rosbags' writer leaves 0)
         n = struct.unpack_from("<Q", data, k + 9 + 16)[0]
-        data[k + 33:k + 37] = zlib.crc32(data[k + 49:k + 49 + n]).to_bytes(4, "little")
+        data[k + 33 : k + 37] = zlib.crc32(data[k + 49 : k + 49 + n]).to_bytes(4, "little")
     k = chunks[len(chunks) // 2]
     data[k + 49 + struct.unpack_from("<Q", data, k + 9 + 16)[0] - 500] ^= 0x10
     f.write_bytes(bytes(data))
@@ -225,14 +246,19 @@ def test_bag_damaged_pixels_fail_the_chunk_checksum(base, tmp_path):
 
 # ----------------------------------------------------------------------------- topics, types, encodings
 
-@pytest.mark.parametrize("key, value, words", [
-    ("range", "/lrf9/range", ["topic not in the recording", "/lrf1/range"]),
-    ("range", "/cam1/image_raw", ["wrong message type sensor_msgs/msg/Image", "sensor_msgs/msg/Range"]),
-    ("image", "/empty/image", ["topic has no messages"]),
-])
+
+@pytest.mark.parametrize(
+    "key, value, words",
+    [
+        ("range", "/lrf9/range", ["topic not in the recording", "/lrf1/range"]),
+        ("range", "/cam1/image_raw", ["wrong message type sensor_msgs/msg/Image", "sensor_msgs/msg/Range"]),
+        ("image", "/empty/image", ["topic has no messages"]),
+    ],
+)
 def test_topic_missing_empty_or_wrong_type_is_error_before_any_job(base, tmp_path, key, value, words):
     from pipeline.io.messages import IMAGE_TYPE
     from pipeline.sim.bagwriter import BagWriter
+
     bags = None
     if value == "/empty/image":  # a connection without messages
         recs = [r for r in base.records if r.stamp_ns < base.records[0].stamp_ns + 200_000_000]
@@ -248,6 +274,7 @@ def test_topic_missing_empty_or_wrong_type_is_error_before_any_job(base, tmp_pat
 
     def edit(d):
         d["topics"]["ant1"][key] = value
+
     proc = run(base.variant(tmp_path, out, bags=bags, config=edit), out)
     assert_error(proc, out, "flight.yaml", f"topics.ant1.{key}", value, *words, before_jobs=True)
 
@@ -257,6 +284,7 @@ def test_wrong_encoding_is_error(base, tmp_path, encoding):
     import cv2
     from pipeline.io.messages import COMPRESSED_IMAGE_TYPE
     from pipeline.sim.bagwriter import BagWriter
+
     t_end = base.records[0].stamp_ns + 300_000_000
     with BagWriter(tmp_path / "bag", "ros2-sqlite3") as w:
         for r in base.records:
@@ -268,15 +296,23 @@ def test_wrong_encoding_is_error(base, tmp_path, encoding):
                 w.add_image(r.topic, r.stamp_ns, r.data, receive_ns=r.receive_ns)
             elif encoding == "jpeg":
                 msg = w._ts.types[COMPRESSED_IMAGE_TYPE](
-                    header=w._header(r.stamp_ns), format="jpeg",
-                    data=np.frombuffer(cv2.imencode(".jpg", r.data)[1].tobytes(), np.uint8))
+                    header=w._header(r.stamp_ns),
+                    format="jpeg",
+                    data=np.frombuffer(cv2.imencode(".jpg", r.data)[1].tobytes(), np.uint8),
+                )
                 w._write(r.topic, COMPRESSED_IMAGE_TYPE, msg, r.stamp_ns, r.receive_ns)
             else:
                 w.add_image(r.topic, r.stamp_ns, r.data, encoding=encoding, receive_ns=r.receive_ns)
     out = tmp_path / "out"
     proc = run(base.variant(tmp_path, out, bags=w.paths), out)
-    assert_error(proc, out, str(w.paths[0]), "/cam1/image_raw", repr(encoding),
-                 "png" if encoding == "jpeg" else "mono8 or mono16")
+    assert_error(
+        proc,
+        out,
+        str(w.paths[0]),
+        "/cam1/image_raw",
+        repr(encoding),
+        "png" if encoding == "jpeg" else "mono8 or mono16",
+    )
 
 
 def test_image_size_differs_from_calibration_is_error(base, short_bag, tmp_path):
@@ -284,11 +320,13 @@ def test_image_size_differs_from_calibration_is_error(base, short_bag, tmp_path)
     cal["ant2"]["camera"]["width"] = 640
     out = tmp_path / "out"
     proc = run(base.variant(tmp_path, out, bags=short_bag, calibration=cal), out)
-    assert_error(proc, out, str(short_bag[0]), "/cam2/image_raw", "image size", "(320, 240)",
-                 "640 x 240", "calibration.yaml")
+    assert_error(
+        proc, out, str(short_bag[0]), "/cam2/image_raw", "image size", "(320, 240)", "640 x 240", "calibration.yaml"
+    )
 
 
 # ----------------------------------------------------------------------------- stamps: handled
+
 
 @pytest.fixture(scope="module")
 def shuffled_run(base, tmp_path_factory):
@@ -312,6 +350,7 @@ def shuffled_run(base, tmp_path_factory):
     receive = np.sort(np.array([r.receive_ns for r in base.records]))
     receive = np.concatenate([receive, receive[-1] + 1 + np.arange(len(recs) - n)])
     from dataclasses import replace
+
     recs = [replace(r, receive_ns=int(t)) for r, t in zip(recs, receive)]
     bag = write_records(recs, root / "bag")
     out = root / "out"
@@ -356,7 +395,7 @@ def test_determinism_chunked_run_all_datasets_and_attributes(base, shuffled_run)
                 if isinstance(a[n], h5py.Dataset):
                     assert a[n].dtype == b[n].dtype and a[n].shape == b[n].shape, n
                     np.testing.assert_array_equal(a[n][()], b[n][()], err_msg=n)
-                assert dict(a[n].attrs) .keys() == dict(b[n].attrs).keys(), n
+                assert dict(a[n].attrs).keys() == dict(b[n].attrs).keys(), n
                 for k in a[n].attrs:
                     if k not in ("DIMENSION_LIST", "REFERENCE_LIST"):  # object references
                         np.testing.assert_array_equal(a[n].attrs[k], b[n].attrs[k], err_msg=f"{n} {k}")
@@ -364,29 +403,31 @@ def test_determinism_chunked_run_all_datasets_and_attributes(base, shuffled_run)
 
 # ----------------------------------------------------------------------------- frames: flagged
 
+
 def _occlude(img, uv, r=7):
     """Paint the LEDs at uv (K, 2) with the image's background level."""
     bg = int(np.median(img))
     for u, v in np.atleast_2d(uv):
         u0, v0 = int(round(u)), int(round(v))
-        img[max(v0 - r, 0):v0 + r + 1, max(u0 - r, 0):u0 + r + 1] = bg
+        img[max(v0 - r, 0) : v0 + r + 1, max(u0 - r, 0) : u0 + r + 1] = bg
 
 
 def _spot(img, u, v, peak, sigma=2.0, r=8):
-    vv, uu = np.mgrid[max(int(v) - r, 0):min(int(v) + r + 1, img.shape[0]),
-                      max(int(u) - r, 0):min(int(u) + r + 1, img.shape[1])]
+    vv, uu = np.mgrid[
+        max(int(v) - r, 0) : min(int(v) + r + 1, img.shape[0]), max(int(u) - r, 0) : min(int(u) + r + 1, img.shape[1])
+    ]
     add = peak * np.exp(-((uu - u) ** 2 + (vv - v) ** 2) / (2 * sigma**2))
     img[vv, uu] = np.clip(img[vv, uu] + add, 0, 255).astype(img.dtype)
 
 
 #: Frame index windows (100 Hz, from the flight start) of each fault in the frames run.
 FRAME_FAULTS = {
-    "glints": ("ant2", 0, 20),        # 5 extra spots in every frame (frame 0: a full search)
-    "saturated": ("ant2", 30, 50),    # LED spots saturated
-    "gap": ("ant1", 110, 120),        # 10 frames missing: 0.11 s > max_gap_s
-    "occ1": ("ant1", 125, 127),       # 1 LED occluded in 2 frames
-    "occ2": ("ant1", 133, 136),       # 2 LEDs in 3 frames
-    "occ3": ("ant1", 143, 151),       # all 3 LEDs in 8 frames: 0.09 s > max_gap_s
+    "glints": ("ant2", 0, 20),  # 5 extra spots in every frame (frame 0: a full search)
+    "saturated": ("ant2", 30, 50),  # LED spots saturated
+    "gap": ("ant1", 110, 120),  # 10 frames missing: 0.11 s > max_gap_s
+    "occ1": ("ant1", 125, 127),  # 1 LED occluded in 2 frames
+    "occ2": ("ant1", 133, 136),  # 2 LEDs in 3 frames
+    "occ3": ("ant1", 143, 151),  # all 3 LEDs in 8 frames: 0.09 s > max_gap_s
 }
 
 
@@ -626,12 +667,16 @@ def test_range_faults_leave_other_rows_unchanged(base, ranges_run):
 
 # ----------------------------------------------------------------------------- SBET, pulses
 
-@pytest.mark.parametrize("fault, words", [
-    ("size", ["file size", "not a multiple of the 136-byte SBET record"]),
-    ("nan", ["record 100 latitude", "nan", "not finite"]),
-    ("latitude", ["record 100 latitude", "2.0", "|latitude| > pi/2"]),
-    ("roll", ["record 100 roll", "4.0", "|roll| > pi"]),
-])
+
+@pytest.mark.parametrize(
+    "fault, words",
+    [
+        ("size", ["file size", "not a multiple of the 136-byte SBET record"]),
+        ("nan", ["record 100 latitude", "nan", "not finite"]),
+        ("latitude", ["record 100 latitude", "2.0", "|latitude| > pi/2"]),
+        ("roll", ["record 100 roll", "4.0", "|roll| > pi"]),
+    ],
+)
 def test_sbet_bad_is_error_before_measuring(base, short_bag, tmp_path, fault, words):
     rec = read_sbet_records(Path(base.abs("sbet")))
     if fault == "size":
@@ -647,10 +692,13 @@ def test_sbet_bad_is_error_before_measuring(base, short_bag, tmp_path, fault, wo
     assert not (out / "work" / "ant1" / "ranges.h5").exists()  # stopped before the frames
 
 
-@pytest.mark.parametrize("fault, words", [
-    ("unsorted", ["line 12 column time", "unsorted"]),
-    ("duplicated", ["line 12 column time", "duplicated time"]),
-])
+@pytest.mark.parametrize(
+    "fault, words",
+    [
+        ("unsorted", ["line 12 column time", "unsorted"]),
+        ("duplicated", ["line 12 column time", "duplicated time"]),
+    ],
+)
 def test_pulses_unsorted_or_duplicated_is_error(base, short_bag, tmp_path, fault, words):
     lines = Path(base.abs("pulses")).read_text().splitlines()
     i = 11  # line 12 (line 1 is the header, "index,time")
@@ -716,20 +764,31 @@ def test_pulses_outside_measured_span_flagged(base, pos_run):
 
 # ----------------------------------------------------------------------------- calibration, config
 
+
 def _unit(v):
     v = np.asarray(v, float)
     return (v / np.linalg.norm(v)).tolist()
 
 
-@pytest.mark.parametrize("edit, words", [
-    (lambda c: c["ant1"]["lrf"].pop("sigma"), ["ant1.lrf.sigma", "required key is missing"]),
-    (lambda c: c["ant2"]["target"].__setitem__("leds", [[0, 0, 0], [1, 0, 0]]),
-     ["ant2.target.leds", "[[0, 0, 0], [1, 0, 0]]"]),
-    (lambda c: c["ant1"]["camera"]["T_body_cam"].__setitem__("quaternion", [0.0, 0.0, 0.0, 2.0]),
-     ["ant1.camera.T_body_cam.quaternion", "[0.0, 0.0, 0.0, 2.0]", "norm 2.0"]),
-    (lambda c: c["ant2"]["lrf"].__setitem__("direction", [0.0, 0.0, 0.5]),
-     ["ant2.lrf.direction", "[0.0, 0.0, 0.5]", "norm 0.5"]),
-], ids=["missing_key", "wrong_shape", "quaternion_not_unit", "beam_not_unit"])
+@pytest.mark.parametrize(
+    "edit, words",
+    [
+        (lambda c: c["ant1"]["lrf"].pop("sigma"), ["ant1.lrf.sigma", "required key is missing"]),
+        (
+            lambda c: c["ant2"]["target"].__setitem__("leds", [[0, 0, 0], [1, 0, 0]]),
+            ["ant2.target.leds", "[[0, 0, 0], [1, 0, 0]]"],
+        ),
+        (
+            lambda c: c["ant1"]["camera"]["T_body_cam"].__setitem__("quaternion", [0.0, 0.0, 0.0, 2.0]),
+            ["ant1.camera.T_body_cam.quaternion", "[0.0, 0.0, 0.0, 2.0]", "norm 2.0"],
+        ),
+        (
+            lambda c: c["ant2"]["lrf"].__setitem__("direction", [0.0, 0.0, 0.5]),
+            ["ant2.lrf.direction", "[0.0, 0.0, 0.5]", "norm 0.5"],
+        ),
+    ],
+    ids=["missing_key", "wrong_shape", "quaternion_not_unit", "beam_not_unit"],
+)
 def test_calibration_bad_is_error_before_any_job(base, tmp_path, edit, words):
     cal = base.calibration()
     edit(cal)
@@ -743,8 +802,15 @@ def test_calibration_beam_parallel_to_plate_is_error(base, short_bag, tmp_path):
     cal["ant1"]["lrf"]["direction"] = [1.0, 0.0, 0.0]  # the plate faces the camera: n_cam ~ -z
     out = tmp_path / "out"
     proc = run(base.variant(tmp_path, out, bags=short_bag, calibration=cal), out)
-    assert_error(proc, out, str(tmp_path / "calibration.yaml"), "ant1.lrf.direction", "[1.0, 0.0, 0.0]",
-                 "no sampled frame matches the calibration", "parallel to the plate")
+    assert_error(
+        proc,
+        out,
+        str(tmp_path / "calibration.yaml"),
+        "ant1.lrf.direction",
+        "[1.0, 0.0, 0.0]",
+        "no sampled frame matches the calibration",
+        "parallel to the plate",
+    )
 
 
 def test_calibration_beam_parallel_check_with_a_pose(base):
@@ -754,6 +820,7 @@ def test_calibration_beam_parallel_check_with_a_pose(base):
     from pipeline.errors import InputError
     from pipeline.io.config import load_calibration
     import dataclasses
+
     side = load_calibration(base.abs("calibration"))["ant1"]
     bad = dataclasses.replace(side, laser=dataclasses.replace(side.laser, direction=np.array([1.0, 0.0, 0.0])))
     check_beam_geometry(side, Rotation.identity(), name="ant1")
@@ -761,11 +828,15 @@ def test_calibration_beam_parallel_check_with_a_pose(base):
         check_beam_geometry(bad, Rotation.identity(), name="ant1")
 
 
-@pytest.mark.parametrize("edit, words", [
-    (lambda d: d.__setitem__("colour", "red"), ["colour", "'red'", "unknown key"]),
-    (lambda d: d.__setitem__("gps_week", "2316"), ["gps_week", "'2316'", "is not of type 'integer'"]),
-    (lambda d: d.__setitem__("pulses", "raw/nope.csv"), ["pulses", "raw/nope.csv", "does not exist"]),
-], ids=["unknown_key", "wrong_type", "missing_path"])
+@pytest.mark.parametrize(
+    "edit, words",
+    [
+        (lambda d: d.__setitem__("colour", "red"), ["colour", "'red'", "unknown key"]),
+        (lambda d: d.__setitem__("gps_week", "2316"), ["gps_week", "'2316'", "is not of type 'integer'"]),
+        (lambda d: d.__setitem__("pulses", "raw/nope.csv"), ["pulses", "raw/nope.csv", "does not exist"]),
+    ],
+    ids=["unknown_key", "wrong_type", "missing_path"],
+)
 def test_flight_config_bad_is_error_before_any_job(base, tmp_path, edit, words):
     out = tmp_path / "out"
     proc = run(base.variant(tmp_path, out, config=edit), out)
@@ -773,6 +844,7 @@ def test_flight_config_bad_is_error_before_any_job(base, tmp_path, edit, words):
 
 
 # ----------------------------------------------------------------------------- output directory
+
 
 @pytest.fixture
 def tmpfs(tmp_path):
@@ -786,6 +858,7 @@ def tmpfs(tmp_path):
             pytest.skip(f"cannot mount a tmpfs here: {r.stderr.decode().strip()}")
         mounted.append(path)
         return path
+
     yield mount
     for p in mounted:
         subprocess.run(["umount", "-l", str(p)])
@@ -818,6 +891,7 @@ def test_disk_full_is_error_nothing_partial(base, short_bag, tmp_path, tmpfs):
 def test_disk_full_while_writing_a_product_leaves_nothing(tmp_path, monkeypatch):
     """The same at the level of write_h5: a failure mid-file removes the temporary."""
     import pipeline.io.h5 as h5mod
+
     real = h5py.File
 
     class Failing(real):
@@ -825,6 +899,7 @@ def test_disk_full_while_writing_a_product_leaves_nothing(tmp_path, monkeypatch)
             if name == "/b":
                 raise OSError(28, "No space left on device")
             return super().create_dataset(name, **kw)
+
     monkeypatch.setattr(h5mod.h5py, "File", Failing)
     with pytest.raises(OSError, match="cannot write .*baseline.h5.*No space left"):
         h5mod.write_h5(tmp_path / "baseline.h5", {"/a": (np.zeros(3), {}), "/b": (np.zeros(3), {})})
@@ -833,12 +908,12 @@ def test_disk_full_while_writing_a_product_leaves_nothing(tmp_path, monkeypatch)
 
 # ----------------------------------------------------------------------------- kill -9, rerun
 
+
 def test_killed_mid_run_then_rerun_completes(base, tmp_path):
     out = tmp_path / "out"
     flight = base.variant(tmp_path, out)
     cmd = snakemake_cmd(flight, 2, [str(out / p) for p in PRODUCTS])
-    proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                            start_new_session=True)
+    proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     deadline = time.monotonic() + 300
     while time.monotonic() < deadline and not list((out / "work").glob("ant*/chunk_*.h5")):
         time.sleep(0.05)

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import os
 import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -38,8 +37,13 @@ def fl(small_flight):
 
 def snakemake(flight_yaml, *extra, cwd=REPO, timeout=300):
     """Snakemake on a flight (by default a dry run: the parse-time checks only)."""
-    return subprocess.run(snakemake_cmd(flight_yaml, 1, list(extra or ["--dry-run"])), cwd=cwd,
-                          capture_output=True, text=True, timeout=timeout)
+    return subprocess.run(
+        snakemake_cmd(flight_yaml, 1, list(extra or ["--dry-run"])),
+        cwd=cwd,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+    )
 
 
 def assert_parse_error(proc, out, *words):
@@ -77,15 +81,16 @@ def assert_cli_error(capsys, flight_yaml, *words, commands=("validate", "run")):
 
 # ----------------------------------------------------------------------------- 3: leap seconds
 
+
 def test_leap_seconds_off_by_one_is_error_in_run_and_validate(fl, tmp_path, capsys):
     out = tmp_path / "out"
     flight = fl.variant(tmp_path, out, config=lambda d: d.__setitem__("leap_seconds", 17))
-    assert_cli_error(capsys, flight, str(flight), "leap_seconds = 17", "18 s by the table",
-                     "leap_seconds_override")
+    assert_cli_error(capsys, flight, str(flight), "leap_seconds = 17", "18 s by the table", "leap_seconds_override")
     assert_parse_error(snakemake(flight), out, "leap_seconds = 17", "18 s by the table")
     # the documented override: accepted, validate still warns
-    flight = fl.variant(tmp_path, out, config=lambda d: d.__setitem__("leap_seconds", 17),
-                        processing={"leap_seconds_override": True})
+    flight = fl.variant(
+        tmp_path, out, config=lambda d: d.__setitem__("leap_seconds", 17), processing={"leap_seconds_override": True}
+    )
     rc, text = cli(capsys, "validate", flight)
     assert rc == EXIT_OK, text
     assert "warning: leap_seconds = 17" in text
@@ -100,6 +105,7 @@ def test_leap_seconds_checked_within_the_tables_range_only(tmp_path):
     def probs(week, leap, **proc):
         d = {"gps_week": week, "leap_seconds": leap, "processing": proc}
         return cfg._leap_problems(d)
+
     assert probs(2316, 18) == [] and probs(2316, 17) and probs(2316, 19)
     assert probs(2316, 17, leap_seconds_override=True) == []
     # the weeks around the 2017-01-01 step (1929: 2016-12-25 .. 12-31, 1930 from 2017-01-01):
@@ -113,6 +119,7 @@ def test_leap_seconds_checked_within_the_tables_range_only(tmp_path):
 
 
 # ----------------------------------------------------------------------------- 4: config via symlink
+
 
 def test_config_through_a_symlink_is_checked_and_run_with_the_targets_inputs(fl, tmp_path, capsys):
     # a folder beside the link with inputs of the same relative names, all broken
@@ -135,6 +142,7 @@ def test_config_through_a_symlink_is_checked_and_run_with_the_targets_inputs(fl,
 
 # ----------------------------------------------------------------------------- 5: flight_id
 
+
 @pytest.mark.parametrize("value", ["short\n", "..", "a/b"])
 def test_flight_id_must_match_as_a_whole(fl, tmp_path, capsys, value):
     out = tmp_path / "out"
@@ -144,6 +152,7 @@ def test_flight_id_must_match_as_a_whole(fl, tmp_path, capsys, value):
 
 
 # ----------------------------------------------------------------------------- 7: simulate
+
 
 def test_simulate_refuses_to_overwrite_a_real_flight(tmp_path, capsys):
     real = tmp_path / "flight42"
@@ -168,8 +177,8 @@ def test_simulate_refuses_to_overwrite_a_real_flight(tmp_path, capsys):
 
 # ----------------------------------------------------------------------------- 8: links in output_dir
 
-@pytest.mark.parametrize("where", ["benchmarks/check_inputs.tsv", "logs/check_inputs.log",
-                                   "baseline.h5", "work"])
+
+@pytest.mark.parametrize("where", ["benchmarks/check_inputs.tsv", "logs/check_inputs.log", "baseline.h5", "work"])
 def test_symlink_in_output_dir_is_refused_before_any_job(fl, tmp_path, capsys, where):
     victim = tmp_path / "victim"
     victim.mkdir()
@@ -208,6 +217,7 @@ def test_files_written_by_the_stages_refuse_a_symlink(tmp_path):
 
 # ----------------------------------------------------------------------------- 9: demo flight_id
 
+
 def test_demo_scenario_flight_id_cannot_leave_outputs(tmp_path, capsys):
     name = f"insar-issue13-{os.getpid()}"
     escaped = (REPO / "outputs" / ".." / ".." / name).resolve()
@@ -224,8 +234,10 @@ def test_demo_scenario_flight_id_cannot_leave_outputs(tmp_path, capsys):
 
 # ----------------------------------------------------------------------------- 10, 11: bounds
 
-@pytest.mark.parametrize("key, value", [("chunk_seconds", 1e-10), ("track_reset_s", 1e-6),
-                                        ("chunk_seconds", 1e300), ("max_gap_s", 1e6)])
+
+@pytest.mark.parametrize(
+    "key, value", [("chunk_seconds", 1e-10), ("track_reset_s", 1e-6), ("chunk_seconds", 1e300), ("max_gap_s", 1e6)]
+)
 def test_processing_knobs_are_bounded(fl, tmp_path, capsys, key, value):
     out = tmp_path / "out"
     flight = fl.variant(tmp_path, out, processing={key: value})
@@ -236,12 +248,14 @@ def test_processing_knobs_are_bounded(fl, tmp_path, capsys, key, value):
 
 
 def test_number_of_chunks_is_bounded(fl, tmp_path, monkeypatch):
-    flight = fl.variant(tmp_path, tmp_path / "out", processing={"chunk_seconds": 0.1,
-                                                                "track_reset_s": 0.1})
+    flight = fl.variant(tmp_path, tmp_path / "out", processing={"chunk_seconds": 0.1, "track_reset_s": 0.1})
     assert len(plan.plan_from_file(flight).chunks) >= 16
     monkeypatch.setattr(plan, "MAX_CHUNKS", 10)
-    with pytest.raises(InputError, match=r"processing.chunk_seconds = 0.1: cuts the .* into \d+ chunks "
-                                         r"per side, more than 10"):
+    with pytest.raises(
+        InputError,
+        match=r"processing.chunk_seconds = 0.1: cuts the .* into \d+ chunks "
+        r"per side, more than 10",
+    ):
         plan.plan_from_file(flight)
 
 
@@ -252,6 +266,7 @@ def test_gps_week_out_of_range_is_error(fl, tmp_path, capsys, leap):
         d.pop("leap_seconds", None)
         if leap is not None:
             d["leap_seconds"] = leap
+
     out = tmp_path / "out"
     flight = fl.variant(tmp_path, out, config=edit)
     assert_cli_error(capsys, flight, str(flight), "gps_week = 600000", "maximum of 9999")
@@ -261,12 +276,12 @@ def test_gps_week_out_of_range_is_error(fl, tmp_path, capsys, leap):
 
 
 def test_huge_integers_are_errors_not_overflows(fl, tmp_path, capsys):
-    flight = fl.variant(tmp_path, tmp_path / "out",
-                        config=lambda d: d["radar"].__setitem__("slant_range", 10**400))
+    flight = fl.variant(tmp_path, tmp_path / "out", config=lambda d: d["radar"].__setitem__("slant_range", 10**400))
     assert_cli_error(capsys, flight, "radar.slant_range", commands=("validate",))
 
 
 # ----------------------------------------------------------------------------- 13: output_dir in a bag
+
 
 def test_output_dir_inside_a_bag_folder_or_over_an_input_is_error(fl, tmp_path, capsys):
     bag = (fl.sim / fl.config["bags"][0]).resolve()
@@ -285,12 +300,18 @@ def test_output_dir_inside_a_bag_folder_or_over_an_input_is_error(fl, tmp_path, 
 
 # ----------------------------------------------------------------------------- 14: one run per output_dir
 
+
 def test_two_checkouts_one_output_dir_the_second_is_refused(fl, tmp_path, capsys):
     """A second checkout = Snakemake with another working directory (its own .snakemake/)."""
     out = tmp_path / "out"
     flight = fl.variant(tmp_path / "cfg", out)
-    first = subprocess.Popen(snakemake_cmd(flight, 1, [str(out / p) for p in PRODUCTS]), cwd=REPO,
-                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    first = subprocess.Popen(
+        snakemake_cmd(flight, 1, [str(out / p) for p in PRODUCTS]),
+        cwd=REPO,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
     try:
         deadline = time.monotonic() + 120
         while plan.output_dir_busy(out) is None and first.poll() is None:
@@ -320,14 +341,14 @@ def test_two_checkouts_one_output_dir_the_second_is_refused(fl, tmp_path, capsys
 
 # ----------------------------------------------------------------------------- 15: alias bomb
 
+
 def _bomb(kind, levels=9):
     if kind == "list":
         lines = ["a0: &a0 [x, x, x, x, x, x, x, x, x]"]
         lines += [f"a{i}: &a{i} [" + ", ".join([f"*a{i - 1}"] * 9) + "]" for i in range(1, levels)]
     else:
         lines = ["a0: &a0 {" + ", ".join(f"k{j}: x" for j in range(9)) + "}"]
-        lines += [f"a{i}: &a{i} {{" + ", ".join(f"k{j}: *a{i - 1}" for j in range(9)) + "}"
-                  for i in range(1, levels)]
+        lines += [f"a{i}: &a{i} {{" + ", ".join(f"k{j}: *a{i - 1}" for j in range(9)) + "}" for i in range(1, levels)]
     return "\n".join(lines) + "\n"
 
 
@@ -356,10 +377,14 @@ def test_yaml_alias_bomb_is_refused_before_the_tree_is_walked(fl, tmp_path, caps
 
 # ----------------------------------------------------------------------------- 16: messages, --cores
 
-@pytest.mark.parametrize("key, value, field", [
-    ("cx", 1e5, "ant1.camera.cx = 100000.0: principal point outside the image"),
-    ("k1", -50.0, "ant1.camera.distortion = [-50.0"),
-])
+
+@pytest.mark.parametrize(
+    "key, value, field",
+    [
+        ("cx", 1e5, "ant1.camera.cx = 100000.0: principal point outside the image"),
+        ("k1", -50.0, "ant1.camera.distortion = [-50.0"),
+    ],
+)
 def test_calibration_intrinsics_named_not_the_laser(fl, tmp_path, capsys, key, value, field):
     cal = fl.calibration()
     if key == "k1":
@@ -375,16 +400,19 @@ def test_calibration_intrinsics_named_not_the_laser(fl, tmp_path, capsys, key, v
 
 
 def test_cores_must_be_a_positive_integer_or_all(fl, capsys):
-    for argv in (["run", fl.sim / "flight.yaml", "--cores", "abc"],
-                 ["run", fl.sim / "flight.yaml", "--cores", "0"],
-                 ["demo", "--cores", "abc"],
-                 ["run", fl.sim / "flight.yaml", "--profile", "no/such/profile"]):
+    for argv in (
+        ["run", fl.sim / "flight.yaml", "--cores", "abc"],
+        ["run", fl.sim / "flight.yaml", "--cores", "0"],
+        ["demo", "--cores", "abc"],
+        ["run", fl.sim / "flight.yaml", "--profile", "no/such/profile"],
+    ):
         rc, text = cli(capsys, *argv)
         assert rc == EXIT_USAGE, (argv, text)
         assert "usage: insar-baseline" in text
 
 
 # ----------------------------------------------------------------------------- one parse for all
+
 
 def test_snakemake_reads_the_flight_file_with_the_projects_loader(fl, tmp_path):
     out = tmp_path / "out"
@@ -403,19 +431,21 @@ def test_snakemake_reads_the_flight_file_with_the_projects_loader(fl, tmp_path):
     assert_parse_error(proc, out, "snakemake config = ['output_dir']", "differs from the flight config file")
 
 
-@pytest.mark.parametrize("path, value, words", [
-    (("camera", "centroid_sigma"), 1e-300, "is less than the minimum of 1e-06"),
-    (("lrf", "sigma"), 1e-300, "is less than the minimum of 1e-09"),
-    (("camera", "time_offset"), 1e9, "is greater than the maximum of 10"),
-    (("camera", "fx"), 1e300, "is greater than the maximum of 1000000.0"),
-    (("camera", "distortion"), [0.0, 0.0, 0.5, 0.0, 0.0], "tangential distortion"),
-])
+@pytest.mark.parametrize(
+    "path, value, words",
+    [
+        (("camera", "centroid_sigma"), 1e-300, "is less than the minimum of 1e-06"),
+        (("lrf", "sigma"), 1e-300, "is less than the minimum of 1e-09"),
+        (("camera", "time_offset"), 1e9, "is greater than the maximum of 10"),
+        (("camera", "fx"), 1e300, "is greater than the maximum of 1000000.0"),
+        (("camera", "distortion"), [0.0, 0.0, 0.5, 0.0, 0.0], "tangential distortion"),
+    ],
+)
 def test_calibration_numbers_are_bounded(fl, tmp_path, capsys, path, value, words):
     cal = fl.calibration()
     cal["ant2"][path[0]][path[1]] = value
     flight = fl.variant(tmp_path, tmp_path / "out", calibration=cal)
-    assert_cli_error(capsys, flight, "calibration.yaml", f"ant2.{'.'.join(path)}", words,
-                     commands=("validate",))
+    assert_cli_error(capsys, flight, "calibration.yaml", f"ant2.{'.'.join(path)}", words, commands=("validate",))
 
 
 def test_report_refuses_a_linked_report_folder(fl, tmp_path, capsys):

@@ -20,7 +20,6 @@ import hashlib
 import json
 import os
 import re
-import shutil
 import signal
 import subprocess
 import time
@@ -33,8 +32,13 @@ import pytest
 from conftest import REPO
 from mutate import copy_records, write_records
 from pipeline.cli import EXIT_INPUT, EXIT_OK, main, snakemake_cmd
-from pipeline.consistency import (MAX_RANGE_DISAGREEMENT_SCALE, MAX_WINDOW_MEAN_Z2, RANGE_INCONSISTENT,
-                                  REPEATED_FRAME, WINDOW_S)
+from pipeline.consistency import (
+    MAX_RANGE_DISAGREEMENT_SCALE,
+    MAX_WINDOW_MEAN_Z2,
+    RANGE_INCONSISTENT,
+    REPEATED_FRAME,
+    WINDOW_S,
+)
 from pipeline.flags import INVALIDATING, Flag
 from pipeline.io.h5 import read_h5
 from pipeline.validate import errors_in, validate
@@ -65,6 +69,7 @@ def _logs(out, pattern="*.log"):
 
 # ----------------------------------------------------------------------------- good flight
 
+
 def test_good_flight_passes_the_sensor_checks_with_margin(sbase):
     """No false alarm on the fault-free flight: no new flag, every row invalid for a reason of
     its own (the flight's ends: 792 of 800 rows valid, 793 before product 1.1's
@@ -72,17 +77,24 @@ def test_good_flight_passes_the_sensor_checks_with_margin(sbase):
     in docs/faults.md)."""
     ref = sbase.ref
     assert int(ref["/quality/valid"].sum()) >= 790
-    for bit in (Flag.ANT1_REPEATED_FRAMES, Flag.ANT2_REPEATED_FRAMES, Flag.ANT1_RANGE_INCONSISTENT,
-                Flag.ANT2_RANGE_INCONSISTENT):
+    for bit in (
+        Flag.ANT1_REPEATED_FRAMES,
+        Flag.ANT2_REPEATED_FRAMES,
+        Flag.ANT1_RANGE_INCONSISTENT,
+        Flag.ANT2_RANGE_INCONSISTENT,
+    ):
         assert not flags_of(ref, bit).any(), bit.name
     text = _logs(sbase.out, "chain_frames_*.log")
-    stats = re.findall(r"(ant\d) consistency: (\d+) repeated pictures; .* robust RMS ([\d.]+) sigma .* "
-                       r"windows ([\d.]+) \(limit", text)
+    stats = re.findall(
+        r"(ant\d) consistency: (\d+) repeated pictures; .* robust RMS ([\d.]+) sigma .* "
+        r"windows ([\d.]+) \(limit",
+        text,
+    )
     assert len(stats) == 2
     for side, n_rep, scale, worst in stats:
         assert int(n_rep) == 0
-        assert float(scale) < MAX_RANGE_DISAGREEMENT_SCALE / 1.5, (side, scale)   # measured 1.00, 0.81
-        assert float(worst) < MAX_WINDOW_MEAN_Z2 / 2.5, (side, worst)            # measured 1.16, 1.01
+        assert float(scale) < MAX_RANGE_DISAGREEMENT_SCALE / 1.5, (side, scale)  # measured 1.00, 0.81
+        assert float(worst) < MAX_WINDOW_MEAN_Z2 / 2.5, (side, worst)  # measured 1.16, 1.01
     for side in ("ant1", "ant2"):
         fr = read_h5(sbase.out / "work" / side / "frames.h5")
         assert not np.any(fr["/status"] & (REPEATED_FRAME | RANGE_INCONSISTENT))
@@ -96,12 +108,24 @@ def test_good_flight_passes_the_sensor_checks_with_margin(sbase):
 
 # ----------------------------------------------------------------------------- case 1: sides
 
-@pytest.mark.parametrize("edit, keys, value", [
-    (lambda t: t.__setitem__("ant2", dict(t["ant1"])), "topics.ant1.image, topics.ant2.image", "/cam1/image_raw"),
-    (lambda t: t["ant2"].__setitem__("image", "/cam1/image_raw"), "topics.ant1.image, topics.ant2.image",
-     "/cam1/image_raw"),
-    (lambda t: t["ant1"].__setitem__("range", "/lrf2/range"), "topics.ant1.range, topics.ant2.range", "/lrf2/range"),
-], ids=["ant2_copied_from_ant1", "one_image_twice", "one_range_twice"])
+
+@pytest.mark.parametrize(
+    "edit, keys, value",
+    [
+        (lambda t: t.__setitem__("ant2", dict(t["ant1"])), "topics.ant1.image, topics.ant2.image", "/cam1/image_raw"),
+        (
+            lambda t: t["ant2"].__setitem__("image", "/cam1/image_raw"),
+            "topics.ant1.image, topics.ant2.image",
+            "/cam1/image_raw",
+        ),
+        (
+            lambda t: t["ant1"].__setitem__("range", "/lrf2/range"),
+            "topics.ant1.range, topics.ant2.range",
+            "/lrf2/range",
+        ),
+    ],
+    ids=["ant2_copied_from_ant1", "one_image_twice", "one_range_twice"],
+)
 def test_topics_not_distinct_is_error_before_any_job(sbase, tmp_path, edit, keys, value, capsys):
     out = tmp_path / "out"
     flight = sbase.variant(tmp_path, out, config=lambda d: edit(d["topics"]))
@@ -127,10 +151,22 @@ def test_calibration_blocks_swapped_is_error_naming_the_wing(sbase, tmp_path, ca
     text = text.out + text.err
     # both sides fail the check; the two estimate_nominal jobs run at once and the run reports
     # the one that ends first
-    words = {1: ("ant1.camera.T_body_cam", "antenna 1 measured on the right wing", "body y = +8.4",
-                 "ICD puts antenna 1 on the left wing", "topics.ant1.image"),
-             2: ("ant2.camera.T_body_cam", "antenna 2 measured on the left wing", "body y = -8.4",
-                 "ICD puts antenna 2 on the right wing", "topics.ant2.image")}
+    words = {
+        1: (
+            "ant1.camera.T_body_cam",
+            "antenna 1 measured on the right wing",
+            "body y = +8.4",
+            "ICD puts antenna 1 on the left wing",
+            "topics.ant1.image",
+        ),
+        2: (
+            "ant2.camera.T_body_cam",
+            "antenna 2 measured on the left wing",
+            "body y = -8.4",
+            "ICD puts antenna 2 on the right wing",
+            "topics.ant2.image",
+        ),
+    }
     for w in (str(tmp_path / "calibration.yaml"), "blocks of the calibration are not swapped"):
         assert w in text, w
     assert any(all(w in text for w in words[k]) for k in (1, 2)), text[-3000:]
@@ -144,14 +180,20 @@ def test_topics_swapped_between_sides_is_error(sbase, tmp_path, kind):
     """Before: exit 0, roll 97 sigma (image topics swapped) / length 6 sigma (ranges swapped),
     rows valid. Now: chain_frames finds the laser against the images at 2.5 sigma RMS over the
     whole flight (limit 1.8; the fault-free flight 1.00 and 0.81) and stops."""
+
     def swap(d):
         t = d["topics"]
         t["ant1"][kind], t["ant2"][kind] = t["ant2"][kind], t["ant1"][kind]
+
     out = tmp_path / "out"
     proc = run(sbase.variant(tmp_path, out, config=swap), out)
-    text = assert_error(proc, out, "flight.yaml",
-                        "disagrees with the range its images predict over the whole flight",
-                        "not of the same antenna")
+    text = assert_error(
+        proc,
+        out,
+        "flight.yaml",
+        "disagrees with the range its images predict over the whole flight",
+        "not of the same antenna",
+    )
     # both sides fail the check; the two chain_frames jobs run at once and Snakemake reports
     # the one that ends first
     assert any(f"topics.ant{k}.image, topics.ant{k}.range, ant{k}.lrf" in text for k in (1, 2)), text[-3000:]
@@ -174,9 +216,9 @@ def sensor_run(sbase, tmp_path_factory):
     root = tmp_path_factory.mktemp("sensors")
     recs = copy_records(sbase.records)
     ims = _sorted(recs, CAM["ant1"])
-    for r in ims[FROZEN[0] + 1:FROZEN[1] + 1]:
+    for r in ims[FROZEN[0] + 1 : FROZEN[1] + 1]:
         r.data = ims[FROZEN[0]].data
-    for r in _sorted(recs, LRF["ant2"])[BIASED[0]:BIASED[1]]:
+    for r in _sorted(recs, LRF["ant2"])[BIASED[0] : BIASED[1]]:
         r.data += BIASED[2]
     bag = write_records(recs, root / "bag")
     out = root / "out"
@@ -248,12 +290,15 @@ def test_sensor_faults_leave_other_rows_unchanged(sbase, sensor_run):
     out, prod = sensor_run
     t = prod["/pulse/time"]
     rg = read_h5(out / "work" / "ant2" / "ranges.h5")["/t_gps_s"]
-    for k, win, margin in ((1, (_frame_t(sbase, "ant1", FROZEN[0]), _frame_t(sbase, "ant1", FROZEN[1] + 1)), 0.15),
-                           (2, (rg[BIASED[0]], rg[BIASED[1] - 1]), 0.15 + WINDOW_S)):
+    for k, win, margin in (
+        (1, (_frame_t(sbase, "ant1", FROZEN[0]), _frame_t(sbase, "ant1", FROZEN[1] + 1)), 0.15),
+        (2, (rg[BIASED[0]], rg[BIASED[1] - 1]), 0.15 + WINDOW_S),
+    ):
         far = ~near(t, [win], margin) & sbase.ref_pf["/quality/valid"]
         assert far.sum() > 200
-        np.testing.assert_array_equal(prod["/quality/flags"][far] & SIDE_BITS[k],
-                                      sbase.ref_pf["/quality/flags"][far] & SIDE_BITS[k])
+        np.testing.assert_array_equal(
+            prod["/quality/flags"][far] & SIDE_BITS[k], sbase.ref_pf["/quality/flags"][far] & SIDE_BITS[k]
+        )
         for name in ("position_body", "attitude_body", "position_body_sigma", "attitude_body_sigma"):
             key = f"/antenna{k}/{name}"
             rows = far & prod["/quality/valid"]
@@ -263,6 +308,7 @@ def test_sensor_faults_leave_other_rows_unchanged(sbase, sensor_run):
 
 
 # ----------------------------------------------------------------------------- case 12: a dead laser
+
 
 @pytest.fixture(scope="module")
 def dead_laser_run(sbase, tmp_path_factory):
@@ -294,14 +340,16 @@ def test_every_range_of_one_side_nan_solved_from_images(sbase, dead_laser_run):
     # the image-only poses are weaker along the line of sight: larger sigmas, not smaller
     assert np.median(prod["/baseline/length_sigma"][v]) > np.median(sbase.ref["/baseline/length_sigma"][v])
     # antenna 2 is untouched
-    np.testing.assert_allclose(prod["/antenna2/position_body"][v], sbase.ref["/antenna2/position_body"][v],
-                               rtol=0, atol=1e-8)
+    np.testing.assert_allclose(
+        prod["/antenna2/position_body"][v], sbase.ref["/antenna2/position_body"][v], rtol=0, atol=1e-8
+    )
     text = _logs(out, "estimate_nominal_ant1.log")
     assert "solved from the images alone" in text and '"image_only": true' in text
     assert "Traceback" not in _logs(out)
 
 
 # ----------------------------------------------------------------------------- case 6: reruns
+
 
 def _sha(p):
     return hashlib.sha256(Path(p).read_bytes()).hexdigest()
@@ -333,8 +381,7 @@ def test_interrupted_or_failed_rerun_keeps_the_last_good_products(sbase, tmp_pat
     # 2. a changed setting, the rerun killed while the new products are written
     changed = sbase.variant(tmp_path / "b", out, processing={"max_gap_s": 0.06})
     cmd = snakemake_cmd(changed, 2, [str(out / p) for p in PRODUCTS])
-    proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                            start_new_session=True)
+    proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     deadline = time.monotonic() + 300
     while time.monotonic() < deadline and proc.poll() is None and not list(staging.glob(".baseline.h5.*.tmp")):
         time.sleep(0.001)

@@ -1,7 +1,6 @@
 """Geodesy and attitude conventions: round trips and known values."""
 
 import numpy as np
-import pytest
 from scipy.spatial.transform import Rotation
 
 from pipeline.frames import R_ecef_ned, R_ned_body, ecef2geodetic, geodetic2ecef
@@ -35,18 +34,27 @@ def test_ned_axes():
 
 def test_attitude_convention():
     roll, pitch, heading = 0.1, -0.2, 2.5
-    def Rx(a): return np.array([[1, 0, 0], [0, np.cos(a), -np.sin(a)], [0, np.sin(a), np.cos(a)]])
-    def Ry(a): return np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])
-    def Rz(a): return np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
-    np.testing.assert_allclose(R_ned_body(roll, pitch, heading).as_matrix(), Rz(heading) @ Ry(pitch) @ Rx(roll), atol=1e-15)
+
+    def Rx(a):
+        return np.array([[1, 0, 0], [0, np.cos(a), -np.sin(a)], [0, np.sin(a), np.cos(a)]])
+
+    def Ry(a):
+        return np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])
+
+    def Rz(a):
+        return np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
+
+    np.testing.assert_allclose(
+        R_ned_body(roll, pitch, heading).as_matrix(), Rz(heading) @ Ry(pitch) @ Rx(roll), atol=1e-15
+    )
     # heading 90 deg: body x (forward) points east
     np.testing.assert_allclose(R_ned_body(0, 0, np.pi / 2).apply([1, 0, 0]), [0, 1, 0], atol=1e-15)
 
 
 def test_quaternion_helpers_equal_scipy():
-    from scipy.spatial.transform import Rotation
 
     from pipeline.frames import quat_conj, quat_ecef_ned, quat_heading, quat_matrix, quat_mul
+
     a, b = Rotation.random(500, random_state=1), Rotation.random(500, random_state=2)
     np.testing.assert_allclose(quat_matrix(quat_mul(a.as_quat(), b.as_quat())), (a * b).as_matrix(), atol=1e-14)
     np.testing.assert_allclose(quat_matrix(a.as_quat()), a.as_matrix(), atol=1e-15)

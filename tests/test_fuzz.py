@@ -39,10 +39,19 @@ def expect_input_error_or_value(fn):
 
 # ----------------------------------------------------------------------------- SBET
 
+
 def _valid_sbet(path, n=20):
     t = 1000.0 + 0.005 * np.arange(n)
-    write_sbet(path, t, np.full(n, 0.6), np.full(n, 1.9), np.full(n, 5000.0),
-               np.full(n, 0.01), np.full(n, 0.02), np.full(n, 1.3))
+    write_sbet(
+        path,
+        t,
+        np.full(n, 0.6),
+        np.full(n, 1.9),
+        np.full(n, 5000.0),
+        np.full(n, 0.01),
+        np.full(n, 0.02),
+        np.full(n, 1.3),
+    )
 
 
 @FUZZ
@@ -64,7 +73,8 @@ def test_fuzz_sbet(tmp_path, data):
         rec = np.frombuffer(bytes(raw), "<f8").reshape(-1, 17).copy()
         for _ in range(data.draw(st.integers(1, 6))):
             rec[data.draw(st.integers(0, rec.shape[0] - 1)), data.draw(st.integers(0, 16))] = data.draw(
-                st.floats(allow_nan=True, allow_infinity=True) | st.sampled_from([np.pi, 1e300, -0.0]))
+                st.floats(allow_nan=True, allow_infinity=True) | st.sampled_from([np.pi, 1e300, -0.0])
+            )
         raw = bytearray(rec.tobytes())
     p.write_bytes(bytes(raw))
     got = expect_input_error_or_value(lambda: read_sbet(p))
@@ -75,8 +85,9 @@ def test_fuzz_sbet(tmp_path, data):
 
 # ----------------------------------------------------------------------------- pulses
 
-PULSE_TEXT = st.lists(st.sampled_from(list("0123456789.,-+eEnaif xyz\"\n\r\t_") + ["index", "time", "1e308"]),
-                      max_size=120).map("".join)
+PULSE_TEXT = st.lists(
+    st.sampled_from(list('0123456789.,-+eEnaif xyz"\n\r\t_') + ["index", "time", "1e308"]), max_size=120
+).map("".join)
 
 
 @FUZZ
@@ -93,11 +104,13 @@ def test_fuzz_pulses(tmp_path, content):
 
 # ----------------------------------------------------------------------------- calibration, config (text mutations)
 
+
 @pytest.fixture(scope="module")
 def yaml_inputs(tmp_path_factory):
     """A valid calibration and flight config (files the config names exist)."""
     from pipeline.sim.flight import DEFAULTS, build_sides
     from pipeline.io.config import dump_calibration
+
     d = tmp_path_factory.mktemp("yaml")
     sides = build_sides(DEFAULTS, np.random.default_rng(0))
     dump_calibration({k: s.calib for k, s in sides.items()}, d / "calibration.yaml")
@@ -105,11 +118,19 @@ def yaml_inputs(tmp_path_factory):
     (d / "pulses.csv").write_text("time\n1.0\n")
     (d / "bag").mkdir()
     (d / "bag" / "metadata.yaml").write_text("{}\n")
-    flight = {"flight_id": "f", "gps_week": 2316, "leap_seconds": 18, "bags": ["bag"], "sbet": "sbet.out",
-              "pulses": "pulses.csv", "calibration": "calibration.yaml",
-              "topics": {"ant1": {"image": "/a", "range": "/b"}, "ant2": {"image": "/c", "range": "/d"}},
-              "radar": {"wavelength": 0.056, "look_angle": 0.78, "slant_range": 7000.0},
-              "output_dir": "out", "processing": {"chunk_seconds": 10.0}}
+    flight = {
+        "flight_id": "f",
+        "gps_week": 2316,
+        "leap_seconds": 18,
+        "bags": ["bag"],
+        "sbet": "sbet.out",
+        "pulses": "pulses.csv",
+        "calibration": "calibration.yaml",
+        "topics": {"ant1": {"image": "/a", "range": "/b"}, "ant2": {"image": "/c", "range": "/d"}},
+        "radar": {"wavelength": 0.056, "look_angle": 0.78, "slant_range": 7000.0},
+        "output_dir": "out",
+        "processing": {"chunk_seconds": 10.0},
+    }
     (d / "flight.yaml").write_text(yaml.safe_dump(flight, sort_keys=False))
     return d
 
@@ -156,6 +177,7 @@ def test_fuzz_flight_config_text(yaml_inputs, data):
 
 # ----------------------------------------------------------------------------- LED detector
 
+
 @FUZZ
 @given(st.data())
 def test_fuzz_led_detector(data):
@@ -194,6 +216,7 @@ def test_fuzz_led_detector(data):
 
 
 # ----------------------------------------------------------------------------- bags: bit flips, truncations
+
 
 @pytest.fixture(scope="module")
 def small_bags(tmp_path_factory):
@@ -238,11 +261,14 @@ def test_fuzz_bag_mutations(small_bags, tmp_path, data):
     else:
         i = data.draw(st.integers(0, len(raw) - 1))
         blob = data.draw(st.binary(min_size=1, max_size=64))
-        raw[i:i + len(blob)] = blob
+        raw[i : i + len(blob)] = blob
     f.write_bytes(bytes(raw))
-    for fn in (lambda: list_topics([dst]), lambda: read_ranges([dst], "/lrf"),
-               lambda: list(iter_images([dst], "/cam")),
-               lambda: list(iter_images([dst], "/cam", reorder_buffer=None))):
+    for fn in (
+        lambda: list_topics([dst]),
+        lambda: read_ranges([dst], "/lrf"),
+        lambda: list(iter_images([dst], "/cam")),
+        lambda: list(iter_images([dst], "/cam", reorder_buffer=None)),
+    ):
         got = expect_input_error_or_value(fn)
         if isinstance(got, list):
             for stamp, img in got:

@@ -21,8 +21,9 @@ SYMMETRIC_FLAT = SYMMETRIC * [1.0, 1.0, 0.0]
 
 def _same(a, b) -> bool:
     """Two sensor-model dataclasses (Camera, Reflector, Laser) with equal fields."""
-    return type(a) is type(b) and all(np.array_equal(getattr(a, f.name), getattr(b, f.name))
-                                      for f in dataclasses.fields(a))
+    return type(a) is type(b) and all(
+        np.array_equal(getattr(a, f.name), getattr(b, f.name)) for f in dataclasses.fields(a)
+    )
 
 
 def test_mirror_residual_finds_symmetries():
@@ -58,8 +59,9 @@ def test_layout_identities_found_without_prior(rotvec):
         uv = project_leds(g.camera, g.R_cam_tgt, g.t_cam_tgt[None], g.leds_tgt)[0][0]
         r = laser_range(g.laser, g.reflector, g.R_cam_tgt, g.t_cam_tgt[None])[0][0]
         spots = uv[[2, 0, 1]]
-        c = assign_without_prior(g.camera, g.laser, g.reflector, g.leds_tgt, spots, r,
-                                 sigma_px=g.sigma_px, sigma_range_m=g.sigma_range_m)
+        c = assign_without_prior(
+            g.camera, g.laser, g.reflector, g.leds_tgt, spots, r, sigma_px=g.sigma_px, sigma_range_m=g.sigma_range_m
+        )
         if ok:
             assert not c.ambiguous and list(c.index) == [1, 2, 0]
         else:
@@ -82,8 +84,9 @@ def test_simulator_and_studies_share_the_geometry():
     tgt = flight.DEFAULTS["target"]
     assert tgt["leds"] == geometry.LEDS_TGT.tolist() and tgt["t_tgt_ant"] == geometry.T_TGT_ANT.tolist()
     assert tgt["distance_m"] == geometry.TARGET_DISTANCE_M
-    assert {k: flight.DEFAULTS["camera"][k] for k in geometry.CAMERA} == \
-        {k: (list(v) if k == "distortion" else v) for k, v in geometry.CAMERA.items()}
+    assert {k: flight.DEFAULTS["camera"][k] for k in geometry.CAMERA} == {
+        k: (list(v) if k == "distortion" else v) for k, v in geometry.CAMERA.items()
+    }
     sides = flight.build_sides(flight.DEFAULTS, np.random.default_rng(0))
     for name, s in sides.items():
         cal = s.calib
@@ -108,7 +111,15 @@ def test_paper_replication_target_is_nearly_isosceles():
     uv = project_leds(g.camera, g.R_cam_tgt, g.t_cam_tgt[None], g.leds_tgt)[0][0]
     r = laser_range(g.laser, g.reflector, g.R_cam_tgt, g.t_cam_tgt[None])[0][0]
     perms = [p for p in itertools.permutations(range(3)) if p != (0, 1, 2)]
-    s = solve_poses(g.camera, g.laser, g.reflector, g.leds_tgt, np.array([uv[list(p)] for p in perms]),
-                    np.full(len(perms), r), sigma_px=g.sigma_px, sigma_range_m=g.sigma_range_m)
+    s = solve_poses(
+        g.camera,
+        g.laser,
+        g.reflector,
+        g.leds_tgt,
+        np.array([uv[list(p)] for p in perms]),
+        np.full(len(perms), r),
+        sigma_px=g.sigma_px,
+        sigma_range_m=g.sigma_range_m,
+    )
     assert np.all(s.status & PoseStatus.RANGE_OUTLIER)
     assert np.all((s.R_cam_tgt * g.R_cam_tgt.inv()).magnitude() > 1.8)

@@ -41,8 +41,14 @@ def test_image_round_trip(tmp_path, kind, encoding, dtype, bigendian, padding):
     p = bag_path(tmp_path, kind)
     with BagWriter(p, kind) as w:
         for k in range(4):
-            w.add_image("/cam1/image_raw", T0 + k * DT, frame(k, dtype), encoding=encoding,
-                        step_padding=padding, bigendian=bigendian)
+            w.add_image(
+                "/cam1/image_raw",
+                T0 + k * DT,
+                frame(k, dtype),
+                encoding=encoding,
+                step_padding=padding,
+                bigendian=bigendian,
+            )
     got = list(iter_images(w.paths, "/cam1/image_raw"))
     assert [s for s, _ in got] == [T0 + k * DT for k in range(4)]
     for k, (s, img) in enumerate(got):
@@ -136,12 +142,15 @@ def test_wrong_encoding(tmp_path, kind, encoding):
 
 def test_jpeg_rejected(tmp_path):
     import cv2
+
     p = bag_path(tmp_path, "ros2-mcap")
     with BagWriter(p, "ros2-mcap") as w:
         ts = w._ts
         msg = ts.types[bags.COMPRESSED_IMAGE_TYPE](
-            header=w._header(T0), format="jpeg",
-            data=np.frombuffer(cv2.imencode(".jpg", frame(0))[1].tobytes(), np.uint8))
+            header=w._header(T0),
+            format="jpeg",
+            data=np.frombuffer(cv2.imencode(".jpg", frame(0))[1].tobytes(), np.uint8),
+        )
         w._write("/c", bags.COMPRESSED_IMAGE_TYPE, msg, T0, None)
     with pytest.raises(InputError, match="png") as ei:
         list(iter_images(w.paths, "/c"))
@@ -237,6 +246,7 @@ def test_measure_chunk_falls_back_to_two_passes(tmp_path, monkeypatch):
             calibration, bags, gps_week, leap_seconds = "c", ["b"], 2300, 18
             topics = {"ant1": type("T", (), {"image": "/c"})}
             processing = type("P", (), {"track_reset_s": 1.0, "range_max_gap_s": 0.1})
+
         chunks = [(T0, T0 + 10 * DT)]
         read_bags = ["b"]
         calibration = {"ant1": Cal()}
@@ -245,8 +255,12 @@ def test_measure_chunk_falls_back_to_two_passes(tmp_path, monkeypatch):
     monkeypatch.setattr(stages, "load_nominal", lambda _: None)
     written = {}
     monkeypatch.setattr(stages, "write_h5", lambda path, ds, attrs: written.update(ds=ds, attrs=attrs))
-    stages.run(Plan, SimpleNamespace(ranges="r", nominal="n"), SimpleNamespace(frames=tmp_path / "out.h5"),
-               SimpleNamespace(side="ant1", chunk="0"))
+    stages.run(
+        Plan,
+        SimpleNamespace(ranges="r", nominal="n"),
+        SimpleNamespace(frames=tmp_path / "out.h5"),
+        SimpleNamespace(side="ant1", chunk="0"),
+    )
     assert calls == [bags.REORDER_BUFFER, None]
     assert written["ds"]["/stamp_ns"][0].size == 0  # the first pass's frame was discarded
 
@@ -279,6 +293,7 @@ def test_zero_copy_mcap_messages_equal_rosbags(tmp_path, monkeypatch, compressed
         def open_compressed(self):
             self.set_compression(CompressionMode.STORAGE, CompressionFormat.ZSTD)
             return real_open(self)
+
         monkeypatch.setattr(Writer2, "open", open_compressed)
     w = _disordered_two_parts(bag_path(tmp_path, "ros2-mcap"), "ros2-mcap")
     with bags.open_bags(w.paths) as reader:
@@ -302,13 +317,14 @@ def _with_chunk_crcs(path):
     import zlib
 
     from rosbags.rosbag2.storage_mcap import McapReader
+
     st = McapReader(path)
     st.open()
     ranges = [(c.chunk_start_offset, c.chunk_start_offset + 49, c.uncompressed_size) for c in st.chunks]
     st.close()
     data = bytearray(path.read_bytes())
     for c0, a, n in ranges:
-        data[c0 + 33:c0 + 37] = (zlib.crc32(data[a:a + n])).to_bytes(4, "little")
+        data[c0 + 33 : c0 + 37] = (zlib.crc32(data[a : a + n])).to_bytes(4, "little")
     path.write_bytes(bytes(data))
     return ranges
 
@@ -325,8 +341,9 @@ def test_chunk_crc_check_passes_then_names_a_damaged_chunk(tmp_path):
     def feed(buf, step):
         chk = bags.ChunkCrcCheck(f)
         for a in range(0, len(buf), step):
-            chk.update(a, buf[a:a + step])
+            chk.update(a, buf[a : a + step])
         return chk
+
     assert feed(data, 1000).checked == len(ranges) == len(feed(data, 7).chunks) > 0
     bad = bytearray(data)
     c0, a, n = ranges[0]
@@ -368,6 +385,7 @@ def test_ros1_messages_equal_rosbags(tmp_path, monkeypatch, compression):
             self.set_compression(getattr(Writer1.CompressionFormat, compression.upper()))
         self.chunk_threshold = 5000  # a few messages per chunk
         return real_open(self)
+
     monkeypatch.setattr(Writer1, "open", open_small_chunks)
     w = _disordered_two_parts(tmp_path / "rec.bag", "ros1")
     monkeypatch.undo()  # the copies below are written by the plain writer
@@ -375,10 +393,10 @@ def test_ros1_messages_equal_rosbags(tmp_path, monkeypatch, compression):
     assert len(w.paths) == 2
     with bags.open_bags(w.paths) as reader:
         from rosbags.rosbag1.reader import decompressors
+
         assert {c.decompressor for rd in reader.readers for c in rd.chunks.values()} == {decompressors[compression]}
         assert sum(len(rd.chunks) for rd in reader.readers) > 4
-        for topics, lo, hi in ((("/c", "/r"), None, None), (("/r",), None, None),
-                               (("/c",), T0 + 3 * DT, T0 + 8 * DT)):
+        for topics, lo, hi in ((("/c", "/r"), None, None), (("/r",), None, None), (("/c",), T0 + 3 * DT, T0 + 8 * DT)):
             conns = [c for c in reader.connections if c.topic in topics]
             ours = [(c.topic, t, bytes(raw)) for c, t, raw in bags.read_messages(reader, conns, lo, hi)]
             ref = [(c.topic, t, bytes(raw)) for c, t, raw in reader.messages(connections=conns, start=lo, stop=hi)]
@@ -395,8 +413,16 @@ def test_ros1_messages_equal_rosbags(tmp_path, monkeypatch, compression):
     assert bags.compressed_ros1_parts(copies) == []
     with bags.open_bags(w.paths) as ref_reader, bags.open_bags(copies) as copy_reader:
         for topics in (("/c", "/r"), ("/r",)):
-            ref = [(c.topic, t, bytes(raw)) for c, t, raw in
-                   ref_reader.messages(connections=[c for c in ref_reader.connections if c.topic in topics])]
-            got = [(c.topic, t, bytes(raw)) for c, t, raw in
-                   bags.read_messages(copy_reader, [c for c in copy_reader.connections if c.topic in topics])]
+            ref = [
+                (c.topic, t, bytes(raw))
+                for c, t, raw in ref_reader.messages(
+                    connections=[c for c in ref_reader.connections if c.topic in topics]
+                )
+            ]
+            got = [
+                (c.topic, t, bytes(raw))
+                for c, t, raw in bags.read_messages(
+                    copy_reader, [c for c in copy_reader.connections if c.topic in topics]
+                )
+            ]
             assert got == ref

@@ -23,14 +23,23 @@ def valid_side(k=1):
     q = Rotation.from_euler("xyz", [0.1 * k, -0.2, 0.3]).as_quat().tolist()
     return {
         "camera": {
-            "width": 64, "height": 48, "fx": 7594.59, "fy": 7594.59, "cx": 31.5, "cy": 23.5,
+            "width": 64,
+            "height": 48,
+            "fx": 7594.59,
+            "fy": 7594.59,
+            "cx": 31.5,
+            "cy": 23.5,
             "distortion": [0.01, -0.002, 0.0, 0.0, 0.0],
-            "centroid_sigma": 0.05, "time_offset": 0.001,
+            "centroid_sigma": 0.05,
+            "time_offset": 0.001,
             "T_body_cam": {"translation": [0.1, -0.2 * k, 0.3], "quaternion": q},
         },
         "lrf": {
-            "origin": [0.05, 0.0, 0.0], "direction": [0.0, 0.0, 1.0],
-            "range_offset": 0.002, "sigma": 1.0e-4, "time_offset": -0.002,
+            "origin": [0.05, 0.0, 0.0],
+            "direction": [0.0, 0.0, 1.0],
+            "range_offset": 0.002,
+            "sigma": 1.0e-4,
+            "time_offset": -0.002,
         },
         "target": {
             "leds": [[0.0, 0.0, 0.0], [0.2, 0.0, 0.0], [0.0, 0.15, 0.0]],
@@ -64,8 +73,10 @@ def valid_flight():
         "sbet": "raw/sbet.out",
         "pulses": "raw/pulses.csv",
         "calibration": "raw/calibration.yaml",
-        "topics": {"ant1": {"image": "/cam1/image_raw", "range": "/lrf1/range"},
-                   "ant2": {"image": "/cam2/image_raw", "range": "/lrf2/range"}},
+        "topics": {
+            "ant1": {"image": "/cam1/image_raw", "range": "/lrf1/range"},
+            "ant2": {"image": "/cam2/image_raw", "range": "/lrf2/range"},
+        },
         "radar": {"wavelength": 0.056, "look_angle": 0.7853981634, "slant_range": 7071.0},
         "output_dir": "outputs/demo-001",
         "processing": {"chunk_seconds": 5.0},
@@ -90,8 +101,8 @@ def test_load_flight_valid(flight_dir, monkeypatch):
     assert f.topics["ant2"].range == "/lrf2/range"
     assert f.radar.slant_range_m == 7071.0
     assert f.processing.chunk_seconds == 5.0
-    assert f.processing.max_gap_s == 0.05          # schema default
-    assert f.processing.track_reset_s == 1.0   # schema default
+    assert f.processing.max_gap_s == 0.05  # schema default
+    assert f.processing.track_reset_s == 1.0  # schema default
     assert f.raw["processing"]["max_gap_s"] == 0.05
     assert cfg.check_flight(p) == []
 
@@ -163,6 +174,7 @@ def test_schemas_are_strict_everywhere():
             elif isinstance(s, list):
                 for v in s:
                     walk(v)
+
         walk(schema)
 
 
@@ -180,8 +192,7 @@ def test_calibration_round_trip(tmp_path):
     assert s.centroid_sigma_px == 0.05 and s.camera_time_offset_s == 0.001
     assert s.laser_time_offset_s == -0.002 and s.laser.sigma == 1e-4
     assert s.leds_tgt.shape == (3, 3)
-    np.testing.assert_allclose(s.R_body_cam.as_matrix(),
-                               Rotation.from_euler("xyz", [0.1, -0.2, 0.3]).as_matrix())
+    np.testing.assert_allclose(s.R_body_cam.as_matrix(), Rotation.from_euler("xyz", [0.1, -0.2, 0.3]).as_matrix())
     p2 = tmp_path / "cal2.yaml"
     cfg.dump_calibration(cal, p2)
     cal2 = cfg.load_calibration(p2)
@@ -206,32 +217,30 @@ def test_yaml12_float_without_dot(tmp_path):
 @pytest.mark.parametrize(
     "mutate, key, word",
     [
-        (lambda d: d["ant1"]["camera"]["T_body_cam"].update(quaternion=[0, 0, 0, 1.001]),
-         "ant1.camera.T_body_cam.quaternion", "norm 1.001"),
-        (lambda d: d["ant2"]["target"]["T_tgt_ant"].update(quaternion=[0, 0, 1]),
-         "ant2.target.T_tgt_ant.quaternion", "too short"),
-        (lambda d: d["ant1"]["lrf"].update(direction=[0, 0.1, 1]),
-         "ant1.lrf.direction", "norm"),
-        (lambda d: d["ant1"]["target"]["reflector"].update(normal=[0, 0, 2]),
-         "ant1.target.reflector.normal", "norm"),
+        (
+            lambda d: d["ant1"]["camera"]["T_body_cam"].update(quaternion=[0, 0, 0, 1.001]),
+            "ant1.camera.T_body_cam.quaternion",
+            "norm 1.001",
+        ),
+        (
+            lambda d: d["ant2"]["target"]["T_tgt_ant"].update(quaternion=[0, 0, 1]),
+            "ant2.target.T_tgt_ant.quaternion",
+            "too short",
+        ),
+        (lambda d: d["ant1"]["lrf"].update(direction=[0, 0.1, 1]), "ant1.lrf.direction", "norm"),
+        (lambda d: d["ant1"]["target"]["reflector"].update(normal=[0, 0, 2]), "ant1.target.reflector.normal", "norm"),
         (lambda d: d["ant1"]["camera"].update(fx=0.0), "ant1.camera.fx", "minimum"),
         (lambda d: d["ant1"]["camera"].update(fy=-1.0), "ant1.camera.fy", "minimum"),
         (lambda d: d["ant2"]["camera"].update(width=0), "ant2.camera.width", "minimum"),
         (lambda d: d["ant2"]["camera"].update(height=-5), "ant2.camera.height", "minimum"),
         (lambda d: d["ant2"]["camera"].update(width=64.5), "ant2.camera.width", "integer"),
         (lambda d: d["ant1"]["lrf"].update(sigma=0.0), "ant1.lrf.sigma", "minimum"),
-        (lambda d: d["ant1"]["camera"].update(centroid_sigma=-0.1),
-         "ant1.camera.centroid_sigma", "minimum"),
-        (lambda d: d["ant1"]["camera"].update(distortion=[0, 0, 0, 0]),
-         "ant1.camera.distortion", "too short"),
-        (lambda d: d["ant1"]["target"].update(leds=[[0, 0, 0], [1, 1, 1], [2, 2, 2]]),
-         "ant1.target.leds", "collinear"),
-        (lambda d: d["ant1"]["target"].update(leds=[[0, 0, 0], [1, 1, 1]]),
-         "ant1.target.leds", "too short"),
-        (lambda d: d["ant1"]["target"].update(leds=[[0, 0, 0], [1, 1], [2, 2, 3]]),
-         "ant1.target.leds[1]", "too short"),
-        (lambda d: d["ant1"]["lrf"].update(origin=[0, float("nan"), 0]),
-         "ant1.lrf.origin[1]", "not finite"),
+        (lambda d: d["ant1"]["camera"].update(centroid_sigma=-0.1), "ant1.camera.centroid_sigma", "minimum"),
+        (lambda d: d["ant1"]["camera"].update(distortion=[0, 0, 0, 0]), "ant1.camera.distortion", "too short"),
+        (lambda d: d["ant1"]["target"].update(leds=[[0, 0, 0], [1, 1, 1], [2, 2, 2]]), "ant1.target.leds", "collinear"),
+        (lambda d: d["ant1"]["target"].update(leds=[[0, 0, 0], [1, 1, 1]]), "ant1.target.leds", "too short"),
+        (lambda d: d["ant1"]["target"].update(leds=[[0, 0, 0], [1, 1], [2, 2, 3]]), "ant1.target.leds[1]", "too short"),
+        (lambda d: d["ant1"]["lrf"].update(origin=[0, float("nan"), 0]), "ant1.lrf.origin[1]", "not finite"),
         (lambda d: d["ant1"]["lrf"].pop("time_offset"), "ant1.lrf.time_offset", "missing"),
         (lambda d: d.pop("ant2"), "ant2", "missing"),
         (lambda d: d["ant1"]["camera"].update(k4=0.0), "ant1.camera.k4", "unknown key"),
@@ -337,8 +346,7 @@ def check_mutation(build, d0, data, optional=()):
         paths = key_paths(d)
         if kind == "drop":
             # Only mapping keys of required entries can be dropped (list items change shape).
-            paths = [p for p in paths if isinstance(p[-1], str)
-                     and not (p[0] in optional)]
+            paths = [p for p in paths if isinstance(p[-1], str) and p[0] not in optional]
         path = data.draw(st.sampled_from(paths))
         apply_mutation(d, kind, path)
         expect = fmt(path)
@@ -351,15 +359,18 @@ def check_mutation(build, d0, data, optional=()):
 @settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(st.data())
 def test_property_calibration_mutations(data):
-    check_mutation(lambda d: cfg.calibration_from_dict(d, file="cal.yaml"),
-                   valid_calibration(), data)
+    check_mutation(lambda d: cfg.calibration_from_dict(d, file="cal.yaml"), valid_calibration(), data)
 
 
 @settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(st.data())
 def test_property_flight_mutations(flight_dir, data):
-    check_mutation(lambda d: cfg.flight_from_dict(d, file="f.yaml", base_dir=flight_dir),
-                   valid_flight(), data, optional=OPTIONAL_FLIGHT)
+    check_mutation(
+        lambda d: cfg.flight_from_dict(d, file="f.yaml", base_dir=flight_dir),
+        valid_flight(),
+        data,
+        optional=OPTIONAL_FLIGHT,
+    )
 
 
 @settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
@@ -369,6 +380,7 @@ def test_property_calibration_mutations_via_file(tmp_path, data):
         p = tmp_path / "m.yaml"
         p.write_text(yaml.safe_dump(d))
         return cfg.load_calibration(p)
+
     check_mutation(build, valid_calibration(), data)
 
 

@@ -60,8 +60,9 @@ def rewrite(src_dir, dst_dir, **options):
             if schema.id not in schemas:
                 schemas[schema.id] = w.register_schema(schema.name, schema.encoding, schema.data)
             if channel.id not in channels:
-                channels[channel.id] = w.register_channel(channel.topic, channel.message_encoding,
-                                                          schemas[schema.id], dict(channel.metadata))
+                channels[channel.id] = w.register_channel(
+                    channel.topic, channel.message_encoding, schemas[schema.id], dict(channel.metadata)
+                )
             w.add_message(channels[channel.id], msg.log_time, msg.data, msg.publish_time, msg.sequence)
         w.finish()
     return dst_dir
@@ -124,7 +125,7 @@ def test_chunks_without_crc_are_counted_not_silently_trusted(tmp_path):
         chk = bags.ChunkCrcCheck(f)
         data = f.read_bytes()
         for a in range(0, len(data), 1000):
-            chk.update(a, data[a:a + 1000])
+            chk.update(a, data[a : a + 1000])
         n = len(chk.chunks) + chk.unchecked
         assert n > 1
         if expect_checked:
@@ -133,10 +134,15 @@ def test_chunks_without_crc_are_counted_not_silently_trusted(tmp_path):
             assert chk.checked == 0 and chk.unchecked == n
 
 
-@pytest.mark.parametrize("variant,note", [("no-message-index-zstd", "no message index records"),
-                                          ("zstd-no-crc", "without CRC: damage there cannot be detected"),
-                                          ("unchunked", "not chunked: no chunk checksums"),
-                                          ("crc", None)])
+@pytest.mark.parametrize(
+    "variant,note",
+    [
+        ("no-message-index-zstd", "no message index records"),
+        ("zstd-no-crc", "without CRC: damage there cannot be detected"),
+        ("unchunked", "not chunked: no chunk checksums"),
+        ("crc", None),
+    ],
+)
 def test_inspect_counts_every_message_and_says_how_the_file_was_written(tmp_path, variant, note):
     from pipeline.inspect_bags import format_inspection, inspect
 
@@ -162,10 +168,10 @@ def test_flight_recorded_without_message_index_gives_the_same_product(small_flig
 
     sim, out = small_flight
     fl = Flight(sim)
-    mcap_bag = write_records(load_records([sim / b for b in fl.config["bags"]]), tmp_path / "mcap",
-                             "ros2-mcap")[0]
-    bag = rewrite(mcap_bag, tmp_path / "nomsgindex", compression=CT.ZSTD, index_types=NO_MESSAGE_INDEX,
-                  chunk_size=4 * 2**20)
+    mcap_bag = write_records(load_records([sim / b for b in fl.config["bags"]]), tmp_path / "mcap", "ros2-mcap")[0]
+    bag = rewrite(
+        mcap_bag, tmp_path / "nomsgindex", compression=CT.ZSTD, index_types=NO_MESSAGE_INDEX, chunk_size=4 * 2**20
+    )
     (f,) = bag.glob("*.mcap")
     assert not bags.mcap_storage(f)["message_index"]
     run_dag(fl.variant(tmp_path / "cfg", tmp_path / "out", bags=[bag]))

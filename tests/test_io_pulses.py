@@ -93,6 +93,7 @@ def test_missing_file(tmp_path):
 
 def test_large_file_fast(tmp_path):
     import time
+
     n = 1_000_000
     t = 300000.0 + np.arange(n) * 2e-4
     p = tmp_path / "big.csv"
@@ -106,8 +107,7 @@ def test_large_file_fast(tmp_path):
 
 @settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(
-    st.lists(st.floats(min_value=-1e6, max_value=2e6, allow_nan=False), min_size=1,
-             max_size=40, unique=True),
+    st.lists(st.floats(min_value=-1e6, max_value=2e6, allow_nan=False), min_size=1, max_size=40, unique=True),
     st.integers(min_value=0, max_value=10**6),
 )
 def test_property_round_trip(tmp_path, times, i0):

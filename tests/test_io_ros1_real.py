@@ -37,8 +37,7 @@ def _have_rosbag() -> bool:
 if not _have_rosbag():
     if os.environ.get("CI"):
         raise RuntimeError("CI: python3-rosbag is missing (.ci/run installs it with apt-get)")
-    pytest.skip("the real ROS 1 library (apt-get install python3-rosbag) is not installed",
-                allow_module_level=True)
+    pytest.skip("the real ROS 1 library (apt-get install python3-rosbag) is not installed", allow_module_level=True)
 
 REWRITE = textwrap.dedent("""
     import sys, rosbag
@@ -70,17 +69,22 @@ def original(tmp_path_factory):
 def _messages(paths, topics, lo=None, hi=None, ours=True):
     with bags.open_bags(paths) as reader:
         conns = [c for c in reader.connections if c.topic in topics]
-        src = bags.read_messages(reader, conns, lo, hi) if ours else \
-            reader.messages(connections=conns, start=lo, stop=hi)
+        src = (
+            bags.read_messages(reader, conns, lo, hi) if ours else reader.messages(connections=conns, start=lo, stop=hi)
+        )
         return [(c.topic, t, bytes(raw)) for c, t, raw in src]
 
 
-@pytest.mark.parametrize("compression,threshold", [("none", 768 * 1024), ("none", 4096), ("bz2", 4096),
-                                                   ("lz4", 4096), ("bz2", 768 * 1024)])
+@pytest.mark.parametrize(
+    "compression,threshold", [("none", 768 * 1024), ("none", 4096), ("bz2", 4096), ("lz4", 4096), ("bz2", 768 * 1024)]
+)
 def test_bags_of_the_real_ros1_library_read_as_the_original(original, tmp_path, compression, threshold):
     dst = tmp_path / f"{compression}.bag"
-    subprocess.run([SYSTEM_PY, "-c", REWRITE, str(original), str(dst), compression, str(threshold)],
-                   check=True, capture_output=True)
+    subprocess.run(
+        [SYSTEM_PY, "-c", REWRITE, str(original), str(dst), compression, str(threshold)],
+        check=True,
+        capture_output=True,
+    )
     ref = _messages([original], ("/c", "/r"), ours=False)
     assert len(ref) == 2 * len(ORDER)
     assert _messages([dst], ("/c", "/r")) == ref
@@ -119,8 +123,11 @@ def test_flight_compressed_by_the_real_ros1_library_gives_the_same_product(small
     for k, rr in enumerate((recs[:half], recs[half:])):
         plain = write_records(rr, tmp_path / f"plain{k}.bag", "ros1")[0]
         dst = tmp_path / f"part{k}.bag"
-        subprocess.run([SYSTEM_PY, "-c", REWRITE, str(plain), str(dst), compression, str(768 * 1024)],
-                       check=True, capture_output=True)
+        subprocess.run(
+            [SYSTEM_PY, "-c", REWRITE, str(plain), str(dst), compression, str(768 * 1024)],
+            check=True,
+            capture_output=True,
+        )
         plain.unlink()
         parts.append(dst)
     assert bags.compressed_ros1_parts(parts) == [0, 1]

@@ -46,7 +46,7 @@ def test_raw_layout_and_unused_fields_ignored(tmp_path):
     rec = np.zeros((3, 17), "<f8")
     rec[:, 0] = [1.0, 2.0, 3.0]
     rec[:, 1] = 0.5
-    rec[:, 9] = 1.0   # platform heading
+    rec[:, 9] = 1.0  # platform heading
     rec[:, 10] = 0.25  # wander
     rec[:, [4, 5, 6, 11, 12, 13, 14, 15, 16]] = np.nan  # must not be used
     p = tmp_path / "raw.out"
@@ -92,8 +92,7 @@ def test_R_ned_body_matches_explicit_matrices():
 
 def test_R_ned_body_physical_meaning():
     # Heading 90 deg (east): body x (forward) points east in NED.
-    np.testing.assert_allclose(sb.R_ned_body(0, 0, np.pi / 2).apply([1, 0, 0]), [0, 1, 0],
-                               atol=1e-12)
+    np.testing.assert_allclose(sb.R_ned_body(0, 0, np.pi / 2).apply([1, 0, 0]), [0, 1, 0], atol=1e-12)
     # Pitch up: forward axis gets a negative down component.
     assert sb.R_ned_body(0, 0.1, 0).apply([1, 0, 0])[2] < 0
     # Roll right wing down: right wing gets a positive down component.

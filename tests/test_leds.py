@@ -29,8 +29,7 @@ def _monte_carlo(method, n=300, seed=7, **render_kw):
         sp = detect_spots(img, method=method)
         assert len(sp) == 1
         err[i] = sp.uv_px[0] - truth
-    crb = centroid_crb_px(kw["psf_sigma_px"], kw["flux_e"], kw["background_e"],
-                          kw["read_noise_e"], kw["gain_e_per_dn"])
+    crb = centroid_crb_px(kw["psf_sigma_px"], kw["flux_e"], kw["background_e"], kw["read_noise_e"], kw["gain_e_per_dn"])
     return err, crb
 
 
@@ -49,8 +48,7 @@ def test_precision_within_1p5_crb_mono8(method):
 
 
 def test_precision_mono16():
-    err, crb = _monte_carlo("windowed_centroid", n=250, seed=8, bit_depth=16,
-                            gain_e_per_dn=0.25, flux_e=2e4)
+    err, crb = _monte_carlo("windowed_centroid", n=250, seed=8, bit_depth=16, gain_e_per_dn=0.25, flux_e=2e4)
     _check_precision(err, crb)
 
 
@@ -65,13 +63,14 @@ def _full_frame(seed=21):
     rng = np.random.default_rng(seed)
     leds = np.array([[400.0, 600.0], [800.0, 600.0], [1200.0, 600.0]])
     leds += rng.uniform(-0.5, 0.5, leds.shape)
-    glints = np.array([[150.0, 150.0], [1450.0, 200.0], [300.0, 1000.0], [1000.0, 950.0],
-                       [700.0, 300.0]]) + rng.uniform(-0.5, 0.5, (5, 2))
+    glints = np.array(
+        [[150.0, 150.0], [1450.0, 200.0], [300.0, 1000.0], [1000.0, 950.0], [700.0, 300.0]]
+    ) + rng.uniform(-0.5, 0.5, (5, 2))
     g_sigma, g_flux = 3.5, 20000.0
-    img = render_spots(leds, (1200, 1600), rng=rng, glints_uv_px=glints,
-                       glint_flux_e=g_flux, glint_sigma_px=g_sigma)
-    crb_glint = centroid_crb_px(g_sigma, g_flux, PAPER_LIKE["background_e"],
-                                PAPER_LIKE["read_noise_e"], PAPER_LIKE["gain_e_per_dn"])
+    img = render_spots(leds, (1200, 1600), rng=rng, glints_uv_px=glints, glint_flux_e=g_flux, glint_sigma_px=g_sigma)
+    crb_glint = centroid_crb_px(
+        g_sigma, g_flux, PAPER_LIKE["background_e"], PAPER_LIKE["read_noise_e"], PAPER_LIKE["gain_e_per_dn"]
+    )
     return img, leds, glints, crb_glint
 
 
@@ -126,10 +125,9 @@ def test_batch_of_frames_equals_one_call_per_frame(method):
     for k in range(6):
         img, leds, _, _ = _full_frame(seed=40 + k)
         if k == 3:
-            img[int(leds[1, 1]) - 8:int(leds[1, 1]) + 9, int(leds[1, 0]) - 8:int(leds[1, 0]) + 9] = 40
+            img[int(leds[1, 1]) - 8 : int(leds[1, 1]) + 9, int(leds[1, 0]) - 8 : int(leds[1, 0]) + 9] = 40
         if k == 5:  # larger spots: a larger centring window in this frame only
-            img = render_spots(leds, (1200, 1600), rng=np.random.default_rng(9),
-                               **{**PAPER_LIKE, "psf_sigma_px": 2.6})
+            img = render_spots(leds, (1200, 1600), rng=np.random.default_rng(9), **{**PAPER_LIKE, "psf_sigma_px": 2.6})
         frames.append(img)
         preds = leds if preds is None else preds
     pred = np.vstack([preds, [[3.0, 4.0]], [[np.nan, 2.0]], [[-100.0, 5.0]]])
@@ -139,8 +137,9 @@ def test_batch_of_frames_equals_one_call_per_frame(method):
     assert len(batch) == len(frames) * K
     for b, sp in enumerate(one):
         for name in _FIELDS:
-            np.testing.assert_array_equal(getattr(batch, name)[b * K:(b + 1) * K], getattr(sp, name),
-                                          err_msg=f"frame {b} field {name}")
+            np.testing.assert_array_equal(
+                getattr(batch, name)[b * K : (b + 1) * K], getattr(sp, name), err_msg=f"frame {b} field {name}"
+            )
     assert not batch.valid[3 * K + 1]  # the erased spot
     assert batch.size_px[5 * K] > 1.4 * batch.size_px[0]
     assert len(detect_in_windows_batch([], pred, 10)) == 0
@@ -161,8 +160,7 @@ def test_saturated_spot_flagged_and_still_centred():
         # flat top: no CRB applies; the wings still fix the centre to a few hundredths
         assert np.all(np.abs(sp.uv_px[i_sat] - uv[0]) < 0.1)
     # 12-bit data in uint16: saturation level given explicitly
-    img16 = render_spots(uv[:1], (100, 128), bit_depth=16, gain_e_per_dn=1.0, flux_e=1e5,
-                         rng=rng)
+    img16 = render_spots(uv[:1], (100, 128), bit_depth=16, gain_e_per_dn=1.0, flux_e=1e5, rng=rng)
     img16 = np.minimum(img16, 4095).astype(np.uint16)
     assert detect_spots(img16, saturation_dn=4095).saturated.all()
     assert not detect_spots(img16).saturated.any()
@@ -202,12 +200,14 @@ def test_no_false_detections_in_pure_noise():
 
 
 @settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-@given(st.sampled_from([np.uint8, np.uint16]).flatmap(
-    lambda dt: arrays(dt, st.tuples(st.integers(1, 40), st.integers(1, 40)))),
-       st.sampled_from(METHODS),
-       st.lists(st.tuples(st.floats(-20, 60) | st.just(float("nan")), st.floats(-20, 60)),
-                min_size=1, max_size=4),
-       st.integers(2, 9))
+@given(
+    st.sampled_from([np.uint8, np.uint16]).flatmap(
+        lambda dt: arrays(dt, st.tuples(st.integers(1, 40), st.integers(1, 40)))
+    ),
+    st.sampled_from(METHODS),
+    st.lists(st.tuples(st.floats(-20, 60) | st.just(float("nan")), st.floats(-20, 60)), min_size=1, max_size=4),
+    st.integers(2, 9),
+)
 def test_never_crashes_on_random_images(img, method, centres, half):
     sp = detect_spots(img, method=method)
     assert isinstance(sp, Spots) and len(sp) <= 16

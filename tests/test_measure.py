@@ -9,9 +9,18 @@ from scipy.spatial.transform import Rotation
 
 from pipeline.io.bags import REORDER_BUFFER, iter_images
 from pipeline.io.h5 import read_h5
-from pipeline.measure import (FrameTable, detect_frames, frame_ranges, gps_times, measure_frames,
-                              nominal_arrays, nominal_from_arrays, range_at, solve_segments,
-                              track_segments)
+from pipeline.measure import (
+    FrameTable,
+    detect_frames,
+    frame_ranges,
+    gps_times,
+    measure_frames,
+    nominal_arrays,
+    nominal_from_arrays,
+    range_at,
+    solve_segments,
+    track_segments,
+)
 from pipeline.timebase import unix_ns_to_gps_s
 from pipeline.workflow import context
 
@@ -79,8 +88,9 @@ def test_dag_bench_and_study_paths_give_identical_frame_tables(small):
     assert len(dag) > 100
     ranges = read_h5(out / f"work/{side}/ranges.h5")
     nominal = load_nominal(out / f"work/{side}/nominal.h5")
-    step = FrameTable.concat(measure_chunk(ctx, side, k, ranges, nominal, REORDER_BUFFER)[0]
-                             for k in range(len(ctx.chunks)))
+    step = FrameTable.concat(
+        measure_chunk(ctx, side, k, ranges, nominal, REORDER_BUFFER)[0] for k in range(len(ctx.chunks))
+    )
     _same_tables(step, dag)
     # the benchmark: ranges decoded from the recording by the engine (as decode_ranges does)
     b_cal, b_ranges, kw = suite._engine_inputs(ctx.config_path, side, out)
@@ -92,7 +102,11 @@ def test_dag_bench_and_study_paths_give_identical_frame_tables(small):
     _same_tables(bench, dag)
     # the paper study's call of the engine (its time base and segment length are the flight's)
     assert (paper.GPS_WEEK, paper.LEAP_SECONDS, paper.RESET_NS, paper.RANGE_MAX_GAP_S) == (
-        fl.gps_week, fl.leap_seconds, int(round(fl.processing.track_reset_s * 1e9)), fl.processing.range_max_gap_s)
+        fl.gps_week,
+        fl.leap_seconds,
+        int(round(fl.processing.track_reset_s * 1e9)),
+        fl.processing.range_max_gap_s,
+    )
     _same_tables(paper.measure_run(iter(frames), cal, ranges, nominal), dag)
 
 
@@ -105,10 +119,16 @@ def test_engine_against_truth(small):
     from pipeline.workflow.steps.measure_frames import load_nominal
 
     ranges = read_h5(out / f"work/{side}/ranges.h5")
-    tab = measure_frames(iter_images(ctx.read_bags, fl.topics[side].image), cal, ranges, gps_week=fl.gps_week,
-                         leap_seconds=fl.leap_seconds, reset_ns=1_000_000_000,
-                         range_max_gap_s=fl.processing.range_max_gap_s,
-                         nominal=load_nominal(out / f"work/{side}/nominal.h5"))
+    tab = measure_frames(
+        iter_images(ctx.read_bags, fl.topics[side].image),
+        cal,
+        ranges,
+        gps_week=fl.gps_week,
+        leap_seconds=fl.leap_seconds,
+        reset_ns=1_000_000_000,
+        range_max_gap_s=fl.processing.range_max_gap_s,
+        nominal=load_nominal(out / f"work/{side}/nominal.h5"),
+    )
     truth = read_h5(sim / "truth.h5")
     tt = truth[f"/frames/{side}/t_gps_s"]
     k = np.searchsorted(tt, tab.t_gps_s)
@@ -119,11 +139,17 @@ def test_engine_against_truth(small):
     assert ok.mean() > 0.99
     e = tab.t_cam_tgt[ok] - truth[f"/frames/{side}/t_cam_tgt"][k[ok]]
     z = e / np.sqrt(np.diagonal(tab.cov_cam_tgt[ok], axis1=1, axis2=2)[:, :3])
-    assert np.all((np.sqrt(np.mean(z ** 2, axis=0)) > 0.7) & (np.sqrt(np.mean(z ** 2, axis=0)) < 1.4))
+    assert np.all((np.sqrt(np.mean(z**2, axis=0)) > 0.7) & (np.sqrt(np.mean(z**2, axis=0)) < 1.4))
     n_seg = len(np.unique(tab.stamp_ns // 1_000_000_000))
     assert int(tab.full_search.sum()) == n_seg
     # the range at each frame is the engine's interpolation of the readings at the frame times
-    _, r, rs = frame_ranges(tab.stamp_ns, cal, ranges, gps_week=fl.gps_week, leap_seconds=fl.leap_seconds,
-                            max_gap_s=fl.processing.range_max_gap_s)
+    _, r, rs = frame_ranges(
+        tab.stamp_ns,
+        cal,
+        ranges,
+        gps_week=fl.gps_week,
+        leap_seconds=fl.leap_seconds,
+        max_gap_s=fl.processing.range_max_gap_s,
+    )
     np.testing.assert_array_equal(r, tab.range_m)
     np.testing.assert_array_equal(rs, tab.range_sigma_m)

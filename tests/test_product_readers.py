@@ -8,7 +8,6 @@ import datetime as dt
 import re
 import sys
 import types
-from pathlib import Path
 
 import h5py
 import numpy as np
@@ -51,6 +50,7 @@ def true_utc_ns(t_gps_s, gps_week, leap_seconds):
 
 # ----------------------------------------------------------------------------- ISCE3's loaders
 
+
 def test_isce3_loaders_accept_the_trajectories(products):
     sim, out = products
     with h5py.File(out / "trajectories.h5", "r") as f:
@@ -80,6 +80,7 @@ def test_isce3_loaders_accept_the_trajectories(products):
 
 def test_isce3_loader_checks_fail_on_bad_groups(tmp_path):
     """The re-implementation rejects what ISCE3 rejects (else the test above proves nothing)."""
+
     def group(**over):
         p = tmp_path / f"g{len(list(tmp_path.iterdir()))}.h5"
         t = over.pop("time", 100.0 + 0.005 * np.arange(10))
@@ -151,6 +152,7 @@ def test_hermite_of_the_orbits_matches_every_valid_pulse(products):
 
 # ----------------------------------------------------------------------------- xarray, CF times
 
+
 def _all_vars(xr, path, groups):
     for g in groups:
         ds = xr.open_dataset(path, engine="h5netcdf", group=g)
@@ -203,6 +205,7 @@ def test_xarray_decodes_true_utc_and_nothing_wrong(products):
 
 
 # ----------------------------------------------------------------------------- docs snippets
+
 
 def _snippets():
     text = (REPO / "docs" / "products.md").read_text()

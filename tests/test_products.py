@@ -29,15 +29,30 @@ def _track(rng, y, t0=100.0, n=400, rate=100.0, gap=None):
 
 def _pos(t0=99.0, n=1200, rate=200.0):
     t = t0 + np.arange(n) / rate
-    return Sbet(t_gps_s=t, lat_rad=np.deg2rad(34.0) + 1e-6 * (t - t0), lon_rad=np.deg2rad(108.9) + 2e-6 * (t - t0),
-                alt_m=3000.0 + 0.1 * np.sin(t), roll_rad=0.02 * np.sin(0.7 * t), pitch_rad=0.03 + 0.01 * np.cos(t),
-                heading_rad=np.deg2rad(75.0) + 0.01 * t, **_sbet_extra(t))
+    return Sbet(
+        t_gps_s=t,
+        lat_rad=np.deg2rad(34.0) + 1e-6 * (t - t0),
+        lon_rad=np.deg2rad(108.9) + 2e-6 * (t - t0),
+        alt_m=3000.0 + 0.1 * np.sin(t),
+        roll_rad=0.02 * np.sin(0.7 * t),
+        pitch_rad=0.03 + 0.01 * np.cos(t),
+        heading_rad=np.deg2rad(75.0) + 0.01 * t,
+        **_sbet_extra(t),
+    )
 
 
 def _sbet_extra(t):
     import dataclasses
-    names = {f.name for f in dataclasses.fields(Sbet)} - {"t_gps_s", "lat_rad", "lon_rad", "alt_m", "roll_rad",
-                                                          "pitch_rad", "heading_rad"}
+
+    names = {f.name for f in dataclasses.fields(Sbet)} - {
+        "t_gps_s",
+        "lat_rad",
+        "lon_rad",
+        "alt_m",
+        "roll_rad",
+        "pitch_rad",
+        "heading_rad",
+    }
     return {k: np.zeros(t.size) for k in names}
 
 
@@ -82,8 +97,14 @@ def test_blocks_equal_one_call_and_the_file(tmp_path):
     attrs = root_attributes("f", 2300, {})
     ep = product_epoch(t[0], 2300, 18)
     write_baseline(tmp_path / "one.h5", one, t, np.arange(t.size), 2300, attrs, ep)
-    write_baseline_blocks(tmp_path / "blocks.h5", t.size,
-                          ((a, t[a:a + 700], np.arange(t.size)[a:a + 700], b) for a, b in blocks), 2300, attrs, ep)
+    write_baseline_blocks(
+        tmp_path / "blocks.h5",
+        t.size,
+        ((a, t[a : a + 700], np.arange(t.size)[a : a + 700], b) for a, b in blocks),
+        2300,
+        attrs,
+        ep,
+    )
     assert (tmp_path / "one.h5").read_bytes() == (tmp_path / "blocks.h5").read_bytes()
     with h5py.File(tmp_path / "blocks.h5") as f:
         np.testing.assert_array_equal(f["/baseline/length"][()], one["/baseline/length"])
@@ -96,13 +117,19 @@ def test_missing_rows_leave_no_file(tmp_path):
     t = np.linspace(100.5, 102.0, 1000)
     blocks = list(baseline_blocks(t, s1, s2, pos, RADAR, 0.05, block=300))[:-1]  # the last one lost
     with pytest.raises(ValueError, match="900 pulse rows written, expected 1000"):
-        write_baseline_blocks(tmp_path / "b.h5", t.size,
-                              ((a, t[a:a + 300], np.arange(a, a + 300), b) for a, b in blocks), 2300,
-                              root_attributes("f", 2300, {}), product_epoch(t[0], 2300, 18))
+        write_baseline_blocks(
+            tmp_path / "b.h5",
+            t.size,
+            ((a, t[a : a + 300], np.arange(a, a + 300), b) for a, b in blocks),
+            2300,
+            root_attributes("f", 2300, {}),
+            product_epoch(t[0], 2300, 18),
+        )
     assert list(tmp_path.iterdir()) == []
 
 
 # ----------------------------------------------------------------------------- product version 1.1: time
+
 
 def test_pos_grid_of_a_4_hour_200_hz_sbet_is_exact():
     """4 h at 200 Hz (2 880 001 records, times as an SBET stores them: the doubles nearest the
@@ -209,8 +236,15 @@ def test_orbit_coverage_is_where_isce3_hermite_is_finite():
     time = 36000.0 + 0.005 * np.arange(n)
     valid = rng.random(n) > 0.1
     valid[[0, -1]] = True
-    o = isce3.Orbit(None, time[0], time[1] - time[0], np.where(valid[:, None], 1.0, np.nan) * np.ones((n, 3)),
-                    np.zeros((n, 3)), "Hermite", "Custom")
+    o = isce3.Orbit(
+        None,
+        time[0],
+        time[1] - time[0],
+        np.where(valid[:, None], 1.0, np.nan) * np.ones((n, 3)),
+        np.zeros((n, 3)),
+        "Hermite",
+        "Custom",
+    )
     tq = np.r_[time, time[0] + rng.random(5000) * 0.005 * (n - 1), time[0] - 1e-3, time[-1] + 1e-3]
     cov = OrbitCoverage(time, valid, 1000)(tq + 1000)
     p, _ = o.interpolate(tq, border="fillnan")
@@ -239,8 +273,7 @@ def test_a_flight_across_utc_midnight_keeps_the_epoch_of_its_first_row(tmp_path)
         o = isce3.Orbit.load_from_h5(f["antenna1/orbit"])
         assert o.reference_epoch.isoformat() == "2024-05-31T00:00:00"
     b = xr.open_dataset(tmp_path / "baseline.h5", engine="h5netcdf", group="baseline")
-    unix_ns = (np.rint(t * 1e9).astype(np.int64)
-               + (GPS_EPOCH_UNIX_S + SECONDS_PER_WEEK * 2316 - 18) * 1_000_000_000)
+    unix_ns = np.rint(t * 1e9).astype(np.int64) + (GPS_EPOCH_UNIX_S + SECONDS_PER_WEEK * 2316 - 18) * 1_000_000_000
     err = np.abs(b["time_utc"].values.astype("datetime64[ns]").astype(np.int64) - unix_ns)
     assert err.max() <= 1000
     assert str(b["time_utc"].values[0])[:10] == "2024-05-31" and str(b["time_utc"].values[-1])[:10] == "2024-06-01"
@@ -254,11 +287,15 @@ def test_a_flight_across_a_leap_second_is_refused():
     from pipeline.products import check_time_base
 
     def plan(leap, from_table):
-        return SimpleNamespace(gps_week=1929, leap_seconds=leap, sbet="raw/sbet.out",
-                               leap_seconds_from_table=from_table)
+        return SimpleNamespace(
+            gps_week=1929, leap_seconds=leap, sbet="raw/sbet.out", leap_seconds_from_table=from_table
+        )
 
     t = 604770.0 + 0.005 * np.arange(20000)  # 100 s across the step
-    with pytest.raises(InputError, match=r"raw/sbet.out: time = .*crosses the leap second before "
-                                         r"2017-01-01T00:00:00 UTC \(GPS-UTC 17 -> 18 s\)"):
+    with pytest.raises(
+        InputError,
+        match=r"raw/sbet.out: time = .*crosses the leap second before "
+        r"2017-01-01T00:00:00 UTC \(GPS-UTC 17 -> 18 s\)",
+    ):
         check_time_base(plan(17, True), t, t[100:-100])
     assert check_time_base(plan(17, True), t[:8000], t[:5000]).n == 8000  # ends at 604810 s: before it

@@ -46,14 +46,13 @@ def test_background_level_noise_and_flux():
     assert img.dtype == np.uint8 and img.shape == (200, 300)
     bgpix = img[:, 150:].astype(float)
     bg_dn = PAPER_LIKE["background_e"] / g
-    std_dn = math.sqrt(PAPER_LIKE["background_e"] + PAPER_LIKE["read_noise_e"] ** 2
-                       + g * g / 12) / g
+    std_dn = math.sqrt(PAPER_LIKE["background_e"] + PAPER_LIKE["read_noise_e"] ** 2 + g * g / 12) / g
     n = bgpix.size
     assert bgpix.mean() == pytest.approx(bg_dn, abs=5 * std_dn / math.sqrt(n))
     assert bgpix.std() == pytest.approx(std_dn, rel=5 / math.sqrt(2 * n) + 0.005)
-    win = img[80 - 12:80 + 13, 100 - 12:100 + 13].astype(float)
+    win = img[80 - 12 : 80 + 13, 100 - 12 : 100 + 13].astype(float)
     flux_dn = win.sum() - bg_dn * win.size
-    flux_sd = math.sqrt(PAPER_LIKE["flux_e"] / g ** 2 + win.size * std_dn ** 2)
+    flux_sd = math.sqrt(PAPER_LIKE["flux_e"] / g**2 + win.size * std_dn**2)
     assert flux_dn == pytest.approx(PAPER_LIKE["flux_e"] / g, abs=5 * flux_sd)
     assert 150 < img.max() < 220  # paper-like: peak ~180 DN, below saturation
 
@@ -65,19 +64,23 @@ def test_reproducible_bit_depth_saturation_and_glints():
     assert np.array_equal(a, b)
     sat = render_spots(uv, (64, 64), flux_e=1e6, rng=np.random.default_rng(3))
     assert sat.max() == 255
-    im16 = render_spots(uv, (64, 64), bit_depth=16, gain_e_per_dn=0.25, flux_e=2e4,
-                        rng=np.random.default_rng(3))
+    im16 = render_spots(uv, (64, 64), bit_depth=16, gain_e_per_dn=0.25, flux_e=2e4, rng=np.random.default_rng(3))
     assert im16.dtype == np.uint16 and 1000 < im16.max() < 65535
-    fw = render_spots(uv, (64, 64), bit_depth=16, gain_e_per_dn=0.25, flux_e=1e6,
-                      full_well_e=8000.0, rng=np.random.default_rng(3))
+    fw = render_spots(
+        uv, (64, 64), bit_depth=16, gain_e_per_dn=0.25, flux_e=1e6, full_well_e=8000.0, rng=np.random.default_rng(3)
+    )
     assert fw.max() == 8000 / 0.25
-    gl = render_spots(np.zeros((0, 2)), (64, 64), glints_uv_px=[[20.0, 40.0]],
-                      glint_flux_e=20000.0, glint_sigma_px=4.0, rng=np.random.default_rng(3))
-    assert np.unravel_index(np.argmax(gl), gl.shape) in {(40, 20), (39, 20), (41, 20),
-                                                           (40, 19), (40, 21)}
+    gl = render_spots(
+        np.zeros((0, 2)),
+        (64, 64),
+        glints_uv_px=[[20.0, 40.0]],
+        glint_flux_e=20000.0,
+        glint_sigma_px=4.0,
+        rng=np.random.default_rng(3),
+    )
+    assert np.unravel_index(np.argmax(gl), gl.shape) in {(40, 20), (39, 20), (41, 20), (40, 19), (40, 21)}
     # spots partly or wholly outside the frame and NaN (dropout) rows do not crash
-    render_spots([[-3.0, 10.0], [np.nan, 5.0], [500.0, 500.0]], (32, 32),
-                 rng=np.random.default_rng(0))
+    render_spots([[-3.0, 10.0], [np.nan, 5.0], [500.0, 500.0]], (32, 32), rng=np.random.default_rng(0))
     with pytest.raises(TypeError):
         render_spots(uv, (64, 64), rng=3)
     with pytest.raises(ValueError):
@@ -86,6 +89,14 @@ def test_reproducible_bit_depth_saturation_and_glints():
 
 def test_overlapping_spots_add():
     uv = np.array([[30.0, 30.0], [31.0, 30.0]])
-    img = render_spots(uv, (64, 64), flux_e=4000.0, read_noise_e=0.0, background_e=0.0,
-                       gain_e_per_dn=1.0, bit_depth=16, rng=np.random.default_rng(5))
+    img = render_spots(
+        uv,
+        (64, 64),
+        flux_e=4000.0,
+        read_noise_e=0.0,
+        background_e=0.0,
+        gain_e_per_dn=1.0,
+        bit_depth=16,
+        rng=np.random.default_rng(5),
+    )
     assert img.sum() == pytest.approx(8000.0, abs=5 * math.sqrt(8000) + 20)

@@ -129,8 +129,11 @@ def test_report_reads_only_its_inputs(small_flight, report_copy, tmp_path):
     ref = _write(report_copy)
     src = tmp_path / "elsewhere"
     src.mkdir()
-    given = {"baseline": src / "product.h5", "calibration": src / "cal.yaml",
-             "frames": {s: src / f"{s}_table.h5" for s in ("ant1", "ant2")}}
+    given = {
+        "baseline": src / "product.h5",
+        "calibration": src / "cal.yaml",
+        "frames": {s: src / f"{s}_table.h5" for s in ("ant1", "ant2")},
+    }
     shutil.copy(report_copy / "baseline.h5", given["baseline"])
     shutil.copy(sim / "raw" / "calibration.yaml", given["calibration"])
     for s, p in given["frames"].items():
@@ -164,14 +167,15 @@ def test_report_of_the_demo_flight(tmp_path):
 
 # ----------------------------------------------------------------------------- bounded memory
 
+
 def _stream(m, x, bs):
     for a in range(0, x.size, bs):
-        m.add(x[a:a + bs])
+        m.add(x[a : a + bs])
     if m.needs_refine:
         m.begin_refine()
     while m.needs_refine:
         for a in range(0, x.size, bs):
-            m.refine(x[a:a + bs])
+            m.refine(x[a : a + bs])
         m.end_pass()
     return m.value()
 
@@ -184,10 +188,15 @@ def test_streamed_median_is_exact(monkeypatch):
     monkeypatch.setattr(R, "SAMPLE_CAP", 1 << 10)
     monkeypatch.setattr(R, "REFINE_CAP", 1 << 7)  # and narrow by the histogram
     rng = np.random.default_rng(3)
-    cases = [rng.normal(size=50_001), rng.integers(150, 230, 60_000).astype(float),
-             np.tile(np.sin(np.arange(80) * 2 * np.pi / 80), 1000) + 1e-9 * np.arange(80_000),
-             np.tile(rng.normal(size=900), 60), np.full(5000, 2.5),
-             np.where(rng.random(20_000) < 0.3, np.nan, rng.normal(size=20_000)), rng.normal(size=700)]
+    cases = [
+        rng.normal(size=50_001),
+        rng.integers(150, 230, 60_000).astype(float),
+        np.tile(np.sin(np.arange(80) * 2 * np.pi / 80), 1000) + 1e-9 * np.arange(80_000),
+        np.tile(rng.normal(size=900), 60),
+        np.full(5000, 2.5),
+        np.where(rng.random(20_000) < 0.3, np.nan, rng.normal(size=20_000)),
+        rng.normal(size=700),
+    ]
     for x in cases:
         ref = float(np.median(x[np.isfinite(x)]))
         assert _stream(R.Median(keep=False), x, 1000) == ref
@@ -210,8 +219,8 @@ def test_series_bins_match_brute_force(monkeypatch):
     s1, s2 = R.Series(b1), R.Series(b2)
     perm = rng.permutation(n)
     for a in range(0, n, 999):
-        s1.add(t[a:a + 999], y[a:a + 999], b1.block(t[a:a + 999]))
-        p = perm[a:a + 999]
+        s1.add(t[a : a + 999], y[a : a + 999], b1.block(t[a : a + 999]))
+        p = perm[a : a + 999]
         s2.add(t[p], y[p], b2.block(t[p]))
     tt1, yy1 = s1.xy(0.0)
     tt2, yy2 = s2.xy(0.0)
@@ -329,19 +338,26 @@ def test_compare_is_the_reports_accuracy(small_flight, report_copy, tmp_path):
 
     eL = (p["/baseline/length"] - t["/baseline/length"])[v]
     er = (p["/baseline/roll_angle"] - t["/baseline/roll_angle"])[v]
-    ref = {"pulses": v.size, "valid": int(v.sum()), "length_rms_mm": 1e3 * rms(eL),
-           "length_bias_mm": 1e3 * np.mean(eL), "roll_rms_arcsec": rms(er) / ARCSEC,
-           "roll_bias_arcsec": np.mean(er) / ARCSEC,
-           "length_error_over_sigma_rms": rms(eL / p["/baseline/length_sigma"][v]),
-           "roll_error_over_sigma_rms": rms(er / p["/baseline/roll_angle_sigma"][v]),
-           "length_sigma_median_mm": 1e3 * np.median(p["/baseline/length_sigma"][v]),
-           "roll_sigma_median_arcsec": np.median(p["/baseline/roll_angle_sigma"][v]) / ARCSEC,
-           "height_error_median_m": np.median(p["/baseline/height_error"][v])}
+    ref = {
+        "pulses": v.size,
+        "valid": int(v.sum()),
+        "length_rms_mm": 1e3 * rms(eL),
+        "length_bias_mm": 1e3 * np.mean(eL),
+        "roll_rms_arcsec": rms(er) / ARCSEC,
+        "roll_bias_arcsec": np.mean(er) / ARCSEC,
+        "length_error_over_sigma_rms": rms(eL / p["/baseline/length_sigma"][v]),
+        "roll_error_over_sigma_rms": rms(er / p["/baseline/roll_angle_sigma"][v]),
+        "length_sigma_median_mm": 1e3 * np.median(p["/baseline/length_sigma"][v]),
+        "roll_sigma_median_arcsec": np.median(p["/baseline/roll_angle_sigma"][v]) / ARCSEC,
+        "height_error_median_m": np.median(p["/baseline/height_error"][v]),
+    }
     for k in (1, 2):
         e = (p[f"/antenna{k}/position_ecef"] - t[f"/antenna{k}/position_ecef"])[v]
         ref[f"antenna{k}_ecef_rms_mm"] = 1e3 * rms(np.linalg.norm(e, axis=1))
-        dq = (Rotation.from_quat(p[f"/antenna{k}/attitude_body"][v])
-              * Rotation.from_quat(t[f"/antenna{k}/attitude_body"][v]).inv())
+        dq = (
+            Rotation.from_quat(p[f"/antenna{k}/attitude_body"][v])
+            * Rotation.from_quat(t[f"/antenna{k}/attitude_body"][v]).inv()
+        )
         ref[f"antenna{k}_attitude_rms_arcsec"] = rms(dq.magnitude()) / ARCSEC
     assert got.keys() == ref.keys()
     for k in ref:
@@ -354,11 +370,17 @@ def test_compare_is_the_reports_accuracy(small_flight, report_copy, tmp_path):
 
 # ----------------------------------------------------------------------------- range residuals
 
+
 def _range_columns(geo, sol, range_m):
     """The frames.h5 columns of solved frames that pipeline.report.ranges reads."""
-    return {"range_m": range_m, "range_sigma_m": np.full(range_m.size, geo.sigma_range_m),
-            "q_cam_tgt": sol.R_cam_tgt.as_quat(), "t_cam_tgt": sol.t_cam_tgt,
-            "cov_cam_tgt": sol.cov, "status": sol.status}
+    return {
+        "range_m": range_m,
+        "range_sigma_m": np.full(range_m.size, geo.sigma_range_m),
+        "q_cam_tgt": sol.R_cam_tgt.as_quat(),
+        "t_cam_tgt": sol.t_cam_tgt,
+        "cov_cam_tgt": sol.cov,
+        "status": sol.status,
+    }
 
 
 @pytest.mark.parametrize("lens_mm", [56.2, 12.0])  # the paper's lens; a short one (leverage ~1)
@@ -386,8 +408,18 @@ def test_range_residual_standardised_by_its_own_sigma(lens_mm):
 
     def solve(uv, r):  # the true pose as the prior: the image alone has several P3P roots
         prior = (Rotation.concatenate([geo.R_cam_tgt] * n), np.tile(geo.t_cam_tgt, (n, 1)))
-        return solve_poses(geo.camera, geo.laser, geo.reflector, geo.leds_tgt, uv, r, prior=prior,
-                           sigma_px=geo.sigma_px, sigma_range_m=geo.sigma_range_m, n_threads=1)
+        return solve_poses(
+            geo.camera,
+            geo.laser,
+            geo.reflector,
+            geo.leds_tgt,
+            uv,
+            r,
+            prior=prior,
+            sigma_px=geo.sigma_px,
+            sigma_range_m=geo.sigma_range_m,
+            n_threads=1,
+        )
 
     for k in (1.0, 0.25):  # true centroid noise / stated centroid_sigma
         uv, r = simulate(replace(geo, sigma_px=k * geo.sigma_px), n, rng)
@@ -398,8 +430,8 @@ def test_range_residual_standardised_by_its_own_sigma(lens_mm):
         h = rb.leverage
         assert np.all((h > 0) & (h < 1))
         # one degree of freedom: the squared standardised residual is the fit's chi2
-        np.testing.assert_allclose(rb.z ** 2, sol.chi2[rb.sel], rtol=1e-5, atol=1e-9)
-        zrms = float(np.sqrt(np.mean(rb.z ** 2)))
+        np.testing.assert_allclose(rb.z**2, sol.chi2[rb.sel], rtol=1e-5, atol=1e-9)
+        zrms = float(np.sqrt(np.mean(rb.z**2)))
         expect = float(np.sqrt(np.mean((1 - h) + k * k * h)))
         assert zrms == pytest.approx(expect, rel=0.06), (lens_mm, k, zrms, expect)
         if k == 1.0:
@@ -413,7 +445,7 @@ def test_range_residual_standardised_by_its_own_sigma(lens_mm):
     c["status"] = sol.status | np.uint8(PoseStatus.RANGE_OUTLIER)
     rb = range_residuals(c, sol.valid, cal)
     assert not rb.used.any() and rb.sel.sum() > 0.99 * n
-    assert float(np.sqrt(np.mean(rb.z ** 2))) == pytest.approx(1.0, abs=0.06)
+    assert float(np.sqrt(np.mean(rb.z**2))) == pytest.approx(1.0, abs=0.06)
 
 
 def test_range_residual_squared_is_the_chi2_on_the_small_flight(small_flight, report_copy):
@@ -455,13 +487,30 @@ def test_snakemake_report_has_one_caption_per_figure(small_flight, tmp_path):
     sim, _ = small_flight
     out = tmp_path / "smk_report.html"
     exe = Path(sys.executable).with_name("snakemake")
-    proc = subprocess.run([str(exe), "--snakefile", str(REPO / "Snakefile"), "--directory", str(REPO),
-                           "--configfile", str(sim / "flight.yaml"), "--report", str(out)],
-                          cwd=REPO, capture_output=True, text=True)
+    proc = subprocess.run(
+        [
+            str(exe),
+            "--snakefile",
+            str(REPO / "Snakefile"),
+            "--directory",
+            str(REPO),
+            "--configfile",
+            str(sim / "flight.yaml"),
+            "--report",
+            str(out),
+        ],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+    )
     assert proc.returncode == 0, proc.stderr[-4000:]
     page = out.read_text(encoding="utf-8")
-    found = {m.group(1): json.loads(f'"{m.group(2)}"') for m in re.finditer(
-        r'"filename": "(\w+\.png)", "labels": [^,]*, "size": "[^"]*", "caption": "((?:[^"\\]|\\.)*)"', page)}
+    found = {
+        m.group(1): json.loads(f'"{m.group(2)}"')
+        for m in re.finditer(
+            r'"filename": "(\w+\.png)", "labels": [^,]*, "size": "[^"]*", "caption": "((?:[^"\\]|\\.)*)"', page
+        )
+    }
     assert set(FIGURES) <= found.keys(), sorted(found)
     for name in FIGURES:
         title, text = FIGURE_TEXT[name]

@@ -20,8 +20,17 @@ def _truth(n, seed, jitter=0.02):
 
 
 def _solve(geo, uv, r, **kw):
-    return solve_poses(geo.camera, geo.laser, geo.reflector, geo.leds_tgt, uv, r,
-                       sigma_px=geo.sigma_px, sigma_range_m=geo.sigma_range_m, **kw)
+    return solve_poses(
+        geo.camera,
+        geo.laser,
+        geo.reflector,
+        geo.leds_tgt,
+        uv,
+        r,
+        sigma_px=geo.sigma_px,
+        sigma_range_m=geo.sigma_range_m,
+        **kw,
+    )
 
 
 def _exact(geo, R, t):
@@ -35,8 +44,14 @@ def test_internal_model_matches_camera_module():
     R, t = _truth(50, 0, 0.2)
     uv, Ju = project_leds(geo.camera, R, t, geo.leds_tgt)
     r, Jr = laser_range(geo.laser, geo.reflector, R, t)
-    h, J = _model_soa(geo.camera, geo.laser, geo.reflector, geo.leds_tgt,
-                      np.ascontiguousarray(np.moveaxis(R.as_matrix(), 0, -1)), np.ascontiguousarray(t.T))
+    h, J = _model_soa(
+        geo.camera,
+        geo.laser,
+        geo.reflector,
+        geo.leds_tgt,
+        np.ascontiguousarray(np.moveaxis(R.as_matrix(), 0, -1)),
+        np.ascontiguousarray(t.T),
+    )
     np.testing.assert_allclose(h[:6].T, uv.reshape(-1, 6), atol=1e-9)
     np.testing.assert_allclose(h[6], r, atol=1e-12)
     np.testing.assert_allclose(np.moveaxis(J, -1, 0)[:, :6], Ju.reshape(-1, 6, 6), rtol=1e-9, atol=1e-6)
@@ -77,9 +92,12 @@ def test_errors_consistent_with_covariance_and_crb(with_prior):
     # chi2(1): mean of 200 has sd 0.1
     assert abs(s.chi2.mean() - 1.0) < 0.4
     # the solver's covariance is the CRB at the solution
-    crb = crb_covariance(GEO.camera, GEO.laser, GEO.reflector, GEO.leds_tgt, R, t,
-                         sigma_px=GEO.sigma_px, sigma_range_m=GEO.sigma_range_m)
-    np.testing.assert_allclose(np.diagonal(s.cov, axis1=1, axis2=2), np.diagonal(crb, axis1=1, axis2=2), rtol=2e-2)  # cov at the estimate, CRB at the truth
+    crb = crb_covariance(
+        GEO.camera, GEO.laser, GEO.reflector, GEO.leds_tgt, R, t, sigma_px=GEO.sigma_px, sigma_range_m=GEO.sigma_range_m
+    )
+    np.testing.assert_allclose(
+        np.diagonal(s.cov, axis1=1, axis2=2), np.diagonal(crb, axis1=1, axis2=2), rtol=2e-2
+    )  # cov at the estimate, CRB at the truth
 
 
 def test_missing_led_gives_too_few_leds_and_nan():
@@ -164,8 +182,9 @@ def test_wrong_root_with_identical_range_is_flagged_and_prior_resolves_it():
     geo0 = GEO
     laser, (Rw, tw) = _laser_for_range_gap(geo0, 0.0)
     geo = default_geometry()
-    geo = type(geo)(geo.camera, laser, geo.reflector, geo.leds_tgt, geo.R_cam_tgt, geo.t_cam_tgt,
-                    geo.sigma_px, geo.sigma_range_m)
+    geo = type(geo)(
+        geo.camera, laser, geo.reflector, geo.leds_tgt, geo.R_cam_tgt, geo.t_cam_tgt, geo.sigma_px, geo.sigma_range_m
+    )
     r_true = laser_range(laser, geo.reflector, geo.R_cam_tgt, geo.t_cam_tgt[None])[0]
     r_wrong = laser_range(laser, geo.reflector, Rw, tw[None])[0]
     assert abs(r_true - r_wrong)[0] < 1e-9
@@ -189,10 +208,12 @@ def test_wrong_root_with_identical_range_is_flagged_and_prior_resolves_it():
 def _laser_for_range_difference(geo, dr_m):
     """:func:`_laser_for_range_gap` with the gap chosen so that the two roots' predicted ranges
     differ by ``dr_m`` (the range difference is linear in the gap: two evaluations)."""
+
     def dr(gap):
         laser, (Rw, tw) = _laser_for_range_gap(geo, gap)
         r_true = laser_range(laser, geo.reflector, geo.R_cam_tgt, geo.t_cam_tgt[None])[0][0]
         return abs(r_true - laser_range(laser, geo.reflector, Rw, tw[None])[0][0])
+
     g1 = 1e-3
     return _laser_for_range_gap(geo, g1 * dr_m / dr(g1))
 
@@ -206,8 +227,9 @@ def test_wrong_root_with_range_mm_off(dr_m):
     (and the chosen root may be wrong there); 5.4 mm is never confused. A prior always resolves it.
     """
     laser, (Rw, tw) = _laser_for_range_difference(GEO, dr_m)
-    geo = type(GEO)(GEO.camera, laser, GEO.reflector, GEO.leds_tgt, GEO.R_cam_tgt, GEO.t_cam_tgt,
-                    GEO.sigma_px, GEO.sigma_range_m)
+    geo = type(GEO)(
+        GEO.camera, laser, GEO.reflector, GEO.leds_tgt, GEO.R_cam_tgt, GEO.t_cam_tgt, GEO.sigma_px, GEO.sigma_range_m
+    )
     r_true = laser_range(laser, geo.reflector, geo.R_cam_tgt, geo.t_cam_tgt[None])[0][0]
     r_wrong = laser_range(laser, geo.reflector, Rw, tw[None])[0][0]
     assert abs(r_true - r_wrong) == pytest.approx(dr_m, rel=0.02)  # "within a few millimetres"

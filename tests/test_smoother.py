@@ -22,10 +22,16 @@ from pipeline.flags import Flag
 from pipeline.products import SigmaPolicy, baseline_at
 from pipeline.studies import smoother as st
 
-FAST = {"ant1": [{"freq_hz": 11.3, "amp_m": 0.0008, "amp_rad": 0.00016},
-                 {"freq_hz": 12.8, "amp_m": 0.0005, "amp_rad": 0.0001}],
-        "ant2": [{"freq_hz": 11.7, "amp_m": 0.0007, "amp_rad": 0.00014},
-                 {"freq_hz": 13.0, "amp_m": 0.0006, "amp_rad": 0.00012}]}
+FAST = {
+    "ant1": [
+        {"freq_hz": 11.3, "amp_m": 0.0008, "amp_rad": 0.00016},
+        {"freq_hz": 12.8, "amp_m": 0.0005, "amp_rad": 0.0001},
+    ],
+    "ant2": [
+        {"freq_hz": 11.7, "amp_m": 0.0007, "amp_rad": 0.00014},
+        {"freq_hz": 13.0, "amp_m": 0.0006, "amp_rad": 0.00012},
+    ],
+}
 
 
 def scenario(**over):
@@ -51,20 +57,22 @@ def occluded():
 
 def test_transition_is_the_resonators_exact_discretisation():
     f, z, var, dt = 7.3, 0.03, 2.5, 0.013
-    Phi, Q = sm.transition(np.array([dt]), np.array([1.0]), np.array([0.5]), np.array([f]), np.array([[z]]),
-                           np.array([[var]]))
+    Phi, Q = sm.transition(
+        np.array([dt]), np.array([1.0]), np.array([0.5]), np.array([f]), np.array([[z]]), np.array([[var]])
+    )
     w = 2 * np.pi * f
-    F = np.array([[0, w], [-w, -2 * z * w]])      # states (q, q'/w)
-    qc = 4 * z * w * var                          # white noise giving the stationary variance var
+    F = np.array([[0, w], [-w, -2 * z * w]])  # states (q, q'/w)
+    qc = 4 * z * w * var  # white noise giving the stationary variance var
     A = np.block([[-F, np.array([[0, 0], [0, qc]])], [np.zeros((2, 2)), F.T]]) * dt
-    E = expm(A)                                   # Van Loan
+    E = expm(A)  # Van Loan
     Phi_ref = E[2:, 2:].T
     np.testing.assert_allclose(Phi[0, 0, 2:, 2:], Phi_ref, atol=1e-14)
     np.testing.assert_allclose(Q[0, 0, 2:, 2:], Phi_ref @ E[:2, 2:], rtol=1e-10)
     np.testing.assert_allclose(Q[0, 0, 0, 0], 1 - np.exp(-2 * dt / 0.5), rtol=1e-12)
     # a nearly undamped mode keeps its digits (no 1 - (1 - eps) cancellation)
-    _, Q = sm.transition(np.array([1e-3]), np.array([1.0]), np.array([1.0]), np.array([5.0]),
-                         np.array([[1e-9]]), np.array([[1e6]]))
+    _, Q = sm.transition(
+        np.array([1e-3]), np.array([1.0]), np.array([1.0]), np.array([5.0]), np.array([[1e-9]]), np.array([[1e6]])
+    )
     np.testing.assert_allclose(Q[0, 0, 3, 3], 1e6 * 4e-9 * 2 * np.pi * 5.0 * 1e-3, rtol=1e-3)
 
 
@@ -101,7 +109,7 @@ def test_smoother_beats_per_frame_and_its_sigmas_hold_on_a_30hz_flight(fast30):
     for k in ("length_err_over_sigma", "roll_err_over_sigma"):
         assert 0.55 < sm_[k] < 1.6, (k, sm_[k])
     assert sm_["valid_pct"] >= pf["valid_pct"] - 0.01
-    assert len(sm_["modes"]["ant1"]) == 5 and len(sm_["modes"]["ant2"]) == 5   # all modes found
+    assert len(sm_["modes"]["ant1"]) == 5 and len(sm_["modes"]["ant2"]) == 5  # all modes found
 
 
 def test_gaps_are_bridged_with_honest_sigmas_and_flagged(occluded):
@@ -124,8 +132,7 @@ def test_gaps_are_bridged_with_honest_sigmas_and_flagged(occluded):
     assert bridged[in_gap].all() and not bridged[(fl_occ.t_pulse < a - 0.05) | (fl_occ.t_pulse > b + 0.05)].any()
     assert out["/quality/valid"][in_gap].all()
     # a sigma policy tighter than the estimate's sigmas invalidates the pulses, side named
-    tight = baseline_at(fl_occ.t_pulse, s1, s2, fl_occ.pos, radar, st.MAX_GAP_S,
-                        sigma_policy=SigmaPolicy(1e-7, 1.0))
+    tight = baseline_at(fl_occ.t_pulse, s1, s2, fl_occ.pos, radar, st.MAX_GAP_S, sigma_policy=SigmaPolicy(1e-7, 1.0))
     assert not tight["/quality/valid"].any()
     assert np.all(tight["/quality/flags"][in_gap] & np.uint32(Flag.ANT1_NO_MEASUREMENT | Flag.ANT2_NO_MEASUREMENT))
 
@@ -133,12 +140,12 @@ def test_gaps_are_bridged_with_honest_sigmas_and_flagged(occluded):
 def test_a_side_without_enough_frames_falls_back_to_per_frame(tmp_path, occluded):
     fl, _ = occluded
     frames = {k: v.copy() for k, v in fl.frames["ant1"].items()}
-    frames["/ok"][sm.MIN_FRAMES // 2:] = False              # too few usable frames
+    frames["/ok"][sm.MIN_FRAMES // 2 :] = False  # too few usable frames
     path = tmp_path / "motion.h5"
     info = sm.write_motion(path, fl.cal["ant1"], frames, fl.ranges["ant1"], log_name="ant1")
     assert "usable frames" in info["fallback"]
     frames_none = {k: v.copy() for k, v in fl.frames["ant1"].items()}
-    frames_none["/ok"][:] = False                           # no usable frame at all
+    frames_none["/ok"][:] = False  # no usable frame at all
     sm.write_motion(tmp_path / "none.h5", fl.cal["ant1"], frames_none, fl.ranges["ant1"], log_name="ant1")
     ok_path = tmp_path / "ok.h5"
     sm.write_motion(ok_path, fl.cal["ant2"], fl.frames["ant2"], fl.ranges["ant2"], log_name="ant2")
@@ -149,10 +156,12 @@ def test_a_side_without_enough_frames_falls_back_to_per_frame(tmp_path, occluded
     out = baseline_at(fl.t_pulse, s1, s2, fl.pos, radar, st.MAX_GAP_S, sigma_policy=st.POLICY)
     fb = (out["/quality/flags"] & np.uint32(Flag.ANT1_PER_FRAME)) != 0
     assert fb.any() and not (out["/quality/flags"] & np.uint32(Flag.ANT2_PER_FRAME)).any()
-    s0, _ = sm.open_samplers((st.track_of(frames_none), tracks[1]), [tmp_path / "none.h5", ok_path], fl.cal,
-                             st.MAX_GAP_S)
+    s0, _ = sm.open_samplers(
+        (st.track_of(frames_none), tracks[1]), [tmp_path / "none.h5", ok_path], fl.cal, st.MAX_GAP_S
+    )
     assert not baseline_at(fl.t_pulse, s0, s2, fl.pos, radar, st.MAX_GAP_S, sigma_policy=st.POLICY)[
-        "/quality/valid"].any()
+        "/quality/valid"
+    ].any()
 
 
 def test_motion_file_is_deterministic_and_the_sampler_reads_it_as_in_memory(tmp_path, occluded):

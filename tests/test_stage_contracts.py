@@ -27,9 +27,11 @@ def _imported_after(steps) -> dict:
     in a fresh interpreter (started together)."""
     procs = {}
     for step in steps:
-        code = ("import sys, importlib\n"
-                f"for m in {[context.RUNNER, f'pipeline.workflow.steps.{step}']!r}: importlib.import_module(m)\n"
-                "print('\\n'.join(sorted(m for m in sys.modules if m == 'pipeline' or m.startswith('pipeline.'))))")
+        code = (
+            "import sys, importlib\n"
+            f"for m in {[context.RUNNER, f'pipeline.workflow.steps.{step}']!r}: importlib.import_module(m)\n"
+            "print('\\n'.join(sorted(m for m in sys.modules if m == 'pipeline' or m.startswith('pipeline.'))))"
+        )
         procs[step] = subprocess.Popen([sys.executable, "-c", code], cwd=REPO, stdout=subprocess.PIPE, text=True)
     return {step: set(p.communicate()[0].split()) for step, p in procs.items()}
 
@@ -98,12 +100,29 @@ def test_validate_and_the_dag_accept_the_same_files(tiny_flight, tmp_path, case)
     base = tiny_flight.read_text()
     base = re.sub(r"(?ms)^processing:.*?(?=^\S|\Z)", "", base)
     p = tiny_flight.with_name(f"case_{case}.yaml")
-    p.write_text(base.replace("output_dir:", f"{text}output_dir:", 1).replace(
-        f"output_dir: {tiny_flight.parent.parent / 'out'}", f"output_dir: {tmp_path / 'out'}"))
+    p.write_text(
+        base.replace("output_dir:", f"{text}output_dir:", 1).replace(
+            f"output_dir: {tiny_flight.parent.parent / 'out'}", f"output_dir: {tmp_path / 'out'}"
+        )
+    )
     v = errors_in(validate(p, repo_root=REPO))
-    dry = subprocess.run([str(Path(sys.executable).with_name("snakemake")), "--snakefile", str(REPO / "Snakefile"),
-                          "--directory", str(REPO), "--configfile", str(p), "-n", "--quiet", "all"],
-                         cwd=REPO, capture_output=True, text=True)
+    dry = subprocess.run(
+        [
+            str(Path(sys.executable).with_name("snakemake")),
+            "--snakefile",
+            str(REPO / "Snakefile"),
+            "--directory",
+            str(REPO),
+            "--configfile",
+            str(p),
+            "-n",
+            "--quiet",
+            "all",
+        ],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+    )
     assert (not v) == ok, v
     assert (dry.returncode == 0) == ok, dry.stderr[-2000:]
     assert (not check_flight(p, repo_root=REPO)) == ok
@@ -111,11 +130,26 @@ def test_validate_and_the_dag_accept_the_same_files(tiny_flight, tmp_path, case)
 
 # ------------------------------------------------------------------------ what reruns
 
+
 def _dry_jobs(repo: Path, flight: Path) -> list[str]:
     """``rule[side]`` of every job a dry run of the copy of the repository would run."""
-    proc = subprocess.run([str(Path(sys.executable).with_name("snakemake")), "--snakefile", str(repo / "Snakefile"),
-                           "--directory", str(repo), "--configfile", str(flight), "-n", "--cores", "2"],
-                          cwd=repo, capture_output=True, text=True)
+    proc = subprocess.run(
+        [
+            str(Path(sys.executable).with_name("snakemake")),
+            "--snakefile",
+            str(repo / "Snakefile"),
+            "--directory",
+            str(repo),
+            "--configfile",
+            str(flight),
+            "-n",
+            "--cores",
+            "2",
+        ],
+        cwd=repo,
+        capture_output=True,
+        text=True,
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
     jobs, rule = [], None
     for line in proc.stdout.splitlines():
@@ -143,9 +177,24 @@ def processed_copy(tiny_flight, tmp_path_factory):
     d = yaml.safe_load(tiny_flight.read_text())
     d["output_dir"] = str(tiny_flight.parent.parent / "rerun-out")
     flight.write_text(yaml.safe_dump(d, sort_keys=False))
-    proc = subprocess.run([str(Path(sys.executable).with_name("snakemake")), "--snakefile", str(repo / "Snakefile"),
-                           "--directory", str(repo), "--configfile", str(flight), "--cores", "2", "--quiet", "all"],
-                          cwd=repo, capture_output=True, text=True)
+    proc = subprocess.run(
+        [
+            str(Path(sys.executable).with_name("snakemake")),
+            "--snakefile",
+            str(repo / "Snakefile"),
+            "--directory",
+            str(repo),
+            "--configfile",
+            str(flight),
+            "--cores",
+            "2",
+            "--quiet",
+            "all",
+        ],
+        cwd=repo,
+        capture_output=True,
+        text=True,
+    )
     assert proc.returncode == 0, proc.stderr[-4000:]
     assert _dry_jobs(repo, flight) == []
     run_json = json.loads((Path(d["output_dir"]) / "work" / "run.json").read_text())
@@ -190,9 +239,17 @@ def test_one_sides_calibration_reruns_that_sides_measurement(processed_copy):
         jobs = _dry_jobs(repo, flight)
     finally:
         cal_path.write_text(text)
-    assert jobs == ["chain_frames[ant2]", "decode_ranges[ant2]", "estimate_nominal[ant2]", "hash_inputs",
-                    "measure_frames[ant2]", "publish_products", "smooth_motion[ant2]", "write_products",
-                    "write_report"]
+    assert jobs == [
+        "chain_frames[ant2]",
+        "decode_ranges[ant2]",
+        "estimate_nominal[ant2]",
+        "hash_inputs",
+        "measure_frames[ant2]",
+        "publish_products",
+        "smooth_motion[ant2]",
+        "write_products",
+        "write_report",
+    ]
 
 
 def test_a_job_parsing_the_snakefile_does_not_open_the_recording(processed_copy):
@@ -204,8 +261,17 @@ def test_a_job_parsing_the_snakefile_does_not_open_the_recording(processed_copy)
     db = next((flight.parent / d["bags"][0]).glob("*.db3"))
     keep = db.read_bytes()
     target = str(out / "work" / "hashes" / "inputs.json")
-    cmd = [str(Path(sys.executable).with_name("snakemake")), "--snakefile", str(repo / "Snakefile"),
-           "--directory", str(repo), "-n", target, "--configfile", str(flight)]
+    cmd = [
+        str(Path(sys.executable).with_name("snakemake")),
+        "--snakefile",
+        str(repo / "Snakefile"),
+        "--directory",
+        str(repo),
+        "-n",
+        target,
+        "--configfile",
+        str(flight),
+    ]
     try:
         db.write_bytes(b"\0" * 4096)
         main = subprocess.run(cmd, cwd=repo, capture_output=True, text=True)

@@ -29,14 +29,17 @@ def _decoders() -> dict:
     out = {"cv2.imdecode": lambda b: cv2.imdecode(np.frombuffer(b, np.uint8), cv2.IMREAD_UNCHANGED)}
     try:
         import imagecodecs
+
         out["imagecodecs.png_decode"] = imagecodecs.png_decode
     except ImportError:
         pass
     try:
         import pyspng
+
         def spng(b):  # pyspng 0.1.4 gives 16-bit grey as grey + alpha (H, W, 2): keep the grey
             a = pyspng.load(b)
             return a[..., 0] if a.ndim == 3 else a
+
         out["pyspng.load"] = spng
     except ImportError:
         pass
@@ -44,6 +47,7 @@ def _decoders() -> dict:
         import io
 
         from PIL import Image
+
         out["PIL.Image.open"] = lambda b: np.asarray(Image.open(io.BytesIO(b)))
     except ImportError:
         pass
@@ -66,8 +70,7 @@ def measure(n_frames: int = 20, reps: int = 7, levels=(1, 3, 9), log=print) -> l
     for bits in (8, 16):
         imgs = frames(n_frames, bits)
         for level in levels:
-            bufs = [cv2.imencode(".png", im, [cv2.IMWRITE_PNG_COMPRESSION, level])[1].tobytes()
-                    for im in imgs]
+            bufs = [cv2.imencode(".png", im, [cv2.IMWRITE_PNG_COMPRESSION, level])[1].tobytes() for im in imgs]
             for name, f in dec.items():  # every decoder gives the frames back exactly
                 for im, b in zip(imgs[:2], bufs[:2]):
                     np.testing.assert_array_equal(np.asarray(f(b)).reshape(im.shape), im, err_msg=name)
@@ -81,19 +84,27 @@ def measure(n_frames: int = 20, reps: int = 7, levels=(1, 3, 9), log=print) -> l
             ref = float(np.median(times["cv2.imdecode"]))
             for name in dec:
                 med = float(np.median(times[name]))
-                rows.append(dict(bits=bits, png_level=level, kb=sum(map(len, bufs)) / len(bufs) / 1e3,
-                                 decoder=name, ms=1e3 * med, speed_vs_imdecode=ref / med))
-                log(f"  {bits:2d} bit, level {level}: {name:24s} {1e3 * med:6.2f} ms  "
-                    f"{ref / med:4.2f}x imdecode")
+                rows.append(
+                    dict(
+                        bits=bits,
+                        png_level=level,
+                        kb=sum(map(len, bufs)) / len(bufs) / 1e3,
+                        decoder=name,
+                        ms=1e3 * med,
+                        speed_vs_imdecode=ref / med,
+                    )
+                )
+                log(f"  {bits:2d} bit, level {level}: {name:24s} {1e3 * med:6.2f} ms  {ref / med:4.2f}x imdecode")
     return rows
 
 
 def table(rows: list[dict]) -> str:
-    lines = ["| bits | png_level | size (kB) | decoder | ms / frame | speed vs imdecode |",
-             "|---|---|---|---|---|---|"]
+    lines = ["| bits | png_level | size (kB) | decoder | ms / frame | speed vs imdecode |", "|---|---|---|---|---|---|"]
     for r in rows:
-        lines.append(f"| {r['bits']} | {r['png_level']} | {r['kb']:.0f} | {r['decoder']} | "
-                     f"{r['ms']:.2f} | {r['speed_vs_imdecode']:.2f}x |")
+        lines.append(
+            f"| {r['bits']} | {r['png_level']} | {r['kb']:.0f} | {r['decoder']} | "
+            f"{r['ms']:.2f} | {r['speed_vs_imdecode']:.2f}x |"
+        )
     return "\n".join(lines)
 
 

@@ -73,9 +73,17 @@ def compressed_variant(cfg: Path, compression: str, log=print) -> Path:
             w = Writer(dst)
             w.set_compression(getattr(Writer.CompressionFormat, compression.upper()))
             w.open()
-            conns = {c.id: w.add_connection(c.topic, c.msgtype, msgdef=c.msgdef.data, md5sum=c.digest,
-                                            callerid=c.ext.callerid, latching=c.ext.latching)
-                     for c in rd.connections}
+            conns = {
+                c.id: w.add_connection(
+                    c.topic,
+                    c.msgtype,
+                    msgdef=c.msgdef.data,
+                    md5sum=c.digest,
+                    callerid=c.ext.callerid,
+                    latching=c.ext.latching,
+                )
+                for c in rd.connections
+            }
             for c, t, raw in rd.messages():
                 w.write(conns[c.id], t, raw)
             w.close()
@@ -146,23 +154,40 @@ def main(argv=None) -> int:
         best = min(runs, key=lambda d: d["wall_s"])
         c = min(cat_s(paths) for _ in range(2))
         disk = dag_disk_bytes(cfg)
-        r[f"rtf_{fmt}"] = {"flight_s": a.rtf_s, "gb": size / 1e9, "wall_s": best["wall_s"],
-                           "wall_s_all": [d["wall_s"] for d in runs], "cat_s": c,
-                           "rtf": a.rtf_s / best["wall_s"], "wall_over_cat": best["wall_s"] / c,
-                           "disk_bytes": disk, "disk_over_size": None if disk is None else disk / size,
-                           "rules": best["rules"]}
-        log(f"{fmt} {a.rtf_s:g} s: wall {best['wall_s']:.1f} s ({a.rtf_s / best['wall_s']:.2f}x real time), "
-            f"cat {c:.1f} s, disk {'n/a' if disk is None else f'{disk / size:.2f}'} x size")
+        r[f"rtf_{fmt}"] = {
+            "flight_s": a.rtf_s,
+            "gb": size / 1e9,
+            "wall_s": best["wall_s"],
+            "wall_s_all": [d["wall_s"] for d in runs],
+            "cat_s": c,
+            "rtf": a.rtf_s / best["wall_s"],
+            "wall_over_cat": best["wall_s"] / c,
+            "disk_bytes": disk,
+            "disk_over_size": None if disk is None else disk / size,
+            "rules": best["rules"],
+        }
+        log(
+            f"{fmt} {a.rtf_s:g} s: wall {best['wall_s']:.1f} s ({a.rtf_s / best['wall_s']:.2f}x real time), "
+            f"cat {c:.1f} s, disk {'n/a' if disk is None else f'{disk / size:.2f}'} x size"
+        )
     base = flight(out, a.compressed_s, 100.0, "mono8", log, fmt="ros1")
     for comp in ("bz2", "lz4"):
         cfg = compressed_variant(base, comp, log)
         paths = _bag_paths(cfg)
         read = decompressing_read_s(paths)
         d = run_dag(cfg)
-        r[f"compressed_{comp}"] = {"flight_s": a.compressed_s, "gb": _size(paths) / 1e9, "read_s": read,
-                                   "wall_s": d["wall_s"], "ratio": d["wall_s"] / read, "rules": d["rules"]}
-        log(f"{comp} {a.compressed_s:g} s: DAG {d['wall_s']:.1f} s, one decompressing read {read:.1f} s "
-            f"-> {d['wall_s'] / read:.2f}")
+        r[f"compressed_{comp}"] = {
+            "flight_s": a.compressed_s,
+            "gb": _size(paths) / 1e9,
+            "read_s": read,
+            "wall_s": d["wall_s"],
+            "ratio": d["wall_s"] / read,
+            "rules": d["rules"],
+        }
+        log(
+            f"{comp} {a.compressed_s:g} s: DAG {d['wall_s']:.1f} s, one decompressing read {read:.1f} s "
+            f"-> {d['wall_s'] / read:.2f}"
+        )
     (out / "reading.json").write_text(json.dumps(r, indent=1, default=float))
     (out / "reading.md").write_text(markdown(r))
     print(markdown(r))
@@ -174,15 +199,25 @@ def markdown(r: dict) -> str:
     lines = ["| flight | figure | measured | target |", "|---|---|---|---|"]
     for fmt, name in (("ros1", "ROS 1"), ("ros2-mcap", "MCAP")):
         x = r[f"rtf_{fmt}"]
-        lines.append(f"| {x['flight_s']:g} s, two raw 100 Hz cameras, {name} ({x['gb']:.1f} GB) | real-time factor | "
-                     f"{x['rtf']:.2f}x (wall {x['wall_s']:.1f} s) | >= {t['rtf']:g}x |")
-        lines.append(f"| same | wall / one cat | {x['wall_over_cat']:.2f} (cat {x['cat_s']:.1f} s) | <= {t['wall_over_cat']:g} |")
-        disk = "not measured (page cache not droppable)" if x["disk_over_size"] is None else f"{x['disk_over_size']:.2f}"
-        lines.append(f"| same, page cache dropped | bytes read / recording size | {disk} | <= {t['disk_over_size']:g} |")
+        lines.append(
+            f"| {x['flight_s']:g} s, two raw 100 Hz cameras, {name} ({x['gb']:.1f} GB) | real-time factor | "
+            f"{x['rtf']:.2f}x (wall {x['wall_s']:.1f} s) | >= {t['rtf']:g}x |"
+        )
+        lines.append(
+            f"| same | wall / one cat | {x['wall_over_cat']:.2f} (cat {x['cat_s']:.1f} s) | <= {t['wall_over_cat']:g} |"
+        )
+        disk = (
+            "not measured (page cache not droppable)" if x["disk_over_size"] is None else f"{x['disk_over_size']:.2f}"
+        )
+        lines.append(
+            f"| same, page cache dropped | bytes read / recording size | {disk} | <= {t['disk_over_size']:g} |"
+        )
     for comp in ("bz2", "lz4"):
         x = r[f"compressed_{comp}"]
-        lines.append(f"| {x['flight_s']:g} s, ROS 1 {comp} ({x['gb']:.2f} GB) | wall / one decompressing read | "
-                     f"{x['ratio']:.2f} ({x['wall_s']:.1f} s / {x['read_s']:.1f} s) | <= {t['compressed_over_read']:g} |")
+        lines.append(
+            f"| {x['flight_s']:g} s, ROS 1 {comp} ({x['gb']:.2f} GB) | wall / one decompressing read | "
+            f"{x['ratio']:.2f} ({x['wall_s']:.1f} s / {x['read_s']:.1f} s) | <= {t['compressed_over_read']:g} |"
+        )
     return "\n".join(lines) + "\n"
 
 

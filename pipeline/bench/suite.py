@@ -55,20 +55,32 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[2]
 TARGETS = {
-    "raw_vs_io": 0.7, "raw_vs_naive": 8.0, "png_vs_imdecode": 0.85, "pose_vs_cv2": 10.0,
-    "pose_fps": 200_000.0, "products_pps": 1_000_000.0, "dag_rtf": 3.0, "rss_growth": 0.10,
+    "raw_vs_io": 0.7,
+    "raw_vs_naive": 8.0,
+    "png_vs_imdecode": 0.85,
+    "pose_vs_cv2": 10.0,
+    "pose_fps": 200_000.0,
+    "products_pps": 1_000_000.0,
+    "dag_rtf": 3.0,
+    "rss_growth": 0.10,
     "cost_growth": 0.10,
 }
 
 
 # --------------------------------------------------------------------------- data
 
+
 def _scenario(duration_s, rate_hz, encoding, seed=11, fmt="ros2-mcap"):
     tag = "" if fmt == "ros2-mcap" else f"-{fmt}"
-    return {"flight_id": f"bench-{encoding}-{rate_hz:g}hz-{duration_s:g}s{tag}", "seed": seed,
-            "start_utc": "2024-06-01T10:00:00", "duration_s": float(duration_s),
-            "bag": {"format": fmt, "parts": 1, "encoding": encoding},
-            "camera": {"rate_hz": float(rate_hz)}, "laser": {"rate_hz": 100.0}}
+    return {
+        "flight_id": f"bench-{encoding}-{rate_hz:g}hz-{duration_s:g}s{tag}",
+        "seed": seed,
+        "start_utc": "2024-06-01T10:00:00",
+        "duration_s": float(duration_s),
+        "bag": {"format": fmt, "parts": 1, "encoding": encoding},
+        "camera": {"rate_hz": float(rate_hz)},
+        "laser": {"rate_hz": 100.0},
+    }
 
 
 def flight(out: Path, duration_s, rate_hz, encoding="mono8", log=print, fmt="ros2-mcap") -> Path:
@@ -99,9 +111,11 @@ def _plan(cfg: Path):
 
 # --------------------------------------------------------------------------- helpers
 
+
 def _raw_read(bags, topic, n):
     """The I/O limit: the raw bytes of the first n messages of the topic (no deserialization)."""
     from pipeline.io.bags import open_bags
+
     k = 0
     with open_bags(bags) as reader:
         conns = [c for c in reader.connections if c.topic == topic]
@@ -115,6 +129,7 @@ def _raw_read(bags, topic, n):
 def _raw_then(bags, topic, n, fn):
     """Raw messages, deserialized by rosbags' generated code and handed to fn(msg)."""
     from pipeline.io.bags import open_bags
+
     k = 0
     with open_bags(bags) as reader:
         conns = [c for c in reader.connections if c.topic == topic]
@@ -147,14 +162,25 @@ def _engine_inputs(cfg: Path, side="ant1", dag_out: Path | None = None):
     fl = plan.flight
     cal = plan.calibration[side]
     rs = read_ranges(fl.bags, fl.topics[side].range)
-    ranges = range_table(rs.stamp_ns, rs.range_m, rs.valid, cal, gps_week=fl.gps_week,
-                         leap_seconds=fl.leap_seconds, max_gap_s=fl.processing.range_max_gap_s)
+    ranges = range_table(
+        rs.stamp_ns,
+        rs.range_m,
+        rs.valid,
+        cal,
+        gps_week=fl.gps_week,
+        leap_seconds=fl.leap_seconds,
+        max_gap_s=fl.processing.range_max_gap_s,
+    )
     nominal = None
     if dag_out is not None and (Path(dag_out) / "work" / side / "nominal.h5").exists():
         nominal = load_nominal(Path(dag_out) / "work" / side / "nominal.h5")
-    kw = dict(gps_week=fl.gps_week, leap_seconds=fl.leap_seconds,
-              reset_ns=int(round(fl.processing.track_reset_s * 1e9)),
-              range_max_gap_s=fl.processing.range_max_gap_s, nominal=nominal)
+    kw = dict(
+        gps_week=fl.gps_week,
+        leap_seconds=fl.leap_seconds,
+        reset_ns=int(round(fl.processing.track_reset_s * 1e9)),
+        range_max_gap_s=fl.processing.range_max_gap_s,
+        nominal=nominal,
+    )
     return cal, ranges, kw
 
 
@@ -166,6 +192,7 @@ def _centres(frames_iter, n, cal, ranges, kw):
     from itertools import islice
 
     from pipeline.measure import detect_frames
+
     segs = detect_frames(islice(frames_iter, n), cal, ranges, **kw)
     return sum(len(s) for s in segs), int(sum(int(s.full_search.sum()) for s in segs))
 
@@ -196,26 +223,37 @@ def _med_ratio(a_runs, b_runs, n_a, n_b):
 
 # --------------------------------------------------------------------------- rows
 
+
 def bench_frames(cfg: Path, n: int, reps: int, log=print, dag_out: Path | None = None) -> dict:
     """Rows 1 and 2 (raw mono8): ours (the engine's detection) vs the I/O limit and vs naive
     OpenCV; ``dag_out`` the DAG's run of the same flight (its nominal pose)."""
     from pipeline.io.bags import iter_images
+
     plan = _plan(cfg)
     bags, topic = plan.flight.bags, plan.flight.topics["ant1"].image
     cal, ranges, kw = _engine_inputs(cfg, "ant1", dag_out)
     n_naive = max(n // 4, 20)
     for _ in range(2):  # warm the page cache and the code paths
         _raw_read(bags, topic, n)
-    runs = _interleave({
-        "io": lambda: _raw_read(bags, topic, n),
-        "ours": lambda: _centres(iter_images(bags, topic), n, cal, ranges, kw),
-        "naive": lambda: _raw_then(bags, topic, n_naive,
-                                   lambda m: _naive_centres(np.frombuffer(m.data, np.uint8).reshape(
-                                       m.height, m.width))),
-    }, reps)
+    runs = _interleave(
+        {
+            "io": lambda: _raw_read(bags, topic, n),
+            "ours": lambda: _centres(iter_images(bags, topic), n, cal, ranges, kw),
+            "naive": lambda: _raw_then(
+                bags,
+                topic,
+                n_naive,
+                lambda m: _naive_centres(np.frombuffer(m.data, np.uint8).reshape(m.height, m.width)),
+            ),
+        },
+        reps,
+    )
     res = {
-        "frames": n, "frames_naive": n_naive, "reps": reps,
-        "io_fps": _med_rate(runs["io"], n), "ours_fps": _med_rate(runs["ours"], n),
+        "frames": n,
+        "frames_naive": n_naive,
+        "reps": reps,
+        "io_fps": _med_rate(runs["io"], n),
+        "ours_fps": _med_rate(runs["ours"], n),
         "naive_fps": _med_rate(runs["naive"], n_naive),
         "ratio_vs_io": _med_ratio(runs["ours"], runs["io"], n, n),
         "ratio_vs_naive": _med_ratio(runs["ours"], runs["naive"], n, n_naive),
@@ -228,18 +266,27 @@ def bench_frames(cfg: Path, n: int, reps: int, log=print, dag_out: Path | None =
 def bench_png(cfg: Path, n: int, reps: int, log=print) -> dict:
     """Row 3: PNG frames, decode + LED centres vs cv2.imdecode alone."""
     from pipeline.io.bags import iter_images
+
     plan = _plan(cfg)
     bags, topic = plan.flight.bags, plan.flight.topics["ant1"].image
     cal, ranges, kw = _engine_inputs(cfg, "ant1")
     _raw_read(bags, topic, n)
-    runs = _interleave({
-        "imdecode": lambda: _raw_then(bags, topic, n, lambda m: cv2.imdecode(
-            np.frombuffer(m.data, np.uint8), cv2.IMREAD_UNCHANGED)),
-        "ours": lambda: _centres(iter_images(bags, topic), n, cal, ranges, kw),
-    }, reps)
-    res = {"frames": n, "reps": reps, "imdecode_fps": _med_rate(runs["imdecode"], n),
-           "ours_fps": _med_rate(runs["ours"], n),
-           "ratio": _med_ratio(runs["ours"], runs["imdecode"], n, n)}
+    runs = _interleave(
+        {
+            "imdecode": lambda: _raw_then(
+                bags, topic, n, lambda m: cv2.imdecode(np.frombuffer(m.data, np.uint8), cv2.IMREAD_UNCHANGED)
+            ),
+            "ours": lambda: _centres(iter_images(bags, topic), n, cal, ranges, kw),
+        },
+        reps,
+    )
+    res = {
+        "frames": n,
+        "reps": reps,
+        "imdecode_fps": _med_rate(runs["imdecode"], n),
+        "ours_fps": _med_rate(runs["ours"], n),
+        "ratio": _med_ratio(runs["ours"], runs["imdecode"], n, n),
+    }
     log(f"  png: ours {res['ours_fps']:.0f} fps, imdecode {res['imdecode_fps']:.0f}")
     return res
 
@@ -251,6 +298,7 @@ def _pose_inputs(cfg: Path, side="ant1", seed=5):
     from pipeline.camera import laser_range, project_leds
     from pipeline.io.config import load_calibration
     from pipeline.io.h5 import read_h5
+
     plan = _plan(cfg)
     cal = load_calibration(plan.flight.calibration)[side]
     truth = read_h5(cfg.parent / "truth.h5")
@@ -271,16 +319,37 @@ def _segments(cal, uv, r, t_gps, seg):
     without a nominal pose."""
     from pipeline.measure import DetectedSegment
     from pipeline.resection import solve_poses
+
     segs = []
     for a, b in seg:
-        one = solve_poses(cal.camera, cal.laser, cal.reflector, cal.leds_tgt, uv[a:a + 1], r[a:a + 1],
-                          sigma_px=cal.centroid_sigma_px, sigma_range_m=cal.laser.sigma, n_threads=1)
+        one = solve_poses(
+            cal.camera,
+            cal.laser,
+            cal.reflector,
+            cal.leds_tgt,
+            uv[a : a + 1],
+            r[a : a + 1],
+            sigma_px=cal.centroid_sigma_px,
+            sigma_range_m=cal.laser.sigma,
+            n_threads=1,
+        )
         n = b - a
-        segs.append(DetectedSegment(
-            stamp_ns=np.arange(a, b, dtype=np.int64), t_gps_s=t_gps[a:b], uv_px=uv[a:b],
-            peak_dn=np.full((n, 3), np.nan), size_px=np.full((n, 3), np.nan), saturated=np.zeros((n, 3), bool),
-            n_spots=np.full(n, -1, np.int64), n_rejected=np.zeros(n, np.int64), full_search=np.zeros(n, bool),
-            range_m=r[a:b], range_sigma_m=np.full(n, cal.laser.sigma), prior=(one.R_cam_tgt[0], one.t_cam_tgt[0])))
+        segs.append(
+            DetectedSegment(
+                stamp_ns=np.arange(a, b, dtype=np.int64),
+                t_gps_s=t_gps[a:b],
+                uv_px=uv[a:b],
+                peak_dn=np.full((n, 3), np.nan),
+                size_px=np.full((n, 3), np.nan),
+                saturated=np.zeros((n, 3), bool),
+                n_spots=np.full(n, -1, np.int64),
+                n_rejected=np.zeros(n, np.int64),
+                full_search=np.zeros(n, bool),
+                range_m=r[a:b],
+                range_sigma_m=np.full(n, cal.laser.sigma),
+                prior=(one.R_cam_tgt[0], one.t_cam_tgt[0]),
+            )
+        )
     return segs
 
 
@@ -288,6 +357,7 @@ def _ours_pose(cal, groups):
     """The engine's solve (:func:`pipeline.measure.solve_segments`): one batched call per group
     of segments, each frame with its segment's prior. Returns (q, t, valid) of all frames."""
     from pipeline.measure import FrameTable, solve_segments
+
     tab = FrameTable.concat(t for g in groups for t in solve_segments(g, cal))
     return tab.q_cam_tgt, tab.t_cam_tgt, np.isfinite(tab.t_cam_tgt).all(axis=1)
 
@@ -297,6 +367,7 @@ def _cv2_pose(cal, uv, r):
     from scipy.spatial.transform import Rotation
 
     from pipeline.camera import laser_range
+
     K, dist = cal.camera.K, np.asarray(cal.camera.distortion, float)
     obj = np.ascontiguousarray(cal.leds_tgt, np.float64)
     N = len(uv)
@@ -319,14 +390,18 @@ def _cv2_pose(cal, uv, r):
 
 def _pose_errors(q, t, R_true, t_true):
     from scipy.spatial.transform import Rotation
+
     ok = np.isfinite(t).all(1)
     dt = np.linalg.norm(t[ok] - t_true[ok], axis=1)
     ang = (Rotation.from_quat(q[ok]) * R_true[np.flatnonzero(ok)].inv()).magnitude()
-    return {"n_valid": int(ok.sum()), "n": int(len(t)),
-            "t_rms_mm": float(1e3 * np.sqrt(np.mean(dt**2))),
-            "t_median_mm": float(1e3 * np.median(dt)),
-            "rot_rms_arcsec": float(np.rad2deg(np.sqrt(np.mean(ang**2))) * 3600),
-            "rot_median_arcsec": float(np.rad2deg(np.median(ang)) * 3600)}
+    return {
+        "n_valid": int(ok.sum()),
+        "n": int(len(t)),
+        "t_rms_mm": float(1e3 * np.sqrt(np.mean(dt**2))),
+        "t_median_mm": float(1e3 * np.median(dt)),
+        "rot_rms_arcsec": float(np.rad2deg(np.sqrt(np.mean(ang**2))) * 3600),
+        "rot_median_arcsec": float(np.rad2deg(np.median(ang)) * 3600),
+    }
 
 
 def bench_pose(cfg: Path, reps: int, log=print) -> dict:
@@ -340,20 +415,32 @@ def bench_pose(cfg: Path, reps: int, log=print) -> dict:
     segs = _segments(cal, uv, r, t_gps, seg)
     # ours: one call for the chunk, each frame with its segment's prior (the measure_frames step
     # -> solve_segments); per_segment: one call per 1 s segment (before: measure_segment's own call)
-    runs = _interleave({"ours": lambda: _ours_pose(cal, [segs]),
-                        "cv2": lambda: _cv2_pose(cal, uv[:n_ref], r[:n_ref]),
-                        "per_segment": lambda: _ours_pose(cal, [[sg] for sg in segs])}, reps)
+    runs = _interleave(
+        {
+            "ours": lambda: _ours_pose(cal, [segs]),
+            "cv2": lambda: _cv2_pose(cal, uv[:n_ref], r[:n_ref]),
+            "per_segment": lambda: _ours_pose(cal, [[sg] for sg in segs]),
+        },
+        reps,
+    )
     q1, t1, _ = runs["ours"][0][1]
     q3, t3, _ = runs["per_segment"][0][1]
     same = bool(np.array_equal(q1, q3, equal_nan=True) and np.array_equal(t1, t3, equal_nan=True))
     q2, t2 = _cv2_pose(cal, uv, r)
-    res = {"frames": N, "frames_cv2": n_ref, "reps": reps, "segments": len(seg),
-           "ours_fps": _med_rate(runs["ours"], N), "cv2_fps": _med_rate(runs["cv2"], n_ref),
-           "ratio": _med_ratio(runs["ours"], runs["cv2"], N, n_ref),
-           "per_segment_fps": _med_rate(runs["per_segment"], N),
-           "per_segment_ratio": _med_ratio(runs["per_segment"], runs["cv2"], N, n_ref),
-           "per_segment_same_poses": same,
-           "errors_ours": _pose_errors(q1, t1, R, t), "errors_cv2": _pose_errors(q2, t2, R, t)}
+    res = {
+        "frames": N,
+        "frames_cv2": n_ref,
+        "reps": reps,
+        "segments": len(seg),
+        "ours_fps": _med_rate(runs["ours"], N),
+        "cv2_fps": _med_rate(runs["cv2"], n_ref),
+        "ratio": _med_ratio(runs["ours"], runs["cv2"], N, n_ref),
+        "per_segment_fps": _med_rate(runs["per_segment"], N),
+        "per_segment_ratio": _med_ratio(runs["per_segment"], runs["cv2"], N, n_ref),
+        "per_segment_same_poses": same,
+        "errors_ours": _pose_errors(q1, t1, R, t),
+        "errors_cv2": _pose_errors(q2, t2, R, t),
+    }
     log(f"  pose: ours {res['ours_fps']:.0f} fps, cv2 {res['cv2_fps']:.0f} fps")
     return res
 
@@ -365,6 +452,7 @@ def bench_products(dag_out: Path, cfg: Path, n_pulses: int, reps: int, tmp: Path
     from pipeline.products import PosInterpolator, baseline_blocks
     from pipeline.timebase import product_epoch
     from pipeline.workflow.steps.write_products import load_track
+
     plan = _plan(cfg)
     fl = plan.flight
     tr1, tr2 = load_track(dag_out / "work/ant1/frames.h5"), load_track(dag_out / "work/ant2/frames.h5")
@@ -381,15 +469,25 @@ def bench_products(dag_out: Path, cfg: Path, n_pulses: int, reps: int, tmp: Path
         def blocks():
             for a, arr in baseline_blocks(t, tr1, tr2, pos, radar, fl.processing.max_gap_s):
                 valid.append(int(arr["/quality/valid"].sum()))
-                yield a, t[a:a + arr["/quality/valid"].size], index[a:a + arr["/quality/valid"].size], arr
-        write_baseline_blocks(path, n_pulses, blocks(), fl.gps_week,
-                              root_attributes(fl.flight_id, fl.gps_week, {}),
-                              product_epoch(t0, fl.gps_week, fl.leap_seconds))
+                yield a, t[a : a + arr["/quality/valid"].size], index[a : a + arr["/quality/valid"].size], arr
+
+        write_baseline_blocks(
+            path,
+            n_pulses,
+            blocks(),
+            fl.gps_week,
+            root_attributes(fl.flight_id, fl.gps_week, {}),
+            product_epoch(t0, fl.gps_week, fl.leap_seconds),
+        )
         return sum(valid) / n_pulses
 
     runs = _interleave({"products": run}, reps)
-    res = {"pulses": n_pulses, "reps": reps, "pps": _med_rate(runs["products"], n_pulses),
-           "valid_fraction": runs["products"][0][1]}
+    res = {
+        "pulses": n_pulses,
+        "reps": reps,
+        "pps": _med_rate(runs["products"], n_pulses),
+        "valid_fraction": runs["products"][0][1],
+    }
     path.unlink(missing_ok=True)
     log(f"  products: {res['pps']:.0f} pulses/s")
     return res
@@ -404,8 +502,18 @@ def run_dag(cfg: Path, cores=2) -> dict:
     wd = out.parent / (out.name + ".smk")
     shutil.rmtree(wd, ignore_errors=True)
     wd.mkdir(parents=True)
-    cmd = [str(Path(sys.executable).parent / "snakemake"), "--snakefile", str(ROOT / "Snakefile"),
-           "--directory", str(wd), "--cores", str(cores), "--configfile", str(cfg.resolve()), "--quiet"]
+    cmd = [
+        str(Path(sys.executable).parent / "snakemake"),
+        "--snakefile",
+        str(ROOT / "Snakefile"),
+        "--directory",
+        str(wd),
+        "--cores",
+        str(cores),
+        "--configfile",
+        str(cfg.resolve()),
+        "--quiet",
+    ]
     t0 = time.perf_counter()
     p = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
     wall = time.perf_counter() - t0
@@ -416,14 +524,25 @@ def run_dag(cfg: Path, cores=2) -> dict:
         lines = tsv.read_text().splitlines()
         head, vals = lines[0].split("\t"), lines[1].split("\t")
         row = dict(zip(head, vals))
-        rules[tsv.stem] = {"s": float(row["s"]), "max_rss_mb": float(row["max_rss"]),
-                           "cpu_s": float(row.get("cpu_time", "nan")), "io_in_mb": float(row.get("io_in", "nan"))}
+        rules[tsv.stem] = {
+            "s": float(row["s"]),
+            "max_rss_mb": float(row["max_rss"]),
+            "cpu_s": float(row.get("cpu_time", "nan")),
+            "io_in_mb": float(row.get("io_in", "nan")),
+        }
     measure = [v["s"] for k, v in rules.items() if k.startswith("measure_frames")]
     peak = max(rules, key=lambda k: rules[k]["max_rss_mb"])
-    return {"wall_s": wall, "rules": rules, "sum_rule_s": sum(v["s"] for v in rules.values()),
-            "sum_cpu_s": sum(v["cpu_s"] for v in rules.values()),
-            "sum_measure_s": sum(measure), "n_jobs": len(rules),
-            "peak_rss_mb": rules[peak]["max_rss_mb"], "peak_rss_rule": peak, "output_dir": str(out)}
+    return {
+        "wall_s": wall,
+        "rules": rules,
+        "sum_rule_s": sum(v["s"] for v in rules.values()),
+        "sum_cpu_s": sum(v["cpu_s"] for v in rules.values()),
+        "sum_measure_s": sum(measure),
+        "n_jobs": len(rules),
+        "peak_rss_mb": rules[peak]["max_rss_mb"],
+        "peak_rss_rule": peak,
+        "output_dir": str(out),
+    }
 
 
 def rule_groups(d: dict) -> dict:
@@ -438,7 +557,11 @@ def rule_groups(d: dict) -> dict:
 def job_startup_s(reps=3) -> float:
     """Median wall time of a do-nothing job: Python starting and importing the heaviest step
     (measure_frames) and the runner."""
-    cmd = [sys.executable, "-c", "import pipeline.workflow.runner, pipeline.workflow.steps.measure_frames, snakemake.script"]
+    cmd = [
+        sys.executable,
+        "-c",
+        "import pipeline.workflow.runner, pipeline.workflow.steps.measure_frames, snakemake.script",
+    ]
     ts = []
     for _ in range(reps):
         t0 = time.perf_counter()
@@ -454,6 +577,7 @@ def net_cost(d: dict, startup_s: float) -> float:
 
 # --------------------------------------------------------------------------- report
 
+
 def machine() -> dict:
     model = "?"
     try:
@@ -461,13 +585,22 @@ def machine() -> dict:
             if line.startswith("model name"):
                 model = line.split(":", 1)[1].strip()
                 break
-        mem_kb = next(int(line.split()[1]) for line in Path("/proc/meminfo").read_text().splitlines()
-                      if line.startswith("MemTotal"))
+        mem_kb = next(
+            int(line.split()[1])
+            for line in Path("/proc/meminfo").read_text().splitlines()
+            if line.startswith("MemTotal")
+        )
     except (OSError, StopIteration):
         mem_kb = 0
-    return {"nproc": os.cpu_count(), "cpu": model, "mem_gib": round(mem_kb / 2**20, 1),
-            "python": platform.python_version(), "numpy": np.__version__, "opencv": cv2.__version__,
-            "loadavg_start": os.getloadavg()[0]}
+    return {
+        "nproc": os.cpu_count(),
+        "cpu": model,
+        "mem_gib": round(mem_kb / 2**20, 1),
+        "python": platform.python_version(),
+        "numpy": np.__version__,
+        "opencv": cv2.__version__,
+        "loadavg_start": os.getloadavg()[0],
+    }
 
 
 def table(r: dict) -> list[dict]:
@@ -482,76 +615,135 @@ def table(r: dict) -> list[dict]:
     rtf = r["flight_s_100hz"] / d["wall_s"]
     rtf_long = r["rtf_s"] / dl["wall_s"]
     e1, e2 = po["errors_ours"], po["errors_cv2"]
-    acc_ok = (e1["t_rms_mm"] <= 1.0001 * e2["t_rms_mm"] and e1["rot_rms_arcsec"] <= 1.0001 * e2["rot_rms_arcsec"]
-              and e1["n_valid"] >= e2["n_valid"])
+    acc_ok = (
+        e1["t_rms_mm"] <= 1.0001 * e2["t_rms_mm"]
+        and e1["rot_rms_arcsec"] <= 1.0001 * e2["rot_rms_arcsec"]
+        and e1["n_valid"] >= e2["n_valid"]
+    )
     T = TARGETS
     return [
-        dict(stage="raw mono8, decode + LED centres", ours=f"{f['ours_fps']:.0f} frames/s",
-             baseline=f"I/O limit {f['io_fps']:.0f} frames/s", ratio=f"{f['ratio_vs_io']:.2f}x",
-             target=">= 0.7x", met=f["ratio_vs_io"] >= T["raw_vs_io"]),
-        dict(stage="same", ours=f"{f['ours_fps']:.0f} frames/s",
-             baseline=f"naive OpenCV {f['naive_fps']:.0f} frames/s", ratio=f"{f['ratio_vs_naive']:.1f}x",
-             target=">= 8x", met=f["ratio_vs_naive"] >= T["raw_vs_naive"]),
-        dict(stage="PNG, decode + LED centres", ours=f"{p['ours_fps']:.0f} frames/s",
-             baseline=f"cv2.imdecode {p['imdecode_fps']:.0f} frames/s", ratio=f"{p['ratio']:.2f}x",
-             target=">= 0.85x", met=p["ratio"] >= T["png_vs_imdecode"]),
-        dict(stage="pose solve (3 LEDs + range)", ours=f"{po['ours_fps']:.0f} frames/s",
-             baseline=f"cv2 P3P+LM {po['cv2_fps']:.0f} frames/s", ratio=f"{po['ratio']:.0f}x",
-             target=">= 10x, >= 200000 frames/s",
-             met=po["ratio"] >= T["pose_vs_cv2"] and po["ours_fps"] >= T["pose_fps"]),
-        dict(stage="pose errors vs truth (RMS)",
-             ours=f"{e1['t_rms_mm']:.3f} mm, {e1['rot_rms_arcsec']:.1f} arcsec ({e1['n_valid']}/{e1['n']})",
-             baseline=f"{e2['t_rms_mm']:.3f} mm, {e2['rot_rms_arcsec']:.1f} arcsec ({e2['n_valid']}/{e2['n']})",
-             ratio=f"{e1['t_rms_mm'] / e2['t_rms_mm']:.3f}", target="<= reference", met=acc_ok),
-        dict(stage="interpolation + product writing", ours=f"{pr['pps']:.0f} pulses/s", baseline="-",
-             ratio="-", target=">= 1000000 pulses/s", met=pr["pps"] >= T["products_pps"]),
-        dict(stage="whole DAG, 2 cores, two 100 Hz raw cameras",
-             ours=f"{dl['wall_s']:.1f} s wall ({r['rtf_s']:g} s flight); {d['wall_s']:.1f} s ({r['short_s']:g} s)",
-             baseline=f"flight {r['rtf_s']:g} s; {r['short_s']:g} s",
-             ratio=f"{rtf_long:.2f}x real time; {rtf:.2f}x", target=">= 3x (on the longer flight)",
-             met=rtf_long >= T["dag_rtf"]),
-        dict(stage="peak memory (max job RSS)", ours=f"{g60['peak_rss_mb']:.0f} MB ({r['long_s']:g} s)",
-             baseline=f"{g10['peak_rss_mb']:.0f} MB ({r['short_s']:g} s)", ratio=f"{rss:+.1%}",
-             target="within 10%", met=abs(rss) <= T["rss_growth"]),
-        dict(stage="cost growth (job seconds less start-ups)",
-             ours=f"{net_cost(g60, su):.1f} s ({r['long_s']:g} s, {g60['n_jobs']} jobs)",
-             baseline=f"{net_cost(g10, su):.1f} s ({r['short_s']:g} s, {g10['n_jobs']} jobs)",
-             ratio=f"{cost:.2f} (raw sum {cost_raw:.2f}, wall {wall:.2f})",
-             target=f"{r['long_s'] / r['short_s']:g} +- 10%",
-             met=abs(cost / (r["long_s"] / r["short_s"]) - 1.0) <= T["cost_growth"]),
+        dict(
+            stage="raw mono8, decode + LED centres",
+            ours=f"{f['ours_fps']:.0f} frames/s",
+            baseline=f"I/O limit {f['io_fps']:.0f} frames/s",
+            ratio=f"{f['ratio_vs_io']:.2f}x",
+            target=">= 0.7x",
+            met=f["ratio_vs_io"] >= T["raw_vs_io"],
+        ),
+        dict(
+            stage="same",
+            ours=f"{f['ours_fps']:.0f} frames/s",
+            baseline=f"naive OpenCV {f['naive_fps']:.0f} frames/s",
+            ratio=f"{f['ratio_vs_naive']:.1f}x",
+            target=">= 8x",
+            met=f["ratio_vs_naive"] >= T["raw_vs_naive"],
+        ),
+        dict(
+            stage="PNG, decode + LED centres",
+            ours=f"{p['ours_fps']:.0f} frames/s",
+            baseline=f"cv2.imdecode {p['imdecode_fps']:.0f} frames/s",
+            ratio=f"{p['ratio']:.2f}x",
+            target=">= 0.85x",
+            met=p["ratio"] >= T["png_vs_imdecode"],
+        ),
+        dict(
+            stage="pose solve (3 LEDs + range)",
+            ours=f"{po['ours_fps']:.0f} frames/s",
+            baseline=f"cv2 P3P+LM {po['cv2_fps']:.0f} frames/s",
+            ratio=f"{po['ratio']:.0f}x",
+            target=">= 10x, >= 200000 frames/s",
+            met=po["ratio"] >= T["pose_vs_cv2"] and po["ours_fps"] >= T["pose_fps"],
+        ),
+        dict(
+            stage="pose errors vs truth (RMS)",
+            ours=f"{e1['t_rms_mm']:.3f} mm, {e1['rot_rms_arcsec']:.1f} arcsec ({e1['n_valid']}/{e1['n']})",
+            baseline=f"{e2['t_rms_mm']:.3f} mm, {e2['rot_rms_arcsec']:.1f} arcsec ({e2['n_valid']}/{e2['n']})",
+            ratio=f"{e1['t_rms_mm'] / e2['t_rms_mm']:.3f}",
+            target="<= reference",
+            met=acc_ok,
+        ),
+        dict(
+            stage="interpolation + product writing",
+            ours=f"{pr['pps']:.0f} pulses/s",
+            baseline="-",
+            ratio="-",
+            target=">= 1000000 pulses/s",
+            met=pr["pps"] >= T["products_pps"],
+        ),
+        dict(
+            stage="whole DAG, 2 cores, two 100 Hz raw cameras",
+            ours=f"{dl['wall_s']:.1f} s wall ({r['rtf_s']:g} s flight); {d['wall_s']:.1f} s ({r['short_s']:g} s)",
+            baseline=f"flight {r['rtf_s']:g} s; {r['short_s']:g} s",
+            ratio=f"{rtf_long:.2f}x real time; {rtf:.2f}x",
+            target=">= 3x (on the longer flight)",
+            met=rtf_long >= T["dag_rtf"],
+        ),
+        dict(
+            stage="peak memory (max job RSS)",
+            ours=f"{g60['peak_rss_mb']:.0f} MB ({r['long_s']:g} s)",
+            baseline=f"{g10['peak_rss_mb']:.0f} MB ({r['short_s']:g} s)",
+            ratio=f"{rss:+.1%}",
+            target="within 10%",
+            met=abs(rss) <= T["rss_growth"],
+        ),
+        dict(
+            stage="cost growth (job seconds less start-ups)",
+            ours=f"{net_cost(g60, su):.1f} s ({r['long_s']:g} s, {g60['n_jobs']} jobs)",
+            baseline=f"{net_cost(g10, su):.1f} s ({r['short_s']:g} s, {g10['n_jobs']} jobs)",
+            ratio=f"{cost:.2f} (raw sum {cost_raw:.2f}, wall {wall:.2f})",
+            target=f"{r['long_s'] / r['short_s']:g} +- 10%",
+            met=abs(cost / (r["long_s"] / r["short_s"]) - 1.0) <= T["cost_growth"],
+        ),
     ]
 
 
 def markdown(rows, r) -> str:
     m = r["machine"]
-    out = [f"Machine: {m['nproc']} cores, {m['cpu']}, {m['mem_gib']} GiB; load average at start "
-           f"{m['loadavg_start']:.1f}; numpy {m['numpy']}, OpenCV {m['opencv']}.", "",
-           "| stage | ours | baseline | ratio | target | met? |", "|---|---|---|---|---|---|"]
+    out = [
+        f"Machine: {m['nproc']} cores, {m['cpu']}, {m['mem_gib']} GiB; load average at start "
+        f"{m['loadavg_start']:.1f}; numpy {m['numpy']}, OpenCV {m['opencv']}.",
+        "",
+        "| stage | ours | baseline | ratio | target | met? |",
+        "|---|---|---|---|---|---|",
+    ]
     for row in rows:
-        out.append(f"| {row['stage']} | {row['ours']} | {row['baseline']} | {row['ratio']} | "
-                   f"{row['target']} | {'yes' if row['met'] else 'NO'} |")
+        out.append(
+            f"| {row['stage']} | {row['ours']} | {row['baseline']} | {row['ratio']} | "
+            f"{row['target']} | {'yes' if row['met'] else 'NO'} |"
+        )
     g = r["dag_25hz_10s"], r["dag_25hz_60s"], r["dag_100hz_10s"], r["dag_100hz_long"]
     su = r["job_startup_s"]
-    out += ["", f"Whole DAG runs (job start-up, measured: {su:.2f} s per job). Per run: sum of the per-rule "
-            "benchmark seconds / the same less one start-up per job / wall seconds / measure_frames seconds:", ""]
+    out += [
+        "",
+        f"Whole DAG runs (job start-up, measured: {su:.2f} s per job). Per run: sum of the per-rule "
+        "benchmark seconds / the same less one start-up per job / wall seconds / measure_frames seconds:",
+        "",
+    ]
     S, L = r["short_s"], r["long_s"]
     for name, d in zip((f"{S:g} s, 25 Hz", f"{L:g} s, 25 Hz", f"{S:g} s, 100 Hz", f"{r['rtf_s']:g} s, 100 Hz"), g):
-        out.append(f"- {name}: {d['sum_rule_s']:.1f} s / {net_cost(d, su):.1f} s / {d['wall_s']:.1f} s / "
-                   f"{d['sum_measure_s']:.1f} s, {d['n_jobs']} jobs, {d['sum_cpu_s']:.1f} CPU s, "
-                   f"peak RSS {d['peak_rss_mb']:.0f} MB "
-                   f"({d['peak_rss_rule']})")
+        out.append(
+            f"- {name}: {d['sum_rule_s']:.1f} s / {net_cost(d, su):.1f} s / {d['wall_s']:.1f} s / "
+            f"{d['sum_measure_s']:.1f} s, {d['n_jobs']} jobs, {d['sum_cpu_s']:.1f} CPU s, "
+            f"peak RSS {d['peak_rss_mb']:.0f} MB "
+            f"({d['peak_rss_rule']})"
+        )
     g25, g60, d100, dl = g
     R = r["rtf_s"]
-    out += ["", f"- camera rate: {S:g} s at 100 Hz costs {net_cost(d100, su) / net_cost(g25, su):.2f}x the "
-            f"{S:g} s at 25 Hz (net job seconds; 4x the frames)",
-            f"- marginal real-time factor at 100 Hz ({R - S:g} s more flight / extra wall time): "
-            f"{(R - S) / max(dl['wall_s'] - d100['wall_s'], 1e-9):.2f}x; at 25 Hz ({L - S:g} s more): "
-            f"{(L - S) / max(g60['wall_s'] - g25['wall_s'], 1e-9):.2f}x",
-            f"- per-rule seconds, {L:g} s / {S:g} s at 25 Hz: " + ", ".join(
-                f"{k} {v:.1f}/{r['rule_groups_10'].get(k, 0.0):.1f}" for k, v in r["rule_groups_60"].items())]
+    out += [
+        "",
+        f"- camera rate: {S:g} s at 100 Hz costs {net_cost(d100, su) / net_cost(g25, su):.2f}x the "
+        f"{S:g} s at 25 Hz (net job seconds; 4x the frames)",
+        f"- marginal real-time factor at 100 Hz ({R - S:g} s more flight / extra wall time): "
+        f"{(R - S) / max(dl['wall_s'] - d100['wall_s'], 1e-9):.2f}x; at 25 Hz ({L - S:g} s more): "
+        f"{(L - S) / max(g60['wall_s'] - g25['wall_s'], 1e-9):.2f}x",
+        f"- per-rule seconds, {L:g} s / {S:g} s at 25 Hz: "
+        + ", ".join(f"{k} {v:.1f}/{r['rule_groups_10'].get(k, 0.0):.1f}" for k, v in r["rule_groups_60"].items()),
+    ]
     po = r["pose"]
-    out += [f"- pose solve with one call per 1 s segment instead of per 10 s chunk: {po['per_segment_fps']:.0f} "
-            f"frames/s ({po['per_segment_ratio']:.1f}x the reference); same poses: {po['per_segment_same_poses']}"]
+    out += [
+        f"- pose solve with one call per 1 s segment instead of per 10 s chunk: {po['per_segment_fps']:.0f} "
+        f"frames/s ({po['per_segment_ratio']:.1f}x the reference); same poses: {po['per_segment_same_poses']}"
+    ]
     return "\n".join(out) + "\n"
 
 
@@ -581,8 +773,12 @@ def main(argv=None) -> None:
     runs = {"dag_100hz_10s": [], "dag_25hz_10s": [], "dag_25hz_60s": [], "dag_100hz_long": []}
     # each flight's runs back to back: the first reads the recording into the page cache (the
     # flights together are about as large as this machine's memory), the fastest is kept
-    for key, cfg in (("dag_100hz_10s", raw100), ("dag_25hz_10s", g10), ("dag_25hz_60s", g60),
-                     ("dag_100hz_long", raw_long)):
+    for key, cfg in (
+        ("dag_100hz_10s", raw100),
+        ("dag_25hz_10s", g10),
+        ("dag_25hz_60s", g60),
+        ("dag_100hz_long", raw_long),
+    ):
         for _ in range(a.dag_reps):
             runs[key].append(run_dag(cfg))
             log(f"  {key}: {runs[key][-1]['wall_s']:.1f} s wall")

@@ -34,11 +34,23 @@ from pipeline.errors import InputError
 from pipeline.timebase import gps_week_start_iso, leap_seconds_for
 
 __all__ = [
-    "FlightConfig", "SideTopics", "RadarConfig", "ProcessingConfig",
-    "load_flight", "check_flight", "flight_from_dict", "config_dir", "read_yaml", "check_flight_id",
+    "FlightConfig",
+    "SideTopics",
+    "RadarConfig",
+    "ProcessingConfig",
+    "load_flight",
+    "check_flight",
+    "flight_from_dict",
+    "config_dir",
+    "read_yaml",
+    "check_flight_id",
     "flight_key_problems",
-    "load_calibration", "check_calibration", "calibration_from_dict", "dump_calibration",
-    "SCHEMA_DIR", "UNIT_TOL",
+    "load_calibration",
+    "check_calibration",
+    "calibration_from_dict",
+    "dump_calibration",
+    "SCHEMA_DIR",
+    "UNIT_TOL",
 ]
 
 SCHEMA_DIR = Path(__file__).resolve().parent.parent / "schemas"
@@ -62,11 +74,14 @@ class _Loader(yaml.SafeLoader):
 
 _Loader.add_implicit_resolver(
     "tag:yaml.org,2002:float",
-    re.compile(r"""^(?:[-+]?(?:[0-9][0-9_]*)\.[0-9_]*(?:[eE][-+]?[0-9]+)?
+    re.compile(
+        r"""^(?:[-+]?(?:[0-9][0-9_]*)\.[0-9_]*(?:[eE][-+]?[0-9]+)?
                   |[-+]?(?:[0-9][0-9_]*)(?:[eE][-+]?[0-9]+)
                   |\.[0-9_]+(?:[eE][-+]?[0-9]+)?
                   |[-+]?\.(?:inf|Inf|INF)
-                  |\.(?:nan|NaN|NAN))$""", re.X),
+                  |\.(?:nan|NaN|NAN))$""",
+        re.X,
+    ),
     list("-+0123456789."),
 )
 
@@ -105,8 +120,12 @@ def _check_expanded_size(path: Path, root) -> None:
             return size[k]
         if k in active:
             m = node.start_mark
-            raise InputError(path, f"line {m.line + 1} column {m.column + 1}", None,
-                             "recursive YAML alias (a node that contains itself)")
+            raise InputError(
+                path,
+                f"line {m.line + 1} column {m.column + 1}",
+                None,
+                "recursive YAML alias (a node that contains itself)",
+            )
         active.add(k)
         n = 1
         if isinstance(node, yaml.SequenceNode):
@@ -117,9 +136,13 @@ def _check_expanded_size(path: Path, root) -> None:
         size[k] = n
         if n > MAX_YAML_NODES:
             m = node.start_mark
-            raise InputError(path, f"line {m.line + 1} column {m.column + 1}", f"{n} nodes",
-                             f"the YAML expands to more than {MAX_YAML_NODES} nodes through "
-                             "aliases (an alias bomb?)", "write the values out, without nested aliases")
+            raise InputError(
+                path,
+                f"line {m.line + 1} column {m.column + 1}",
+                f"{n} nodes",
+                f"the YAML expands to more than {MAX_YAML_NODES} nodes through aliases (an alias bomb?)",
+                "write the values out, without nested aliases",
+            )
         return n
 
     count(root)
@@ -131,7 +154,7 @@ def _read_yaml(path: Path, what: str) -> tuple[Any, list[Problem]]:
     try:
         text = path.read_text(encoding="utf-8")
     except UnicodeDecodeError as err:
-        raise InputError(path, "file", err.object[err.start:err.end], "not valid UTF-8") from None
+        raise InputError(path, "file", err.object[err.start : err.end], "not valid UTF-8") from None
     loader = _Loader(text)
     loader.duplicates = []
     try:
@@ -207,7 +230,7 @@ _Validator = validators.extend(Draft202012Validator, {"pattern": _full_pattern})
 #: Keys of earlier versions that did nothing and were removed: why, and what to do.
 REMOVED_KEYS = {
     "processing.centroid_window_px": "removed key: it never set anything (each LED's centring window "
-                                     "adapts to its spot, docs/leds.md); delete it from the flight config",
+    "adapts to its spot, docs/leds.md); delete it from the flight config",
 }
 
 
@@ -224,8 +247,13 @@ def _schema_problems(data: Any, schema: dict) -> list[Problem]:
             for key in err.instance:
                 if key not in allowed:
                     why = REMOVED_KEYS.get(_fmt_path(parts + [key]))
-                    probs.append((_fmt_path(parts + [key]), err.instance[key], why if why else
-                                  f"unknown key (allowed: {', '.join(allowed)})"))
+                    probs.append(
+                        (
+                            _fmt_path(parts + [key]),
+                            err.instance[key],
+                            why if why else f"unknown key (allowed: {', '.join(allowed)})",
+                        )
+                    )
         elif err.validator == "not":
             probs.append((_fmt_path(parts), err.instance, f"{err.instance!r} is not allowed"))
         else:
@@ -266,8 +294,7 @@ def _raise(file, probs: list[Problem]):
     if len(probs) == 1:
         f, v, m = probs[0]
         raise InputError(file, f, v, m)
-    raise InputError(file, "multiple", len(probs),
-                     f"{len(probs)} problems:\n" + "\n".join(_format(file, probs)))
+    raise InputError(file, "multiple", len(probs), f"{len(probs)} problems:\n" + "\n".join(_format(file, probs)))
 
 
 def _get(d: Any, *keys):
@@ -386,8 +413,8 @@ def _leap_problems(d: dict) -> list[Problem]:
 
     Accepted: a value the table gives somewhere in the week or the day before or after it
     (GPS and UTC days differ by the leap seconds; flights may cross the week's end; the
-    recording's start is checked exactly by `pipeline.workflow.plan.check_leap_at`); any value when the week reaches past
-    `pipeline.timebase.LEAP_SECONDS_KNOWN_UNTIL` (the table may not know a newer leap
+    recording's start is checked exactly by `pipeline.workflow.plan.check_leap_at`); any value
+    when the week reaches past `pipeline.timebase.LEAP_SECONDS_KNOWN_UNTIL` (the table may not know a newer leap
     second yet); any value with ``processing.leap_seconds_override: true``.
     """
     import datetime as dt
@@ -406,11 +433,16 @@ def _leap_problems(d: dict) -> list[Problem]:
     table = sorted({leap_seconds_for(first), leap_seconds_for(last)})
     if leap in table:
         return []
-    return [("leap_seconds", leap,
-             f"GPS-UTC in GPS week {week} ({first} to {last}) is "
-             f"{' or '.join(map(str, table))} s by the table in pipeline/timebase.py "
-             "(fix: remove leap_seconds to use the table, or, if the table is wrong, set "
-             "processing.leap_seconds_override: true)")]
+    return [
+        (
+            "leap_seconds",
+            leap,
+            f"GPS-UTC in GPS week {week} ({first} to {last}) is "
+            f"{' or '.join(map(str, table))} s by the table in pipeline/timebase.py "
+            "(fix: remove leap_seconds to use the table, or, if the table is wrong, set "
+            "processing.leap_seconds_override: true)",
+        )
+    ]
 
 
 def _output_problems(d: dict, base_dir: Path, repo_root: Path) -> list[Problem]:
@@ -421,21 +453,34 @@ def _output_problems(d: dict, base_dir: Path, repo_root: Path) -> list[Problem]:
     if not (isinstance(out, str) and out):
         return []
     out_real = Path(os.path.realpath(repo_root / out))
-    inputs = [("bags", b) for b in d.get("bags", []) if isinstance(b, str) and b] \
-        if isinstance(d.get("bags"), list) else []
+    inputs = (
+        [("bags", b) for b in d.get("bags", []) if isinstance(b, str) and b] if isinstance(d.get("bags"), list) else []
+    )
     inputs += [(k, d[k]) for k in ("sbet", "pulses", "calibration") if isinstance(d.get(k), str) and d[k]]
     written = [out_real / n for n in OUTPUT_NAMES]
     probs = []
     for key, v in inputs:
         p = Path(os.path.realpath(base_dir / v))
         if p.is_dir() and (out_real == p or p in out_real.parents):
-            probs.append(("output_dir", out, f"is inside the input folder {p} ({key} = {v!r}): "
-                          "the run's own files would become its inputs (fix: choose an output_dir "
-                          "outside every bag folder)"))
+            probs.append(
+                (
+                    "output_dir",
+                    out,
+                    f"is inside the input folder {p} ({key} = {v!r}): "
+                    "the run's own files would become its inputs (fix: choose an output_dir "
+                    "outside every bag folder)",
+                )
+            )
         for w in written:
             if p == w or w in p.parents:
-                probs.append(("output_dir", out, f"the run writes {w}, where the input {key} = {v!r} "
-                              "is (fix: move the input or choose another output_dir)"))
+                probs.append(
+                    (
+                        "output_dir",
+                        out,
+                        f"the run writes {w}, where the input {key} = {v!r} "
+                        "is (fix: move the input or choose another output_dir)",
+                    )
+                )
     return probs
 
 
@@ -469,13 +514,11 @@ def _flight_problems(d: Any, base_dir: Path, repo_root=None) -> list[Problem]:
             elif p.is_dir():
                 kinds.add("ROS 2")
                 if not (p / "metadata.yaml").is_file():
-                    probs.append((f"bags[{i}]", v,
-                                  "folder is not a ROS 2 bag (no metadata.yaml)"))
+                    probs.append((f"bags[{i}]", v, "folder is not a ROS 2 bag (no metadata.yaml)"))
             else:
                 kinds.add("ROS 1" if p.suffix == ".bag" else "?")
                 if p.suffix != ".bag":
-                    probs.append((f"bags[{i}]", v,
-                                  "not a ROS 1 .bag file nor a ROS 2 bag folder"))
+                    probs.append((f"bags[{i}]", v, "not a ROS 1 .bag file nor a ROS 2 bag folder"))
         if "ROS 1" in kinds and "ROS 2" in kinds:
             probs.append(("bags", bags, "mixes ROS 1 and ROS 2 bags"))
     return _sort_unique(probs)
@@ -499,8 +542,9 @@ def check_flight_id(value, file) -> None:
     ``outputs/<flight_id>`` of the demo and the simulator)."""
     probs = _schema_problems(value, _schema("flight.schema.json")["properties"]["flight_id"])
     if probs:
-        raise InputError(file, "flight_id", value, probs[0][2],
-                         "use letters, digits, '.', '_' and '-' only (a single folder name)")
+        raise InputError(
+            file, "flight_id", value, probs[0][2], "use letters, digits, '.', '_' and '-' only (a single folder name)"
+        )
 
 
 def check_flight(path, repo_root=None) -> list[str]:
@@ -526,8 +570,7 @@ def check_flight(path, repo_root=None) -> list[str]:
     return _format(path, probs + _flight_problems(d, config_dir(path), repo_root))
 
 
-def flight_from_dict(d: dict, *, file="<flight config>", base_dir=".",
-                     repo_root=None) -> FlightConfig:
+def flight_from_dict(d: dict, *, file="<flight config>", base_dir=".", repo_root=None) -> FlightConfig:
     """Validate a flight config mapping and build a `FlightConfig`.
 
     Parameters
@@ -572,21 +615,24 @@ def flight_from_dict(d: dict, *, file="<flight config>", base_dir=".",
         sbet=_abs(base_dir, d["sbet"]),
         pulses=_abs(base_dir, d["pulses"]),
         calibration=_abs(base_dir, d["calibration"]),
-        topics={k: SideTopics(image=v["image"], range=v["range"])
-                for k, v in d["topics"].items()},
-        radar=RadarConfig(wavelength_m=float(d["radar"]["wavelength"]),
-                          look_angle_rad=float(d["radar"]["look_angle"]),
-                          slant_range_m=float(d["radar"]["slant_range"])),
+        topics={k: SideTopics(image=v["image"], range=v["range"]) for k, v in d["topics"].items()},
+        radar=RadarConfig(
+            wavelength_m=float(d["radar"]["wavelength"]),
+            look_angle_rad=float(d["radar"]["look_angle"]),
+            slant_range_m=float(d["radar"]["slant_range"]),
+        ),
         output_dir=_abs(repo_root, d["output_dir"]),
-        processing=ProcessingConfig(chunk_seconds=float(proc["chunk_seconds"]),
-                                    max_gap_s=float(proc["max_gap_s"]),
-                                    track_reset_s=float(proc["track_reset_s"]),
-                                    pos_max_gap_s=float(proc["pos_max_gap_s"]),
-                                    range_max_gap_s=float(proc["range_max_gap_s"]),
-                                    leap_seconds_override=proc.get("leap_seconds_override") is True,
-                                    estimator=str(proc["estimator"]),
-                                    max_length_sigma_m=float(proc["max_length_sigma_m"]),
-                                    max_roll_sigma_rad=float(proc["max_roll_sigma_rad"])),
+        processing=ProcessingConfig(
+            chunk_seconds=float(proc["chunk_seconds"]),
+            max_gap_s=float(proc["max_gap_s"]),
+            track_reset_s=float(proc["track_reset_s"]),
+            pos_max_gap_s=float(proc["pos_max_gap_s"]),
+            range_max_gap_s=float(proc["range_max_gap_s"]),
+            leap_seconds_override=proc.get("leap_seconds_override") is True,
+            estimator=str(proc["estimator"]),
+            max_length_sigma_m=float(proc["max_length_sigma_m"]),
+            max_roll_sigma_rad=float(proc["max_roll_sigma_rad"]),
+        ),
         raw=raw,
     )
 
@@ -638,8 +684,7 @@ def _radial_fold(k1: float, k2: float, k3: float, rho: float) -> float | None:
     reach = np.flatnonzero(rd >= rho)
     fold = np.flatnonzero(np.diff(rd) <= 0)
     stop = reach[0] if reach.size else r.size
-    return float(r[fold[0]]) if fold.size and fold[0] < stop else (
-        None if reach.size else float(r[-1]))
+    return float(r[fold[0]]) if fold.size and fold[0] < stop else (None if reach.size else float(r[-1]))
 
 
 def _intrinsics_problems(cam: Any, side: str) -> list[Problem]:
@@ -650,14 +695,21 @@ def _intrinsics_problems(cam: Any, side: str) -> list[Problem]:
     if not isinstance(cam, dict):
         return []
     num = {k: cam.get(k) for k in ("width", "height", "fx", "fy", "cx", "cy")}
-    if not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
-               for v in num.values()) or min(num["width"], num["height"], num["fx"], num["fy"]) <= 0:
+    if (
+        not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in num.values())
+        or min(num["width"], num["height"], num["fx"], num["fy"]) <= 0
+    ):
         return []  # the schema reports these
     probs: list[Problem] = []
     for c, size in (("cx", "width"), ("cy", "height")):
         if not -0.5 <= num[c] <= num[size] - 0.5:
-            probs.append((f"{side}.camera.{c}", num[c], f"principal point outside the image "
-                          f"[-0.5, {size} - 0.5 = {num[size] - 0.5}] px"))
+            probs.append(
+                (
+                    f"{side}.camera.{c}",
+                    num[c],
+                    f"principal point outside the image [-0.5, {size} - 0.5 = {num[size] - 0.5}] px",
+                )
+            )
     dist = _num_array(cam.get("distortion"), (5,))
     if dist is not None and np.all(np.isfinite(dist)) and not probs:
         k1, k2, p1, p2, k3 = dist
@@ -666,13 +718,23 @@ def _intrinsics_problems(cam: Any, side: str) -> list[Problem]:
         rho = math.hypot(du, dv)
         r = _radial_fold(k1, k2, k3, rho)
         if r is not None:
-            probs.append((f"{side}.camera.distortion", dist.tolist(),
-                          f"the radial distortion folds back at normalised radius {r:.4g}, inside "
-                          f"the image (corner at {rho:.4g}): not a lens model (k1, k2, k3 wrong?)"))
+            probs.append(
+                (
+                    f"{side}.camera.distortion",
+                    dist.tolist(),
+                    f"the radial distortion folds back at normalised radius {r:.4g}, inside "
+                    f"the image (corner at {rho:.4g}): not a lens model (k1, k2, k3 wrong?)",
+                )
+            )
         elif 3 * max(abs(p1), abs(p2)) * rho > 0.1:  # 2 p1 x y + p2 (r^2 + 2 x^2) <= 3 p r^2
-            probs.append((f"{side}.camera.distortion", dist.tolist(),
-                          "tangential distortion p1, p2 displaces the image corners by more than "
-                          "10 % of their radius: not a lens model"))
+            probs.append(
+                (
+                    f"{side}.camera.distortion",
+                    dist.tolist(),
+                    "tangential distortion p1, p2 displaces the image corners by more than "
+                    "10 % of their radius: not a lens model",
+                )
+            )
     return probs
 
 
@@ -685,8 +747,10 @@ def _calibration_problems(d: Any) -> list[Problem]:
             q = _num_array(_get(d, side, *keys), (4,))
             if q is not None and np.all(np.isfinite(q)):
                 probs += _unit_problem(q.tolist(), _fmt_path((side,) + keys), "quaternion")
-        for keys, what in ((("lrf", "direction"), "beam direction"),
-                           (("target", "reflector", "normal"), "reflector normal")):
+        for keys, what in (
+            (("lrf", "direction"), "beam direction"),
+            (("target", "reflector", "normal"), "reflector normal"),
+        ):
             v = _num_array(_get(d, side, *keys), (3,))
             if v is not None and np.all(np.isfinite(v)):
                 probs += _unit_problem(v.tolist(), _fmt_path((side,) + keys), what)
@@ -697,9 +761,13 @@ def _calibration_problems(d: Any) -> list[Problem]:
             longest = max(np.linalg.norm(b - a), np.linalg.norm(c - a), np.linalg.norm(c - b))
             area2 = np.linalg.norm(np.cross(b - a, c - a))
             if longest == 0 or area2 / longest**2 < COLLINEAR_TOL:
-                probs.append((_fmt_path((side, "target", "leds")), leds.tolist(),
-                              "the 3 LEDs are collinear (or coincide): the target pose "
-                              "is not determined"))
+                probs.append(
+                    (
+                        _fmt_path((side, "target", "leds")),
+                        leds.tolist(),
+                        "the 3 LEDs are collinear (or coincide): the target pose is not determined",
+                    )
+                )
     return _sort_unique(probs)
 
 
@@ -724,8 +792,7 @@ def check_calibration(path) -> list[str]:
 
 
 def _pose(d) -> tuple[Rotation, np.ndarray]:
-    return (Rotation.from_quat(np.asarray(d["quaternion"], float)),
-            np.asarray(d["translation"], float))
+    return (Rotation.from_quat(np.asarray(d["quaternion"], float)), np.asarray(d["translation"], float))
 
 
 def _side_from_dict(s: dict) -> SideCalibration:
@@ -733,21 +800,30 @@ def _side_from_dict(s: dict) -> SideCalibration:
     R_body_cam, t_body_cam = _pose(cam["T_body_cam"])
     R_tgt_ant, t_tgt_ant = _pose(tgt["T_tgt_ant"])
     return SideCalibration(
-        camera=Camera(width=int(cam["width"]), height=int(cam["height"]),
-                      fx=float(cam["fx"]), fy=float(cam["fy"]),
-                      cx=float(cam["cx"]), cy=float(cam["cy"]),
-                      distortion=np.asarray(cam["distortion"], float)),
+        camera=Camera(
+            width=int(cam["width"]),
+            height=int(cam["height"]),
+            fx=float(cam["fx"]),
+            fy=float(cam["fy"]),
+            cx=float(cam["cx"]),
+            cy=float(cam["cy"]),
+            distortion=np.asarray(cam["distortion"], float),
+        ),
         centroid_sigma_px=float(cam["centroid_sigma"]),
         camera_time_offset_s=float(cam["time_offset"]),
         R_body_cam=R_body_cam,
         t_body_cam=t_body_cam,
-        laser=Laser(origin=np.asarray(lrf["origin"], float),
-                    direction=np.asarray(lrf["direction"], float),
-                    range_offset=float(lrf["range_offset"]), sigma=float(lrf["sigma"])),
+        laser=Laser(
+            origin=np.asarray(lrf["origin"], float),
+            direction=np.asarray(lrf["direction"], float),
+            range_offset=float(lrf["range_offset"]),
+            sigma=float(lrf["sigma"]),
+        ),
         laser_time_offset_s=float(lrf["time_offset"]),
         leds_tgt=np.asarray(tgt["leds"], float),
-        reflector=Reflector(normal=np.asarray(tgt["reflector"]["normal"], float),
-                            offset=float(tgt["reflector"]["offset"])),
+        reflector=Reflector(
+            normal=np.asarray(tgt["reflector"]["normal"], float), offset=float(tgt["reflector"]["offset"])
+        ),
         R_tgt_ant=R_tgt_ant,
         t_tgt_ant=t_tgt_ant,
     )
@@ -803,8 +879,7 @@ def read_calibration(path) -> tuple[dict, dict[str, SideCalibration]]:
 
 
 def _pose_dict(R: Rotation, t) -> dict:
-    return {"translation": [float(v) for v in np.asarray(t, float)],
-            "quaternion": [float(v) for v in R.as_quat()]}
+    return {"translation": [float(v) for v in np.asarray(t, float)], "quaternion": [float(v) for v in R.as_quat()]}
 
 
 def calibration_to_dict(calib: dict[str, SideCalibration]) -> dict:
@@ -815,8 +890,12 @@ def calibration_to_dict(calib: dict[str, SideCalibration]) -> dict:
         c = s.camera
         out[side] = {
             "camera": {
-                "width": int(c.width), "height": int(c.height),
-                "fx": float(c.fx), "fy": float(c.fy), "cx": float(c.cx), "cy": float(c.cy),
+                "width": int(c.width),
+                "height": int(c.height),
+                "fx": float(c.fx),
+                "fy": float(c.fy),
+                "cx": float(c.cx),
+                "cy": float(c.cy),
                 "distortion": [float(v) for v in np.asarray(c.distortion)],
                 "centroid_sigma": float(s.centroid_sigma_px),
                 "time_offset": float(s.camera_time_offset_s),
@@ -831,8 +910,7 @@ def calibration_to_dict(calib: dict[str, SideCalibration]) -> dict:
             },
             "target": {
                 "leds": [[float(v) for v in row] for row in np.asarray(s.leds_tgt)],
-                "reflector": {"normal": [float(v) for v in s.reflector.normal],
-                              "offset": float(s.reflector.offset)},
+                "reflector": {"normal": [float(v) for v in s.reflector.normal], "offset": float(s.reflector.offset)},
                 "T_tgt_ant": _pose_dict(s.R_tgt_ant, s.t_tgt_ant),
             },
         }
@@ -851,5 +929,4 @@ def dump_calibration(calib: dict[str, SideCalibration], path) -> None:
         `load_calibration` gives back identical numbers.
     """
     with open(path, "w", encoding="utf-8") as f:
-        yaml.safe_dump(calibration_to_dict(calib), f, sort_keys=False,
-                       default_flow_style=None, width=120)
+        yaml.safe_dump(calibration_to_dict(calib), f, sort_keys=False, default_flow_style=None, width=120)

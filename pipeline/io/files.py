@@ -30,8 +30,9 @@ def open_write(path, mode: str = "w", encoding: str | None = "utf-8"):
         fd = os.open(path, flags, 0o644)
     except OSError as err:
         if Path(path).is_symlink():
-            raise OSError(err.errno, f"refusing to write {path}: it is a symbolic link "
-                          f"(to {os.readlink(path)})") from None
+            raise OSError(
+                err.errno, f"refusing to write {path}: it is a symbolic link (to {os.readlink(path)})"
+            ) from None
         raise
     return os.fdopen(fd, mode, encoding=None if "b" in mode else encoding)
 

@@ -4,8 +4,8 @@ Products must be byte-identical for identical inputs (ICD section 5) and never v
 half-written: every file is written to a temporary name in the same directory and renamed
 into place with ``os.replace`` once complete; on any error (disk full included) the temporary
 is removed, and temporaries left by a killed writer are removed by the next write of the file.
-Object modification times are not stored (``track_times=False``), attributes are written in sorted order and datasets in the order
-given, so the bytes depend on the content only.
+Object modification times are not stored (``track_times=False``), attributes are written in
+sorted order and datasets in the order given, so the bytes depend on the content only.
 """
 
 from __future__ import annotations
@@ -68,8 +68,9 @@ class H5Writer:
         need = self.need_bytes + (1 << 16)
         free = shutil.disk_usage(path.parent).free
         if free < need:
-            raise OSError(errno.ENOSPC, f"cannot write {path}: No space left on device "
-                          f"({free} bytes free, about {need} needed)")
+            raise OSError(
+                errno.ENOSPC, f"cannot write {path}: No space left on device ({free} bytes free, about {need} needed)"
+            )
         fd, self._tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
         os.close(fd)
         try:
@@ -95,7 +96,7 @@ class H5Writer:
         d = self._ds[name]  # h5py's path lookup costs more than writing a block of 8192 rows
         block = np.ascontiguousarray(block, dtype=d.dtype)
         if len(block):
-            d.write_direct(block, dest_sel=np.s_[start:start + len(block)])
+            d.write_direct(block, dest_sel=np.s_[start : start + len(block)])
 
     def set_dims(self, dims: dict) -> None:
         """Named dimensions for netCDF readers, attached at the end (see :func:`write_h5`)."""
@@ -124,8 +125,9 @@ class H5Writer:
                         scale.make_scale(f"{_PURE_DIM}{n:10d}")
                     scale = f[dn]
                     if scale.shape[0] != d.shape[axis]:
-                        raise ValueError(f"{name}: axis {axis} has length {d.shape[axis]}, "
-                                         f"dimension {dn!r} has {scale.shape[0]}")
+                        raise ValueError(
+                            f"{name}: axis {axis} has length {d.shape[axis]}, dimension {dn!r} has {scale.shape[0]}"
+                        )
                 d.dims[axis].attach_scale(scale)
 
     def __exit__(self, exc_type, exc, tb) -> None:
@@ -155,8 +157,9 @@ class H5Writer:
             raise
 
 
-def write_h5(path, datasets: dict, root_attrs: dict | None = None, dims: dict | None = None,
-             links: dict | None = None) -> None:
+def write_h5(
+    path, datasets: dict, root_attrs: dict | None = None, dims: dict | None = None, links: dict | None = None
+) -> None:
     """Write ``{"/group/name": (array, attrs)}`` atomically to ``path``.
 
     Parameters
@@ -183,10 +186,13 @@ def read_h5(path) -> dict:
     dataset with several names (hard links) is there under each."""
     out = {}
     with h5py.File(path, "r") as f:
+
         def visit(name, link):
             obj = f[name]
             if isinstance(obj, h5py.Dataset) and not str(obj.attrs.get("NAME", b"")).startswith(
-                    ("b'" + _PURE_DIM, _PURE_DIM)):
+                ("b'" + _PURE_DIM, _PURE_DIM)
+            ):
                 out["/" + name] = obj[()]
+
         f.visititems_links(visit)
     return out

@@ -33,26 +33,37 @@ _INDEX = "index"
 
 def _read_header(path: Path) -> list[str]:
     if not path.is_file():
-        raise InputError(path, "file", str(path), "pulse file does not exist",
-                         fix="check the 'pulses' path in the flight config")
+        raise InputError(
+            path, "file", str(path), "pulse file does not exist", fix="check the 'pulses' path in the flight config"
+        )
     with open(path, "rb") as f:
         raw = f.readline()
     try:
         first = raw.decode("utf-8-sig")
     except UnicodeDecodeError as err:
-        raise InputError(path, "line 1", raw[err.start:err.end],
-                         "header is not valid UTF-8") from None
+        raise InputError(path, "line 1", raw[err.start : err.end], "header is not valid UTF-8") from None
     if not first.strip():
-        raise InputError(path, "line 1", first, "file is empty (no header line)",
-                         fix="the first line must be a CSV header with a 'time' column")
+        raise InputError(
+            path,
+            "line 1",
+            first,
+            "file is empty (no header line)",
+            fix="the first line must be a CSV header with a 'time' column",
+        )
     try:
         header = [h.strip() for h in next(csv.reader([first]))]
     except csv.Error as err:  # e.g. a bare carriage return inside the header line
-        raise InputError(path, "line 1", first, f"header is not a CSV line: {err}",
-                         fix="the first line must be a CSV header with a 'time' column") from None
+        raise InputError(
+            path,
+            "line 1",
+            first,
+            f"header is not a CSV line: {err}",
+            fix="the first line must be a CSV header with a 'time' column",
+        ) from None
     if _TIME not in header:
-        raise InputError(path, "header", header, "required column 'time' is missing",
-                         fix="name the GPS-seconds column 'time'")
+        raise InputError(
+            path, "header", header, "required column 'time' is missing", fix="name the GPS-seconds column 'time'"
+        )
     for name in (_TIME, _INDEX):
         if header.count(name) > 1:
             raise InputError(path, "header", header, f"column {name!r} appears more than once")
@@ -67,14 +78,30 @@ def _fast(path: Path, header: list[str]):
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # "input contained no data"
             if i_i is None:
-                t = np.loadtxt(path, delimiter=",", skiprows=1, usecols=(i_t,),
-                               dtype=np.float64, comments=None, quotechar='"',
-                               encoding="utf-8", ndmin=1)
+                t = np.loadtxt(
+                    path,
+                    delimiter=",",
+                    skiprows=1,
+                    usecols=(i_t,),
+                    dtype=np.float64,
+                    comments=None,
+                    quotechar='"',
+                    encoding="utf-8",
+                    ndmin=1,
+                )
                 idx = np.arange(t.shape[0], dtype=np.int64)
             else:
-                rec = np.loadtxt(path, delimiter=",", skiprows=1, usecols=(i_t, i_i),
-                                 dtype=np.dtype([("t", "f8"), ("i", "i8")]),
-                                 comments=None, quotechar='"', encoding="utf-8", ndmin=1)
+                rec = np.loadtxt(
+                    path,
+                    delimiter=",",
+                    skiprows=1,
+                    usecols=(i_t, i_i),
+                    dtype=np.dtype([("t", "f8"), ("i", "i8")]),
+                    comments=None,
+                    quotechar='"',
+                    encoding="utf-8",
+                    ndmin=1,
+                )
                 t = np.ascontiguousarray(rec["t"])
                 idx = np.ascontiguousarray(rec["i"])
     except (ValueError, UnicodeDecodeError, IndexError):
@@ -121,8 +148,7 @@ def _slow(path: Path, header: list[str]):
         text = data.decode("utf-8-sig")
     except UnicodeDecodeError as err:
         bad_line = data.count(b"\n", 0, err.start) + 1
-        raise InputError(path, f"line {bad_line}", data[err.start:err.end],
-                         "not valid UTF-8") from None
+        raise InputError(path, f"line {bad_line}", data[err.start : err.end], "not valid UTF-8") from None
     f = io.StringIO(text, newline="")
     f.readline()
     reader = csv.reader(f)
@@ -134,31 +160,40 @@ def _slow(path: Path, header: list[str]):
                 continue  # blank line
             if len(row) < need:
                 col = _TIME if len(row) <= i_t else _INDEX
-                raise InputError(path, f"line {line_no} column {col}", ",".join(row),
-                                 f"row has {len(row)} fields, the header has {len(header)}")
+                raise InputError(
+                    path,
+                    f"line {line_no} column {col}",
+                    ",".join(row),
+                    f"row has {len(row)} fields, the header has {len(header)}",
+                )
             s = row[i_t]
             t = _parse_float(s)
             if t is None:
-                raise InputError(path, f"line {line_no} column time", s,
-                                 "not a number")
+                raise InputError(path, f"line {line_no} column time", s, "not a number")
             if not math.isfinite(t):
-                raise InputError(path, f"line {line_no} column time", s,
-                                 "time is not finite")
+                raise InputError(path, f"line {line_no} column time", s, "time is not finite")
             if times and not t > times[-1]:
-                what = ("duplicated time (equal to line %d)" if t == times[-1]
-                        else "unsorted: time is earlier than on line %d") % prev_line
-                raise InputError(path, f"line {line_no} column time", s,
-                                 f"times not strictly increasing: {what}",
-                                 fix="one row per pulse, in time order")
+                what = (
+                    "duplicated time (equal to line %d)"
+                    if t == times[-1]
+                    else "unsorted: time is earlier than on line %d"
+                ) % prev_line
+                raise InputError(
+                    path,
+                    f"line {line_no} column time",
+                    s,
+                    f"times not strictly increasing: {what}",
+                    fix="one row per pulse, in time order",
+                )
             if i_i is not None:
                 s_i = row[i_i]
                 k = _parse_int(s_i)
                 if k is None:
-                    raise InputError(path, f"line {line_no} column index", s_i,
-                                     "index is not an integer (int64)")
+                    raise InputError(path, f"line {line_no} column index", s_i, "index is not an integer (int64)")
                 if k in seen_index:
-                    raise InputError(path, f"line {line_no} column index", s_i,
-                                     f"duplicate index (also on line {seen_index[k]})")
+                    raise InputError(
+                        path, f"line {line_no} column index", s_i, f"duplicate index (also on line {seen_index[k]})"
+                    )
                 seen_index[k] = line_no
                 index.append(k)
             times.append(t)
@@ -168,8 +203,7 @@ def _slow(path: Path, header: list[str]):
     if not times:
         raise InputError(path, "data rows", 0, "file has a header but no pulses")
     t_arr = np.array(times, dtype=np.float64)
-    idx = (np.array(index, dtype=np.int64) if i_i is not None
-           else np.arange(t_arr.shape[0], dtype=np.int64))
+    idx = np.array(index, dtype=np.int64) if i_i is not None else np.arange(t_arr.shape[0], dtype=np.int64)
     return t_arr, idx
 
 

@@ -21,23 +21,33 @@ from scipy.spatial.transform import Rotation
 from pipeline import frames as _frames
 from pipeline.errors import InputError
 
-__all__ = ["Sbet", "read_sbet", "write_sbet", "R_ned_body", "wrap_angle_rad",
-           "SBET_FIELDS", "RECORD_BYTES"]
+__all__ = ["Sbet", "read_sbet", "write_sbet", "R_ned_body", "wrap_angle_rad", "SBET_FIELDS", "RECORD_BYTES"]
 
 #: Field names of one SBET record, in file order.
 SBET_FIELDS = (
-    "time", "latitude", "longitude", "altitude",
-    "x_velocity", "y_velocity", "z_velocity",
-    "roll", "pitch", "platform_heading", "wander_angle",
-    "x_acceleration", "y_acceleration", "z_acceleration",
-    "x_angular_rate", "y_angular_rate", "z_angular_rate",
+    "time",
+    "latitude",
+    "longitude",
+    "altitude",
+    "x_velocity",
+    "y_velocity",
+    "z_velocity",
+    "roll",
+    "pitch",
+    "platform_heading",
+    "wander_angle",
+    "x_acceleration",
+    "y_acceleration",
+    "z_acceleration",
+    "x_angular_rate",
+    "y_angular_rate",
+    "z_angular_rate",
 )
 _N_FIELDS = len(SBET_FIELDS)
 #: Bytes per record (17 float64).
 RECORD_BYTES = 8 * _N_FIELDS
 _COL = {name: i for i, name in enumerate(SBET_FIELDS)}
-_USED = ("time", "latitude", "longitude", "altitude", "roll", "pitch",
-         "platform_heading", "wander_angle")
+_USED = ("time", "latitude", "longitude", "altitude", "roll", "pitch", "platform_heading", "wander_angle")
 
 
 @dataclass(frozen=True)
@@ -106,22 +116,25 @@ def R_ned_body(roll_rad, pitch_rad, heading_rad) -> Rotation:
         Maps body (FRD) coordinates into NED: ``p_ned = R_ned_body.apply(p_body)``.
     """
     # One source of truth for the convention: pipeline.frames (intrinsic 'ZYX').
-    roll, pitch, heading = np.broadcast_arrays(np.asarray(roll_rad, float),
-                                               np.asarray(pitch_rad, float),
-                                               np.asarray(heading_rad, float))
+    roll, pitch, heading = np.broadcast_arrays(
+        np.asarray(roll_rad, float), np.asarray(pitch_rad, float), np.asarray(heading_rad, float)
+    )
     return _frames.R_ned_body(roll, pitch, heading)
 
 
 def _map_records(path: Path) -> np.ndarray:
     if not path.is_file():
-        raise InputError(path, "file", str(path), "SBET file does not exist",
-                         fix="check the 'sbet' path in the flight config")
+        raise InputError(
+            path, "file", str(path), "SBET file does not exist", fix="check the 'sbet' path in the flight config"
+        )
     size = path.stat().st_size
     if size == 0:
         raise InputError(path, "file size", 0, "SBET file is empty")
     if size % RECORD_BYTES:
         raise InputError(
-            path, "file size", size,
+            path,
+            "file size",
+            size,
             f"not a multiple of the {RECORD_BYTES}-byte SBET record "
             f"({size // RECORD_BYTES} whole records + {size % RECORD_BYTES} bytes)",
             fix="file is truncated or not an SBET (17 little-endian float64 per record)",
@@ -165,8 +178,7 @@ def read_sbet(path) -> Sbet:
     for name in _USED:
         i = _first_bad(~np.isfinite(cols[name]))
         if i is not None:
-            raise InputError(path, f"record {i} {name}", float(cols[name][i]),
-                             "value is not finite")
+            raise InputError(path, f"record {i} {name}", float(cols[name][i]), "value is not finite")
     limits = (
         ("latitude", lambda v: np.abs(v) > np.pi / 2, "|latitude| > pi/2 rad"),
         ("longitude", lambda v: np.abs(v) > 2 * np.pi, "longitude outside [-2 pi, 2 pi] rad"),
@@ -176,15 +188,16 @@ def read_sbet(path) -> Sbet:
     for name, bad, what in limits:
         i = _first_bad(bad(cols[name]))
         if i is not None:
-            raise InputError(path, f"record {i} {name}", float(cols[name][i]),
-                             f"{what}: not an SBET in radians?")
+            raise InputError(path, f"record {i} {name}", float(cols[name][i]), f"{what}: not an SBET in radians?")
     t = cols["time"]
     i = _first_bad(np.diff(t) <= 0)
     if i is not None:
         k = i + 1
         kind = "repeats" if t[k] == t[i] else "goes backwards from"
         raise InputError(
-            path, f"record {k} time", float(t[k]),
+            path,
+            f"record {k} time",
+            float(t[k]),
             f"time not strictly increasing: {kind} record {i} time {float(t[i])!r}",
         )
 

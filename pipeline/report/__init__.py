@@ -28,8 +28,7 @@ from pipeline.report.figures import FIGURE_TEXT, FIGURES, TRUTH_FIGURES
 from pipeline.report.load import flight_inputs
 from pipeline.report.summary import format_summary, summary
 
-__all__ = ["write_report", "summary", "format_summary", "flight_inputs", "FIGURES", "TRUTH_FIGURES",
-           "FIGURE_TEXT"]
+__all__ = ["write_report", "summary", "format_summary", "flight_inputs", "FIGURES", "TRUTH_FIGURES", "FIGURE_TEXT"]
 
 
 def write_report(report_dir, *, baseline, frames=None, calibration=None, truth=None) -> Path:
@@ -73,8 +72,7 @@ def write_report(report_dir, *, baseline, frames=None, calibration=None, truth=N
     s = summary_of(ld)
     rep = Path(report_dir)
     if rep.is_symlink():  # the figures would be written outside output_dir (pipeline.io.files)
-        raise InputError(rep, "report", os.readlink(rep), "the report folder is a symbolic link",
-                         "remove the link")
+        raise InputError(rep, "report", os.readlink(rep), "the report folder is a symbolic link", "remove the link")
     rep.mkdir(parents=True, exist_ok=True)
     figs = draw(ld, rep, truth=truth is not None)
     write_text(rep / "summary.json", json.dumps(s, indent=2, sort_keys=True, default=float) + "\n")

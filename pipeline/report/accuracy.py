@@ -29,8 +29,14 @@ class Accuracy:
     `result` gives the numbers (`compare`'s).
     """
 
-    _PAIRED = ("baseline/length", "baseline/roll_angle", "antenna1/position_ecef",
-               "antenna2/position_ecef", "antenna1/attitude_body", "antenna2/attitude_body")
+    _PAIRED = (
+        "baseline/length",
+        "baseline/roll_angle",
+        "antenna1/position_ecef",
+        "antenna2/position_ecef",
+        "antenna1/attitude_body",
+        "antenna2/attitude_body",
+    )
 
     def __init__(self, f, g):
         if "pulse/time" not in g:
@@ -40,8 +46,10 @@ class Accuracy:
         self.f, self.g = f, g
         self.m = {k: stats.Moments() for k in ("eL", "er", "zL", "zr", "e1", "e2", "a1", "a2")}
         # error / sigma of the valid pulses (finite): moments and a sample for the histogram
-        self.z = {"length": (stats.Moments(centred=True), stats.Median(stats.HIST_CAP)),
-                  "roll angle": (stats.Moments(centred=True), stats.Median(stats.HIST_CAP))}
+        self.z = {
+            "length": (stats.Moments(centred=True), stats.Median(stats.HIST_CAP)),
+            "roll angle": (stats.Moments(centred=True), stats.Median(stats.HIST_CAP)),
+        }
         self.nan = dict.fromkeys(("length_sigma", "roll_sigma", "height"), 0)
         self.S = None
 
@@ -49,8 +57,10 @@ class Accuracy:
         return [self.g["pulse/time"]] + [h[k] for k in self._PAIRED for h in (self.f, self.g) if k in h]
 
     def series(self, bins):
-        self.S = {k: stats.Series(bins) for k in ("sL", "sr", "eL", "er", "e1x", "e1y", "e1z", "e1n",
-                                            "e2x", "e2y", "e2z", "e2n")}
+        self.S = {
+            k: stats.Series(bins)
+            for k in ("sL", "sr", "eL", "er", "e1x", "e1y", "e1z", "e1n", "e2x", "e2y", "e2z", "e2n")
+        }
 
     def block(self, a, b, t, v, cols, ix):
         from scipy.spatial.transform import Rotation
@@ -69,8 +79,7 @@ class Accuracy:
             L, r = col(self.f, "baseline/length"), col(self.f, "baseline/roll_angle")
             sL, sr = col(self.f, "baseline/length_sigma"), col(self.f, "baseline/roll_angle_sigma")
             eL, er = L - col(self.g, "baseline/length"), r - col(self.g, "baseline/roll_angle")
-            E = {k: col(self.f, f"antenna{k}/position_ecef") - col(self.g, f"antenna{k}/position_ecef")
-                 for k in (1, 2)}
+            E = {k: col(self.f, f"antenna{k}/position_ecef") - col(self.g, f"antenna{k}/position_ecef") for k in (1, 2)}
         except TruthMismatch:
             if v.any():
                 raise
@@ -91,8 +100,10 @@ class Accuracy:
         for k in (1, 2):
             self.m[f"e{k}"].add(np.linalg.norm(E[k][v], axis=1))
             if v.any():
-                dq = (Rotation.from_quat(col(self.f, f"antenna{k}/attitude_body")[v])
-                      * Rotation.from_quat(col(self.g, f"antenna{k}/attitude_body")[v]).inv())
+                dq = (
+                    Rotation.from_quat(col(self.f, f"antenna{k}/attitude_body")[v])
+                    * Rotation.from_quat(col(self.g, f"antenna{k}/attitude_body")[v]).inv()
+                )
                 self.m[f"a{k}"].add(dq.magnitude())
         if self.S is not None:
             S = self.S
@@ -161,14 +172,20 @@ def format_report(stats: dict) -> str:
     if "length_rms_mm" not in stats:
         return f"{stats['valid']} of {stats['pulses']} pulses valid: nothing to compare"
     s = stats
-    return "\n".join([
-        f"pulses valid            {s['valid']} of {s['pulses']}",
-        f"baseline length error   RMS {s['length_rms_mm']:.4f} mm  (bias {s['length_bias_mm']:+.4f} mm; "
-        f"median sigma {s['length_sigma_median_mm']:.4f} mm; RMS error/sigma {s['length_error_over_sigma_rms']:.2f})",
-        f"roll angle error        RMS {s['roll_rms_arcsec']:.3f} arcsec  (bias {s['roll_bias_arcsec']:+.3f}; "
-        f"median sigma {s['roll_sigma_median_arcsec']:.3f} arcsec; "
-        f"RMS error/sigma {s['roll_error_over_sigma_rms']:.2f})",
-        *(f"antenna {k} ECEF position RMS {s[f'antenna{k}_ecef_rms_mm']:.4f} mm, "
-          f"attitude RMS {s[f'antenna{k}_attitude_rms_arcsec']:.1f} arcsec" for k in (1, 2)),
-        f"predicted height error  median {s['height_error_median_m']:.4f} m",
-    ])
+    return "\n".join(
+        [
+            f"pulses valid            {s['valid']} of {s['pulses']}",
+            f"baseline length error   RMS {s['length_rms_mm']:.4f} mm  (bias {s['length_bias_mm']:+.4f} mm; "
+            f"median sigma {s['length_sigma_median_mm']:.4f} mm; "
+            f"RMS error/sigma {s['length_error_over_sigma_rms']:.2f})",
+            f"roll angle error        RMS {s['roll_rms_arcsec']:.3f} arcsec  (bias {s['roll_bias_arcsec']:+.3f}; "
+            f"median sigma {s['roll_sigma_median_arcsec']:.3f} arcsec; "
+            f"RMS error/sigma {s['roll_error_over_sigma_rms']:.2f})",
+            *(
+                f"antenna {k} ECEF position RMS {s[f'antenna{k}_ecef_rms_mm']:.4f} mm, "
+                f"attitude RMS {s[f'antenna{k}_attitude_rms_arcsec']:.1f} arcsec"
+                for k in (1, 2)
+            ),
+            f"predicted height error  median {s['height_error_median_m']:.4f} m",
+        ]
+    )

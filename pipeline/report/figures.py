@@ -17,22 +17,26 @@ from pipeline.report import stats
 from pipeline.report.accuracy import ARCSEC
 from pipeline.report.frames import CHI2_1_95, SIDES
 
-FIGURES = ("baseline.png", "height_error.png", "flags_timeline.png", "pose_chi2.png",
-           "led_quality.png", "range_residuals.png")
+FIGURES = (
+    "baseline.png",
+    "height_error.png",
+    "flags_timeline.png",
+    "pose_chi2.png",
+    "led_quality.png",
+    "range_residuals.png",
+)
 TRUTH_FIGURES = ("truth_errors.png", "truth_normalized.png")
 
 
 def _band(ax, t0, y: stats.Series, lo: stats.Series, hi: stats.Series, color, label, scale=1.0, offset=0.0):
     """y with the band [lo, hi] (y -+ 1 sigma); per-bin extremes of the band for long series."""
     tl, yy = y.xy(t0, scale, offset)
-    ax.fill_between(tl, lo.bin_lo(scale, offset), hi.bin_hi(scale, offset), color=color, alpha=0.25,
-                    lw=0, label="±1σ")
+    ax.fill_between(tl, lo.bin_lo(scale, offset), hi.bin_hi(scale, offset), color=color, alpha=0.25, lw=0, label="±1σ")
     ax.plot(tl, yy, color=color, lw=0.8, label=label)
 
 
 def _no_data(ax, why="no data"):
-    ax.text(0.5, 0.5, why, transform=ax.transAxes, ha="center", va="center", fontsize=12,
-            color="0.4")
+    ax.text(0.5, 0.5, why, transform=ax.transAxes, ha="center", va="center", fontsize=12, color="0.4")
     ax.set_xticks([])
     ax.set_yticks([])
 
@@ -48,6 +52,7 @@ def _save(fig, path: Path):
     with open_write(path, "wb") as f:
         fig.savefig(f, format="png", dpi=90, metadata={"Software": None})
     import matplotlib.pyplot as plt
+
     plt.close(fig)
 
 
@@ -97,8 +102,11 @@ def _fig_height(c: Ctx, plt):
     ax.plot(*c.P["series"]["h"].xy(c.t0), lw=0.8, color="C2")
     fc = c.ld["flight_config"].get("radar", {})
     geo = ", ".join(f"{k} {fc[k]:g}" for k in ("wavelength", "look_angle", "slant_range") if k in fc)
-    ax.set_title("predicted height error from the baseline uncertainty, paper eqs (9), (10), RSS"
-                 + (f"  [{geo}]" if geo else ""), fontsize=10)
+    ax.set_title(
+        "predicted height error from the baseline uncertainty, paper eqs (9), (10), RSS"
+        + (f"  [{geo}]" if geo else ""),
+        fontsize=10,
+    )
     ax.set_ylabel("height error [m]")
     ax.set_xlabel(c.xlabel)
     ax.grid(alpha=0.3)
@@ -122,15 +130,21 @@ def _fig_flags(c: Ctx, plt):
         _no_data(ax)
         return fig
     img = np.array(img)
-    ax.imshow(img, aspect="auto", interpolation="nearest", cmap="Reds", vmin=0, vmax=1,
-              extent=(edges[0], edges[-1], len(names) - 0.5, -0.5))
+    ax.imshow(
+        img,
+        aspect="auto",
+        interpolation="nearest",
+        cmap="Reds",
+        vmin=0,
+        vmax=1,
+        extent=(edges[0], edges[-1], len(names) - 0.5, -0.5),
+    )
     ax.set_yticks(range(len(names)))
     ax.set_yticklabels(names, fontsize=8)
     for y in range(len(names)):
         ax.axhline(y + 0.5, color="0.85", lw=0.5)
     ax.set_xlabel(c.xlabel)
-    ax.set_title("gaps and flags (dark = set; per-bin fraction of pulses for the product rows)",
-                 fontsize=10)
+    ax.set_title("gaps and flags (dark = set; per-bin fraction of pulses for the product rows)", fontsize=10)
     _layout(fig, left=0.25, bottom=0.1, top=0.93)
     return fig
 
@@ -138,8 +152,7 @@ def _fig_flags(c: Ctx, plt):
 def _fig_chi2(c: Ctx, plt):
     from scipy import stats as sps
 
-    fig, axs = plt.subplots(2, 2, figsize=(11, 7),
-                            gridspec_kw={"width_ratios": [2, 1]})
+    fig, axs = plt.subplots(2, 2, figsize=(11, 7), gridspec_kw={"width_ratios": [2, 1]})
     for i, side in enumerate(SIDES):
         Fr = c.ld["frames"][side]
         if Fr is None or not Fr["with_pose"] or "chi2" not in Fr["keys"]:
@@ -162,13 +175,21 @@ def _fig_chi2(c: Ctx, plt):
             # random subsample of them; the count and the fraction are exact
             x = m.sample()
             top = max(10.0, m.quantile(0.995))
-            ax.hist(np.clip(x, 0, top), bins=40, range=(0, top), density=True, color="C0", alpha=0.6,
-                    label=f"{side}, {m.n} frames")
+            ax.hist(
+                np.clip(x, 0, top),
+                bins=40,
+                range=(0, top),
+                density=True,
+                color="C0",
+                alpha=0.6,
+                label=f"{side}, {m.n} frames",
+            )
             g = np.linspace(top / 400, top, 400)
             ax.plot(g, sps.chi2.pdf(g, 1), "k", lw=1, label="chi2(1) pdf")
             ax.set_yscale("log")
-            ax.set_title(f"{100 * Fr['chi2_above'] / Fr['chi2_n']:.1f} % above the 95 % quantile (expect 5 %)",
-                         fontsize=9)
+            ax.set_title(
+                f"{100 * Fr['chi2_above'] / Fr['chi2_n']:.1f} % above the 95 % quantile (expect 5 %)", fontsize=9
+            )
             ax.legend(fontsize=7)
         else:
             _no_data(ax, f"{side}: no frame with dof 1")
@@ -215,8 +236,7 @@ def _fig_leds(c: Ctx, plt):
 
 def _fig_range(c: Ctx, plt):
     """Range residuals standardised by their own sigma (`pipeline.report.ranges`)."""
-    fig, axs = plt.subplots(2, 2, figsize=(11, 7),
-                            gridspec_kw={"width_ratios": [2, 1]})
+    fig, axs = plt.subplots(2, 2, figsize=(11, 7), gridspec_kw={"width_ratios": [2, 1]})
     for i, side in enumerate(SIDES):
         Fr = c.ld["frames"][side]
         rr = Fr["rr"] if Fr is not None else None
@@ -229,16 +249,20 @@ def _fig_range(c: Ctx, plt):
         ax = axs[i, 0]
         ax.plot(*S["z_used"].xy(c.t0), ".", ms=3, color="C0", label="range used: r / (σ √(1 - h))")
         if rr["not_used"]:
-            ax.plot(*S["z_not_used"].xy(c.t0), "x", ms=4, color="C3",
-                    label="range not used (outlier): r / √(σ² + j C jᵀ)")
+            ax.plot(
+                *S["z_not_used"].xy(c.t0), "x", ms=4, color="C3", label="range not used (outlier): r / √(σ² + j C jᵀ)"
+            )
         for m, ls in ((1, "--"), (3, ":")):
             ax.axhline(m, color="k", ls=ls, lw=0.7)
             ax.axhline(-m, color="k", ls=ls, lw=0.7, label=f"±{m}")
         ax.set_ylabel(f"{side} standardised range residual")
         h = rr["leverage"].value()
-        ax.set_title(f"{side}: (measured - predicted range) / its own σ\nranges used: RMS residual "
-                     f"{1e3 * rr['res_used'].rms:.4f} mm, σ LRF {1e3 * rr['sig'].value():.4f} mm, "
-                     f"median leverage h {h:.4f}", fontsize=9)
+        ax.set_title(
+            f"{side}: (measured - predicted range) / its own σ\nranges used: RMS residual "
+            f"{1e3 * rr['res_used'].rms:.4f} mm, σ LRF {1e3 * rr['sig'].value():.4f} mm, "
+            f"median leverage h {h:.4f}",
+            fontsize=9,
+        )
         ax.legend(fontsize=7, loc="upper right")
         ax.grid(alpha=0.3)
         ax = axs[i, 1]
@@ -250,8 +274,10 @@ def _fig_range(c: Ctx, plt):
             ax.hist(np.clip(x, -lim, lim), bins=40, range=(-lim, lim), density=True, color="C0", alpha=0.6)
             g = np.linspace(-lim, lim, 200)
             ax.plot(g, np.exp(-g * g / 2) / np.sqrt(2 * np.pi), "k", lw=1, label="N(0, 1)")
-            ax.set_title(f"ranges used: mean {z.mean:+.2f}, std {z.std:.2f}\n"
-                         f"RMS {z.rms:.2f} (= √ mean chi2 of these frames)", fontsize=9)
+            ax.set_title(
+                f"ranges used: mean {z.mean:+.2f}, std {z.std:.2f}\nRMS {z.rms:.2f} (= √ mean chi2 of these frames)",
+                fontsize=9,
+            )
             ax.legend(fontsize=7)
         else:
             _no_data(ax, "no range used")
@@ -268,8 +294,7 @@ def _fig_truth_errors(c: Ctx, plt):
             _no_data(ax, "no data: no valid pulse")
         return fig
     S = c.P["truth_plot"].S
-    for ax, e, sg, lab in ((axs[0], "eL", "sL", "length error [mm]"),
-                           (axs[1], "er", "sr", "roll error [arcsec]")):
+    for ax, e, sg, lab in ((axs[0], "eL", "sL", "length error [mm]"), (axs[1], "er", "sr", "roll error [arcsec]")):
         tl, _ = S[sg].xy(c.t0)
         ax.fill_between(tl, -S[sg].bin_hi(), S[sg].bin_hi(), color="0.6", alpha=0.25, lw=0, label="±1σ")
         ax.plot(tl, np.zeros_like(tl), color="0.6", lw=0.8, label="0")
@@ -308,8 +333,7 @@ def _fig_truth_norm(c: Ctx, plt):
         ax.hist(np.clip(x, -lim, lim), bins=50, range=(-lim, lim), density=True, alpha=0.6, color="C0")
         g = np.linspace(-lim, lim, 200)
         ax.plot(g, np.exp(-g * g / 2) / np.sqrt(2 * np.pi), "k", lw=1, label="N(0, 1)")
-        ax.set_title(f"{name} error / σ: mean {z.mean:+.2f}, std {z.std:.2f}, "
-                     f"RMS {z.rms:.2f}", fontsize=9)
+        ax.set_title(f"{name} error / σ: mean {z.mean:+.2f}, std {z.std:.2f}, RMS {z.rms:.2f}", fontsize=9)
         ax.set_xlabel("error / predicted σ")
         ax.legend(fontsize=7)
     _layout(fig, bottom=0.13, top=0.9)
@@ -317,48 +341,70 @@ def _fig_truth_norm(c: Ctx, plt):
 
 
 FIGURE_TEXT = {
-    "baseline.png": ("Baseline length and roll angle",
-                     "Deviation from the flight median with the product's ±1σ band; bottom: the sigmas. "
-                     "Gaps are invalid pulses (NaN)."),
-    "height_error.png": ("Predicted height error",
-                         "Height error predicted from the baseline uncertainty (paper eqs 9, 10, RSS)."),
-    "flags_timeline.png": ("Gaps and flags",
-                           "One row per /quality/flags bit (fraction of pulses per time bin), and per side "
-                           "the frames without a pose and the gaps in the frame times."),
-    "pose_chi2.png": ("Pose fit chi2 per side",
-                      "Weighted residual sum of squares of each frame's pose (dof 1 with the range, 0 "
-                      "without); histogram against chi2(1): too many large values mean the a priori "
-                      "sigmas (centroid_sigma, LRF sigma) are optimistic or there are outliers."),
-    "led_quality.png": ("LED centre quality",
-                        "Spot peak (DN) and size per LED, spots found but not assigned to an LED, full-frame "
-                        "searches, saturated spots per frame."),
-    "range_residuals.png": ("Laser range residuals",
-                            "Measured range minus the range predicted from the solved pose and the "
-                            "calibration (ICD section 2), divided by the residual's own sigma: "
-                            "σ √(1 - h) for a range used in the fit, h = j C jᵀ / σ² its leverage (the "
-                            "fit absorbs that fraction of the range noise: h near 1 when the range fixes "
-                            "the depth), and √(σ² + j C jᵀ) for a range rejected as an outlier (the pose "
-                            "is then the image's alone); dashed ±1, dotted ±3. With the range used the "
-                            "fit has one degree of freedom and the squared standardised residual is the "
-                            "pose chi2: RMS below 1 means pessimistic a priori sigmas (bright LEDs "
-                            "centre better than the calibration's centroid_sigma), above 1 optimistic."),
-    "truth_errors.png": ("Errors against the truth",
-                         "Product minus simulator truth for length, roll and both antenna ECEF positions."),
-    "truth_normalized.png": ("Error / sigma",
-                             "Histogram of error divided by the product's sigma; should follow N(0, 1)."),
+    "baseline.png": (
+        "Baseline length and roll angle",
+        "Deviation from the flight median with the product's ±1σ band; bottom: the sigmas. "
+        "Gaps are invalid pulses (NaN).",
+    ),
+    "height_error.png": (
+        "Predicted height error",
+        "Height error predicted from the baseline uncertainty (paper eqs 9, 10, RSS).",
+    ),
+    "flags_timeline.png": (
+        "Gaps and flags",
+        "One row per /quality/flags bit (fraction of pulses per time bin), and per side "
+        "the frames without a pose and the gaps in the frame times.",
+    ),
+    "pose_chi2.png": (
+        "Pose fit chi2 per side",
+        "Weighted residual sum of squares of each frame's pose (dof 1 with the range, 0 "
+        "without); histogram against chi2(1): too many large values mean the a priori "
+        "sigmas (centroid_sigma, LRF sigma) are optimistic or there are outliers.",
+    ),
+    "led_quality.png": (
+        "LED centre quality",
+        "Spot peak (DN) and size per LED, spots found but not assigned to an LED, full-frame "
+        "searches, saturated spots per frame.",
+    ),
+    "range_residuals.png": (
+        "Laser range residuals",
+        "Measured range minus the range predicted from the solved pose and the "
+        "calibration (ICD section 2), divided by the residual's own sigma: "
+        "σ √(1 - h) for a range used in the fit, h = j C jᵀ / σ² its leverage (the "
+        "fit absorbs that fraction of the range noise: h near 1 when the range fixes "
+        "the depth), and √(σ² + j C jᵀ) for a range rejected as an outlier (the pose "
+        "is then the image's alone); dashed ±1, dotted ±3. With the range used the "
+        "fit has one degree of freedom and the squared standardised residual is the "
+        "pose chi2: RMS below 1 means pessimistic a priori sigmas (bright LEDs "
+        "centre better than the calibration's centroid_sigma), above 1 optimistic.",
+    ),
+    "truth_errors.png": (
+        "Errors against the truth",
+        "Product minus simulator truth for length, roll and both antenna ECEF positions.",
+    ),
+    "truth_normalized.png": (
+        "Error / sigma",
+        "Histogram of error divided by the product's sigma; should follow N(0, 1).",
+    ),
 }
 
 
 def draw(ld: dict, rep: Path, truth: bool) -> list[tuple[str, str, str]]:
     """Write every figure into ``rep``: (file name, title, caption) of each, in order."""
     import matplotlib
+
     matplotlib.use("Agg", force=True)
     import matplotlib.pyplot as plt
 
     c = Ctx(ld, rep)
-    makers = [("baseline.png", _fig_baseline), ("height_error.png", _fig_height),
-              ("flags_timeline.png", _fig_flags), ("pose_chi2.png", _fig_chi2),
-              ("led_quality.png", _fig_leds), ("range_residuals.png", _fig_range)]
+    makers = [
+        ("baseline.png", _fig_baseline),
+        ("height_error.png", _fig_height),
+        ("flags_timeline.png", _fig_flags),
+        ("pose_chi2.png", _fig_chi2),
+        ("led_quality.png", _fig_leds),
+        ("range_residuals.png", _fig_range),
+    ]
     if truth:
         makers += [("truth_errors.png", _fig_truth_errors), ("truth_normalized.png", _fig_truth_norm)]
     figs = []

@@ -12,9 +12,24 @@ from pipeline.report.ranges import range_residuals
 SIDES = ("ant1", "ant2")
 CHI2_1_95 = 3.841458820694124  # 95 % quantile of chi2(1)
 #: The datasets of frames.h5 the report reads (those present).
-FRAME_KEYS = ("t_gps_s", "peak_dn", "size_px", "saturated", "n_spots", "n_rejected",
-              "full_search", "range_m", "range_sigma_m", "q_cam_tgt", "t_cam_tgt", "cov_cam_tgt", "chi2",
-              "dof", "status", "ok")
+FRAME_KEYS = (
+    "t_gps_s",
+    "peak_dn",
+    "size_px",
+    "saturated",
+    "n_spots",
+    "n_rejected",
+    "full_search",
+    "range_m",
+    "range_sigma_m",
+    "q_cam_tgt",
+    "t_cam_tgt",
+    "cov_cam_tgt",
+    "chi2",
+    "dof",
+    "status",
+    "ok",
+)
 
 
 def _frame_values(c: dict, ok) -> dict:
@@ -55,18 +70,37 @@ def scan_frames(path: Path, cal, P: dict, plots: bool) -> dict | None:
         rows = stats.block_rows([T, *D.values()])
         bits = [b for b in PoseStatus if b.value]
         with_range = cal is not None and {"q_cam_tgt", "t_cam_tgt", "range_m"} <= D.keys()
-        Fr = {"n": n, "with_pose": 0, "status": dict.fromkeys(bits, 0) if "status" in D else None,
-              "keys": set(D), "med": {k: stats.Median(keep=k == "chi2")  # chi2: also its histogram
-                                      for k in ("chi2", "peak_dn", "size_px") if k in D},
-              "chi2_n": 0, "chi2_above": 0, "dof_n": {0: 0, 1: 0}, "rejected": 0, "full": 0,
-              "saturated": 0, "n_leds": int(D["peak_dn"].shape[1]) if "peak_dn" in D else 0,
-              "rr": None}
+        Fr = {
+            "n": n,
+            "with_pose": 0,
+            "status": dict.fromkeys(bits, 0) if "status" in D else None,
+            "keys": set(D),
+            "med": {
+                k: stats.Median(keep=k == "chi2")  # chi2: also its histogram
+                for k in ("chi2", "peak_dn", "size_px")
+                if k in D
+            },
+            "chi2_n": 0,
+            "chi2_above": 0,
+            "dof_n": {0: 0, 1: 0},
+            "rejected": 0,
+            "full": 0,
+            "saturated": 0,
+            "n_leds": int(D["peak_dn"].shape[1]) if "peak_dn" in D else 0,
+            "rr": None,
+        }
         if with_range:
             # residuals of the ranges used in the fit: in m, standardised (moments and a sample
             # for the histogram), their leverage; the LRF sigma; the count of ranges not used
-            rr = {"n": 0, "res_used": stats.Moments(), "z": stats.Moments(centred=True),
-                  "z_sample": stats.Median(stats.HIST_CAP), "leverage": stats.Median(stats.HIST_CAP),
-                  "sig": stats.Median(stats.HIST_CAP), "not_used": 0}
+            rr = {
+                "n": 0,
+                "res_used": stats.Moments(),
+                "z": stats.Moments(centred=True),
+                "z_sample": stats.Median(stats.HIST_CAP),
+                "leverage": stats.Median(stats.HIST_CAP),
+                "sig": stats.Median(stats.HIST_CAP),
+                "not_used": 0,
+            }
         # time order (chain_frames writes the table sorted by time) and span
         lo, hi, ordered, prev = np.inf, -np.inf, True, -np.inf
         for a, b in stats.blocks(n, rows):
@@ -79,8 +113,10 @@ def scan_frames(path: Path, cal, P: dict, plots: bool) -> dict | None:
         t_sorted = None if ordered else np.sort(T[()])
         if plots:
             bins = stats.Bins(n, lo, hi)
-            S = Fr["series"] = {k: stats.Series(bins) for k in ("chi2_1", "chi2_0", "rejected", "full", "saturated",
-                                                           "z_used", "z_not_used")}
+            S = Fr["series"] = {
+                k: stats.Series(bins)
+                for k in ("chi2_1", "chi2_0", "rejected", "full", "saturated", "z_used", "z_not_used")
+            }
             for k in range(Fr["n_leds"]):
                 S[f"peak{k}"], S[f"size{k}"] = stats.Series(bins), stats.Series(bins)
             t0, edges = P["t0"], P["flag_edges"]
@@ -156,7 +192,7 @@ def scan_frames(path: Path, cal, P: dict, plots: bool) -> dict | None:
         def spacings():
             if t_sorted is not None:
                 for a, b in stats.blocks(n - 1, rows):
-                    yield t_sorted[a:b], t_sorted[a + 1:b + 1]
+                    yield t_sorted[a:b], t_sorted[a + 1 : b + 1]
                 return
             last = None
             for a, b in stats.blocks(n, rows):
@@ -195,4 +231,3 @@ def scan_frames(path: Path, cal, P: dict, plots: bool) -> dict | None:
         if with_range and rr["n"]:
             Fr["rr"] = rr
     return Fr
-

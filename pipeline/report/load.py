@@ -58,8 +58,13 @@ def load(baseline, frames=None, calibration=None, truth=None, plots=True) -> dic
 
     path = Path(baseline)
     if not path.exists():
-        raise InputError(path, "baseline.h5", str(path), "product not found",
-                         fix="run the pipeline first, or give the flight's output_dir")
+        raise InputError(
+            path,
+            "baseline.h5",
+            str(path),
+            "product not found",
+            fix="run the pipeline first, or give the flight's output_dir",
+        )
     truth_path = None if truth is None else Path(truth)
     if truth_path is not None and not truth_path.exists():
         raise InputError(truth_path, "truth", str(truth_path), "truth file not found")
@@ -99,15 +104,21 @@ def load(baseline, frames=None, calibration=None, truth=None, plots=True) -> dic
         try:
             P = scan_pulses(f, bits, g, plots)
         except TruthMismatch as err:
-            raise InputError(truth_path, "truth", str(truth_path),
-                             f"cannot compare with the product: {err}") from None
+            raise InputError(truth_path, "truth", str(truth_path), f"cannot compare with the product: {err}") from None
         except OSError as err:
             raise InputError(path, "baseline.h5", str(path), f"cannot read HDF5: {err}") from None
         finally:
             if g is not None:
                 g.close()
-    scans = {s: scan_frames(frames[s], calib[s] if calib else None, P, plots) if s in frames else None
-             for s in SIDES}
+    scans = {s: scan_frames(frames[s], calib[s] if calib else None, P, plots) if s in frames else None for s in SIDES}
     fc = prov.get("flight_config", {}) if isinstance(prov, dict) else {}
-    return {"P": P, "attrs": attrs, "bits": bits, "prov": prov, "calib": calib,
-            "calib_err": calib_err, "frames": scans, "flight_config": fc}
+    return {
+        "P": P,
+        "attrs": attrs,
+        "bits": bits,
+        "prov": prov,
+        "calib": calib,
+        "calib_err": calib_err,
+        "frames": scans,
+        "flight_config": fc,
+    }

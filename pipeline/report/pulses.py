@@ -8,9 +8,13 @@ from pipeline.report import stats
 from pipeline.report.accuracy import Accuracy
 
 #: The per-pulse datasets the report reduces, by short name.
-BASELINE = {"length": "baseline/length", "length_sigma": "baseline/length_sigma",
-            "roll": "baseline/roll_angle", "roll_sigma": "baseline/roll_angle_sigma",
-            "height": "baseline/height_error"}
+BASELINE = {
+    "length": "baseline/length",
+    "length_sigma": "baseline/length_sigma",
+    "roll": "baseline/roll_angle",
+    "roll_sigma": "baseline/roll_angle_sigma",
+    "height": "baseline/height_error",
+}
 
 
 def product_meta(f) -> tuple[dict, dict]:
@@ -31,9 +35,15 @@ def scan_pulses(f, bits: dict, g, plots: bool) -> dict:
     n = int(T.shape[0])
     have = {k: f[p] for k, p in BASELINE.items() if p in f}
     t0 = float(T[0]) if n else 0.0
-    P = {"n": n, "valid": 0, "t_first": t0 if n else float("nan"),
-         "t_last": float(T[-1]) if n else float("nan"), "t0": t0, "have": set(have),
-         "med": {k: stats.Median(keep=False) for k in have}}
+    P = {
+        "n": n,
+        "valid": 0,
+        "t_first": t0 if n else float("nan"),
+        "t_last": float(T[-1]) if n else float("nan"),
+        "t0": t0,
+        "have": set(have),
+        "med": {k: stats.Median(keep=False) for k in have},
+    }
     count_bits = sorted(set(range(32)) | set(bits))
     bit_counts = dict.fromkeys(count_bits, 0)
     tr = Accuracy(f, g) if g is not None else None

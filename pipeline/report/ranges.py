@@ -29,14 +29,14 @@ import numpy as np
 class RangeResiduals:
     """Range residuals of a block's frames with a pose and a finite range (rows ``sel``)."""
 
-    sel: np.ndarray       # (n,) bool over the block: the rows below
-    res: np.ndarray       # measured - predicted range [m]
-    sigma: np.ndarray     # LRF sigma of the range [m]
-    used: np.ndarray      # the range was in the fit (no RANGE_MISSING, RANGE_OUTLIER)
+    sel: np.ndarray  # (n,) bool over the block: the rows below
+    res: np.ndarray  # measured - predicted range [m]
+    sigma: np.ndarray  # LRF sigma of the range [m]
+    used: np.ndarray  # the range was in the fit (no RANGE_MISSING, RANGE_OUTLIER)
     leverage: np.ndarray  # j C j^T / sigma^2 (NaN without a covariance)
-    sd: np.ndarray        # the residual's own sigma [m]: sigma sqrt(1 - leverage) used, else
-                          # sqrt(sigma^2 + j C j^T) (NaN where not defined)
-    z: np.ndarray         # res / sd
+    sd: np.ndarray  # the residual's own sigma [m]: sigma sqrt(1 - leverage) used, else
+    # sqrt(sigma^2 + j C j^T) (NaN where not defined)
+    z: np.ndarray  # res / sd
 
 
 def range_residuals(c: dict, ok, cal) -> RangeResiduals | None:
@@ -62,7 +62,6 @@ def range_residuals(c: dict, ok, cal) -> RangeResiduals | None:
         lev = np.einsum("ni,nij,nj->n", J, c["cov_cam_tgt"][sel], J) / sig**2
     with np.errstate(invalid="ignore"):
         # used: a leverage within rounding of 1 leaves no residual to standardise
-        var = np.where(used, np.where(1.0 - lev > 1e-6, sig**2 * (1.0 - lev), np.nan),
-                       sig**2 * (1.0 + lev))
+        var = np.where(used, np.where(1.0 - lev > 1e-6, sig**2 * (1.0 - lev), np.nan), sig**2 * (1.0 + lev))
     sd = np.sqrt(var)
     return RangeResiduals(sel, res, sig, used, lev, sd, res / sd)

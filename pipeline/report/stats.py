@@ -105,8 +105,11 @@ class Median:
         while self._kept > self.cap:
             v = np.concatenate(self._parts)
             # while complete the kept values are the stream's positions 0 .. n-1
-            h = (np.concatenate(self._hash) if self.stride > 1
-                 else mix(np.arange(v.size, dtype=np.uint64)).astype(np.uint32))
+            h = (
+                np.concatenate(self._hash)
+                if self.stride > 1
+                else mix(np.arange(v.size, dtype=np.uint64)).astype(np.uint32)
+            )
             self.stride *= 2
             keep = (h & np.uint32(self.stride - 1)) == 0
             self._parts, self._hash, self._kept = [v[keep]], [h[keep]], int(np.count_nonzero(keep))
@@ -307,8 +310,7 @@ class Series:
         f = np.isfinite(y)
         if not f.any():
             return
-        for acc, tacc, op, fill in ((self.lo, self.tlo, np.minimum, np.inf),
-                                    (self.hi, self.thi, np.maximum, -np.inf)):
+        for acc, tacc, op, fill in ((self.lo, self.tlo, np.minimum, np.inf), (self.hi, self.thi, np.maximum, -np.inf)):
             yy, tt = np.where(f, y, fill), np.where(f, t, fill)
             if starts is not None:
                 acc[kk] = op(acc[kk], op.reduceat(yy, starts))

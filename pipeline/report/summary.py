@@ -44,17 +44,24 @@ def side_summary(Fr: dict | None) -> dict:
 def summary_of(ld: dict) -> dict:
     P = ld["P"]
     n = P["n"]
-    s = {"flight_id": str(ld["attrs"].get("flight_id", "?")),
-         "product_version": str(ld["attrs"].get("product_version", "?")),
-         "software_version": str(ld["attrs"].get("software_version", "?")),
-         "gps_week": int(ld["attrs"].get("gps_week", -1)),
-         "pulses": n, "valid": P["valid"], "valid_fraction": P["valid"] / n if n else float("nan"),
-         "t_first_gps_s": P["t_first"], "t_last_gps_s": P["t_last"]}
-    for key, name, scale in (("length_sigma", "length_sigma_median_mm", 1e3),
-                             ("roll_sigma", "roll_sigma_median_arcsec", 1 / ARCSEC),
-                             ("height", "height_error_median_m", 1.0),
-                             ("length", "length_median_m", 1.0),
-                             ("roll", "roll_median_deg", 180 / np.pi)):
+    s = {
+        "flight_id": str(ld["attrs"].get("flight_id", "?")),
+        "product_version": str(ld["attrs"].get("product_version", "?")),
+        "software_version": str(ld["attrs"].get("software_version", "?")),
+        "gps_week": int(ld["attrs"].get("gps_week", -1)),
+        "pulses": n,
+        "valid": P["valid"],
+        "valid_fraction": P["valid"] / n if n else float("nan"),
+        "t_first_gps_s": P["t_first"],
+        "t_last_gps_s": P["t_last"],
+    }
+    for key, name, scale in (
+        ("length_sigma", "length_sigma_median_mm", 1e3),
+        ("roll_sigma", "roll_sigma_median_arcsec", 1 / ARCSEC),
+        ("height", "height_error_median_m", 1.0),
+        ("length", "length_median_m", 1.0),
+        ("roll", "roll_median_deg", 180 / np.pi),
+    ):
         s[name] = scale * P["med"][key].value() if key in P["med"] and P["valid"] else float("nan")
     s["flag_counts"] = {name: P["bit_counts"][b] for b, (name, _) in ld["bits"].items()}
     # bits set in the data but not described in the attributes
@@ -90,12 +97,13 @@ def summary(*, baseline, frames=None, calibration=None, truth=None) -> dict:
 
 def format_summary(s: dict) -> str:
     """A few lines for the terminal (`insar-baseline run`)."""
-    lines = [f"flight {s['flight_id']}: {s['valid']} of {s['pulses']} pulses valid "
-             f"({100 * s['valid_fraction']:.2f} %)"]
+    lines = [f"flight {s['flight_id']}: {s['valid']} of {s['pulses']} pulses valid ({100 * s['valid_fraction']:.2f} %)"]
     if s["valid"]:
-        lines.append(f"median sigma: length {s['length_sigma_median_mm']:.4f} mm, roll "
-                     f"{s['roll_sigma_median_arcsec']:.3f} arcsec; median predicted height error "
-                     f"{s['height_error_median_m']:.4f} m")
+        lines.append(
+            f"median sigma: length {s['length_sigma_median_mm']:.4f} mm, roll "
+            f"{s['roll_sigma_median_arcsec']:.3f} arcsec; median predicted height error "
+            f"{s['height_error_median_m']:.4f} m"
+        )
     for side, d in s["sides"].items():
         if d.get("available"):
             lines.append(f"{side}: {d['with_pose']} of {d['frames']} frames with a pose")

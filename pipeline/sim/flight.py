@@ -36,10 +36,14 @@ DEFAULTS = {
     "seed": 1,
     "start_utc": "2024-06-01T10:00:00",
     "duration_s": 4.0,
-    "write_leap_seconds": True,          # put leap_seconds in the flight config
+    "write_leap_seconds": True,  # put leap_seconds in the flight config
     "bag": {"format": "ros2-mcap", "parts": 1, "encoding": "mono8", "receive_delay_s": 0.003},
     "aircraft": {
-        "lat_deg": 34.2, "lon_deg": 108.9, "alt_m": 5000.0, "heading_deg": 75.0, "speed_mps": 90.0,
+        "lat_deg": 34.2,
+        "lon_deg": 108.9,
+        "alt_m": 5000.0,
+        "heading_deg": 75.0,
+        "speed_mps": 90.0,
         # turbulence: NED offsets (m) and (roll, pitch, yaw) (rad)
         "turbulence": [
             {"freq_hz": 0.31, "translation_m": [0.2, 0.3, 0.8], "rotation_rad": [0.02, 0.01, 0.005]},
@@ -47,20 +51,36 @@ DEFAULTS = {
         ],
     },
     "pos": {"rate_hz": 200.0, "margin_s": 0.5},
-    "radar": {"prf_hz": 2000.0, "wavelength": 0.056, "look_angle": 0.7853981634, "slant_range": 7071.0,
-              "margin_s": 0.0},
+    "radar": {
+        "prf_hz": 2000.0,
+        "wavelength": 0.056,
+        "look_angle": 0.7853981634,
+        "slant_range": 7071.0,
+        "margin_s": 0.0,
+    },
     "camera": {
         # intrinsics: the paper's camera (pipeline.sim.geometry.CAMERA)
         **{k: (list(v) if k == "distortion" else v) for k, v in geometry.CAMERA.items()},
-        "rate_hz": 100.0, "jitter_s": 2.0e-5,
-        "psf_sigma_px": PAPER_LIKE["psf_sigma_px"], "flux_e": 6500.0,
-        "background_e": PAPER_LIKE["background_e"], "read_noise_e": PAPER_LIKE["read_noise_e"],
-        "gain_e_per_dn": 2.5, "bit_depth": 8,
-        "centroid_sigma": 0.03,          # what the calibration states (a priori)
-        "glints": 0, "dropout_prob": 0.0,
+        "rate_hz": 100.0,
+        "jitter_s": 2.0e-5,
+        "psf_sigma_px": PAPER_LIKE["psf_sigma_px"],
+        "flux_e": 6500.0,
+        "background_e": PAPER_LIKE["background_e"],
+        "read_noise_e": PAPER_LIKE["read_noise_e"],
+        "gain_e_per_dn": 2.5,
+        "bit_depth": 8,
+        "centroid_sigma": 0.03,  # what the calibration states (a priori)
+        "glints": 0,
+        "dropout_prob": 0.0,
     },
-    "laser": {"rate_hz": 100.0, "sigma": 1.0e-4, "range_offset": 0.012, "min_range": 0.5,
-              "max_range": 40.0, "invalid_prob": 0.0},
+    "laser": {
+        "rate_hz": 100.0,
+        "sigma": 1.0e-4,
+        "range_offset": 0.012,
+        "min_range": 0.5,
+        "max_range": 40.0,
+        "invalid_prob": 0.0,
+    },
     # the one LED layout, plate and antenna point of pipeline.sim.geometry (not mirror-symmetric:
     # a symmetric layout has an exact mirror ambiguity, docs/solver.md)
     "target": {
@@ -70,22 +90,36 @@ DEFAULTS = {
         "t_tgt_ant": geometry.T_TGT_ANT.tolist(),
     },
     "sides": {
-        "ant1": {"camera_time_offset": 0.0012, "laser_time_offset": -0.0007, "camera_phase_s": 0.0,
-                 "laser_phase_s": 0.0031,
-                 "modes": [{"freq_hz": 1.3, "amp_m": 0.02, "amp_rad": 0.002},
-                           {"freq_hz": 4.1, "amp_m": 0.004, "amp_rad": 0.0008},
-                           {"freq_hz": 8.7, "amp_m": 0.001, "amp_rad": 0.0002}]},
-        "ant2": {"camera_time_offset": -0.0009, "laser_time_offset": 0.0004, "camera_phase_s": 0.0043,
-                 "laser_phase_s": 0.0017,
-                 "modes": [{"freq_hz": 1.25, "amp_m": 0.02, "amp_rad": 0.002},
-                           {"freq_hz": 4.3, "amp_m": 0.004, "amp_rad": 0.0008},
-                           {"freq_hz": 9.1, "amp_m": 0.001, "amp_rad": 0.0002}]},
+        "ant1": {
+            "camera_time_offset": 0.0012,
+            "laser_time_offset": -0.0007,
+            "camera_phase_s": 0.0,
+            "laser_phase_s": 0.0031,
+            "modes": [
+                {"freq_hz": 1.3, "amp_m": 0.02, "amp_rad": 0.002},
+                {"freq_hz": 4.1, "amp_m": 0.004, "amp_rad": 0.0008},
+                {"freq_hz": 8.7, "amp_m": 0.001, "amp_rad": 0.0002},
+            ],
+        },
+        "ant2": {
+            "camera_time_offset": -0.0009,
+            "laser_time_offset": 0.0004,
+            "camera_phase_s": 0.0043,
+            "laser_phase_s": 0.0017,
+            "modes": [
+                {"freq_hz": 1.25, "amp_m": 0.02, "amp_rad": 0.002},
+                {"freq_hz": 4.3, "amp_m": 0.004, "amp_rad": 0.0008},
+                {"freq_hz": 9.1, "amp_m": 0.001, "amp_rad": 0.0002},
+            ],
+        },
     },
 }
 
 SIDES = ("ant1", "ant2")
-TOPICS = {"ant1": {"image": "/cam1/image_raw", "range": "/lrf1/range"},
-          "ant2": {"image": "/cam2/image_raw", "range": "/lrf2/range"}}
+TOPICS = {
+    "ant1": {"image": "/cam1/image_raw", "range": "/lrf1/range"},
+    "ant2": {"image": "/cam2/image_raw", "range": "/lrf2/range"},
+}
 
 
 def merge(base: dict, over: dict) -> dict:
@@ -125,20 +159,35 @@ class SimSide:
 
 def build_sides(sc: dict, rng: np.random.Generator) -> dict:
     cam_c, las_c, tgt_c = sc["camera"], sc["laser"], sc["target"]
-    camera = Camera(int(cam_c["width"]), int(cam_c["height"]), float(cam_c["fx"]), float(cam_c["fy"]),
-                    float(cam_c["cx"]), float(cam_c["cy"]), np.asarray(cam_c["distortion"], float))
+    camera = Camera(
+        int(cam_c["width"]),
+        int(cam_c["height"]),
+        float(cam_c["fx"]),
+        float(cam_c["fy"]),
+        float(cam_c["cx"]),
+        float(cam_c["cy"]),
+        np.asarray(cam_c["distortion"], float),
+    )
     out = {}
     for side in SIDES:
         sd = sc["sides"][side]
         R_body_cam, t_body_cam = geometry.camera_mount(side)
         R_cam_tgt0 = Rotation.from_rotvec(rng.normal(0, 0.01, 3))
         t_cam_tgt0 = np.array([rng.normal(0, 0.02), rng.normal(0, 0.02), float(tgt_c["distance_m"])])
-        laser = Laser(geometry.LASER_ORIGIN_CAM.copy(), geometry.LASER_DIRECTION_CAM.copy(),
-                      float(las_c["range_offset"]), float(las_c["sigma"]))
+        laser = Laser(
+            geometry.LASER_ORIGIN_CAM.copy(),
+            geometry.LASER_DIRECTION_CAM.copy(),
+            float(las_c["range_offset"]),
+            float(las_c["sigma"]),
+        )
         calib = SideCalibration(
-            camera=camera, centroid_sigma_px=float(cam_c["centroid_sigma"]),
-            camera_time_offset_s=float(sd["camera_time_offset"]), R_body_cam=R_body_cam,
-            t_body_cam=t_body_cam, laser=laser, laser_time_offset_s=float(sd["laser_time_offset"]),
+            camera=camera,
+            centroid_sigma_px=float(cam_c["centroid_sigma"]),
+            camera_time_offset_s=float(sd["camera_time_offset"]),
+            R_body_cam=R_body_cam,
+            t_body_cam=t_body_cam,
+            laser=laser,
+            laser_time_offset_s=float(sd["laser_time_offset"]),
             leds_tgt=np.asarray(tgt_c["leds"], float),
             reflector=Reflector(np.asarray(tgt_c["reflector"]["normal"], float), float(tgt_c["reflector"]["offset"])),
             R_tgt_ant=Rotation.from_rotvec(rng.normal(0, 0.02, 3)),
@@ -148,8 +197,14 @@ def build_sides(sc: dict, rng: np.random.Generator) -> dict:
         for m in sd["modes"]:
             direction = np.array([0.1, 0.15, 1.0]) * rng.uniform(0.8, 1.0, 3)
             rot = np.array([1.0, 0.4, 0.2]) * rng.uniform(0.6, 1.0, 3)
-            modes.append(Mode(float(m["freq_hz"]), tuple(m["amp_m"] * direction / np.linalg.norm(direction)),
-                              tuple(m["amp_rad"] * rot / np.linalg.norm(rot)), float(rng.uniform(0, 2 * np.pi))))
+            modes.append(
+                Mode(
+                    float(m["freq_hz"]),
+                    tuple(m["amp_m"] * direction / np.linalg.norm(direction)),
+                    tuple(m["amp_rad"] * rot / np.linalg.norm(rot)),
+                    float(rng.uniform(0, 2 * np.pi)),
+                )
+            )
         wing = Wing(R_body_cam * R_cam_tgt0, t_body_cam + R_body_cam.apply(t_cam_tgt0), tuple(modes))
         out[side] = SimSide(calib, wing, R_cam_tgt0)
     return out
@@ -187,15 +242,24 @@ def check_sim_outdir(outdir) -> None:
 
     outdir = Path(outdir)
     if outdir.exists() and not outdir.is_dir():
-        raise InputError(outdir, "OUTDIR", str(outdir), "exists and is not a folder",
-                         "choose a new or empty folder")
-    if outdir.is_dir() and any(outdir.iterdir()) and not (outdir / SIM_MARKER).is_file() \
-            and not (outdir / "truth.h5").is_file():
+        raise InputError(outdir, "OUTDIR", str(outdir), "exists and is not a folder", "choose a new or empty folder")
+    if (
+        outdir.is_dir()
+        and any(outdir.iterdir())
+        and not (outdir / SIM_MARKER).is_file()
+        and not (outdir / "truth.h5").is_file()
+    ):
         names = sorted(p.name for p in outdir.iterdir())
-        raise InputError(outdir, "OUTDIR", str(outdir), f"is not empty ({', '.join(names[:5])}"
-                         f"{', ...' if len(names) > 5 else ''}) and holds no simulation (no "
-                         f"{SIM_MARKER} nor truth.h5): simulating would overwrite flight.yaml, raw/ "
-                         "and truth.h5 there", "choose a new or empty folder")
+        raise InputError(
+            outdir,
+            "OUTDIR",
+            str(outdir),
+            f"is not empty ({', '.join(names[:5])}"
+            f"{', ...' if len(names) > 5 else ''}) and holds no simulation (no "
+            f"{SIM_MARKER} nor truth.h5): simulating would overwrite flight.yaml, raw/ "
+            "and truth.h5 there",
+            "choose a new or empty folder",
+        )
 
 
 def simulate(sc: dict, outdir, *, output_dir=None, progress=None) -> Path:
@@ -214,17 +278,21 @@ def simulate(sc: dict, outdir, *, output_dir=None, progress=None) -> Path:
     (outdir / SIM_MARKER).write_text("written by pipeline.sim.flight.simulate\n")
     rng = np.random.default_rng(int(sc["seed"]))
     start = dt.datetime.fromisoformat(sc["start_utc"]).replace(tzinfo=dt.timezone.utc)
-    unix0_ns = int(round(start.timestamp())) * 1_000_000_000
     leap = leap_seconds_for(start.date())
     gps_abs = start.timestamp() + leap - GPS_EPOCH_UNIX_S
     gps_week = int(gps_abs // SECONDS_PER_WEEK)
-    t0 = gps_abs - gps_week * SECONDS_PER_WEEK          # GPS seconds of week at the start
+    t0 = gps_abs - gps_week * SECONDS_PER_WEEK  # GPS seconds of week at the start
     dur = float(sc["duration_s"])
     ac = sc["aircraft"]
-    aircraft = Aircraft(np.deg2rad(ac["lat_deg"]), np.deg2rad(ac["lon_deg"]), float(ac["alt_m"]),
-                        np.deg2rad(ac["heading_deg"]), float(ac["speed_mps"]), t0,
-                        tuple(Mode(float(m["freq_hz"]), tuple(m["translation_m"]), tuple(m["rotation_rad"]))
-                              for m in ac["turbulence"]))
+    aircraft = Aircraft(
+        np.deg2rad(ac["lat_deg"]),
+        np.deg2rad(ac["lon_deg"]),
+        float(ac["alt_m"]),
+        np.deg2rad(ac["heading_deg"]),
+        float(ac["speed_mps"]),
+        t0,
+        tuple(Mode(float(m["freq_hz"]), tuple(m["translation_m"]), tuple(m["rotation_rad"])) for m in ac["turbulence"]),
+    )
     sides = build_sides(sc, rng)
 
     # POS (SBET) covering the flight plus a margin
@@ -276,20 +344,37 @@ def simulate(sc: dict, outdir, *, output_dir=None, progress=None) -> Path:
                 part += 1
             cal = sides[side].calib
             if kind == 1:
-                writer.add_range(TOPICS[side]["range"], stamp, float(ranges[side][i]),
-                                 float(las_c["min_range"]), float(las_c["max_range"]), receive_ns=receive_ns)
+                writer.add_range(
+                    TOPICS[side]["range"],
+                    stamp,
+                    float(ranges[side][i]),
+                    float(las_c["min_range"]),
+                    float(las_c["max_range"]),
+                    receive_ns=receive_ns,
+                )
                 continue
             uv = frame_truth[side][3][i]
             keep = rng.random(3) >= cam_c["dropout_prob"]
             glints = None
             if cam_c["glints"]:
-                glints = np.column_stack([rng.uniform(0, cal.camera.width, cam_c["glints"]),
-                                          rng.uniform(0, cal.camera.height, cam_c["glints"])])
-            img = render_spots(uv[keep], (cal.camera.height, cal.camera.width),
-                               psf_sigma_px=cam_c["psf_sigma_px"], flux_e=cam_c["flux_e"],
-                               background_e=cam_c["background_e"], read_noise_e=cam_c["read_noise_e"],
-                               gain_e_per_dn=cam_c["gain_e_per_dn"], bit_depth=int(cam_c["bit_depth"]),
-                               rng=rng, glints_uv_px=glints)
+                glints = np.column_stack(
+                    [
+                        rng.uniform(0, cal.camera.width, cam_c["glints"]),
+                        rng.uniform(0, cal.camera.height, cam_c["glints"]),
+                    ]
+                )
+            img = render_spots(
+                uv[keep],
+                (cal.camera.height, cal.camera.width),
+                psf_sigma_px=cam_c["psf_sigma_px"],
+                flux_e=cam_c["flux_e"],
+                background_e=cam_c["background_e"],
+                read_noise_e=cam_c["read_noise_e"],
+                gain_e_per_dn=cam_c["gain_e_per_dn"],
+                bit_depth=int(cam_c["bit_depth"]),
+                rng=rng,
+                glints_uv_px=glints,
+            )
             writer.add_image(TOPICS[side]["image"], stamp, img, encoding=bag_c["encoding"], receive_ns=receive_ns)
             done += 1
             if progress and done % 200 == 0:
@@ -299,9 +384,12 @@ def simulate(sc: dict, outdir, *, output_dir=None, progress=None) -> Path:
     calib = {side: sides[side].calib for side in SIDES}
     dump_calibration(calib, raw / "calibration.yaml")
     flight = {
-        "flight_id": sc["flight_id"], "gps_week": gps_week,
+        "flight_id": sc["flight_id"],
+        "gps_week": gps_week,
         "bags": [str(Path(p).relative_to(outdir)) for p in bag_paths],
-        "sbet": "raw/sbet.out", "pulses": "raw/pulses.csv", "calibration": "raw/calibration.yaml",
+        "sbet": "raw/sbet.out",
+        "pulses": "raw/pulses.csv",
+        "calibration": "raw/calibration.yaml",
         "topics": TOPICS,
         "radar": {k: float(sc["radar"][k]) for k in ("wavelength", "look_angle", "slant_range")},
         "output_dir": str(output_dir if output_dir is not None else Path("outputs") / sc["flight_id"]),

@@ -38,9 +38,22 @@ from scipy.spatial.transform import Rotation
 from pipeline.camera import Camera, Laser, Reflector
 
 __all__ = [
-    "CAMERA", "camera", "LEDS_TGT", "LEDS_FLAT_TGT", "REFLECTOR_NORMAL_TGT", "REFLECTOR_OFFSET_M",
-    "reflector", "T_TGT_ANT", "TARGET_DISTANCE_M", "LASER_ORIGIN_CAM", "LASER_DIRECTION_CAM",
-    "camera_mount", "aimed_laser", "PAPER_LEDS_TGT", "PAPER_LEDS_FLAT_TGT", "PAPER_T_TGT_ANT",
+    "CAMERA",
+    "camera",
+    "LEDS_TGT",
+    "LEDS_FLAT_TGT",
+    "REFLECTOR_NORMAL_TGT",
+    "REFLECTOR_OFFSET_M",
+    "reflector",
+    "T_TGT_ANT",
+    "TARGET_DISTANCE_M",
+    "LASER_ORIGIN_CAM",
+    "LASER_DIRECTION_CAM",
+    "camera_mount",
+    "aimed_laser",
+    "PAPER_LEDS_TGT",
+    "PAPER_LEDS_FLAT_TGT",
+    "PAPER_T_TGT_ANT",
     "mirror_residual_m",
 ]
 
@@ -51,8 +64,15 @@ def _array(a) -> np.ndarray:
 
 #: Camera intrinsics (the paper's camera, Table 3): keys as in the calibration's ``camera``
 #: block and the simulator's ``camera`` scenario keys.
-CAMERA = {"width": 1600, "height": 1200, "fx": 7594.59, "fy": 7594.59, "cx": 874.32, "cy": 618.73,
-          "distortion": (0.0, 0.0, 0.0, 0.0, 0.0)}
+CAMERA = {
+    "width": 1600,
+    "height": 1200,
+    "fx": 7594.59,
+    "fy": 7594.59,
+    "cx": 874.32,
+    "cy": 618.73,
+    "distortion": (0.0, 0.0, 0.0, 0.0, 0.0),
+}
 
 #: THE LED layout, m in ``tgt`` (one LED a row). Not mirror-symmetric, not flat.
 LEDS_TGT = _array([[-0.4, -0.15, 0.0], [0.45, -0.1, 0.0], [0.1, 0.25, -0.3]])
@@ -81,8 +101,7 @@ def camera(distortion=None) -> Camera:
     """The paper's camera (:data:`CAMERA`); ``distortion`` replaces the (zero) OpenCV coefficients."""
     c = CAMERA
     d = np.asarray(c["distortion"] if distortion is None else distortion, float)
-    return Camera(int(c["width"]), int(c["height"]), float(c["fx"]), float(c["fy"]), float(c["cx"]),
-                  float(c["cy"]), d)
+    return Camera(int(c["width"]), int(c["height"]), float(c["fx"]), float(c["fy"]), float(c["cx"]), float(c["cy"]), d)
 
 
 def reflector() -> Reflector:

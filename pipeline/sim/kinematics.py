@@ -46,8 +46,9 @@ class Aircraft:
         """Body origin in ECEF (N, 3) m, geodetic (lat, lon, alt), and roll, pitch, heading (rad)."""
         t = np.atleast_1d(np.asarray(t_gps_s, float))
         along = self.speed_mps * (t - self.t0_gps_s)
-        ned = np.stack([along * np.cos(self.heading_rad), along * np.sin(self.heading_rad),
-                        np.zeros_like(t)], -1) + self._sum(t, "translation_m")
+        ned = np.stack(
+            [along * np.cos(self.heading_rad), along * np.sin(self.heading_rad), np.zeros_like(t)], -1
+        ) + self._sum(t, "translation_m")
         p0 = geodetic2ecef(self.lat0_rad, self.lon0_rad, self.alt0_m)
         p_ecef = p0 + R_ecef_ned(self.lat0_rad, self.lon0_rad).apply(ned)
         lat, lon, alt = ecef2geodetic(p_ecef)

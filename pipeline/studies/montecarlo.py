@@ -34,6 +34,7 @@ PARAMS = ("tx", "ty", "tz", "theta_x", "theta_y", "theta_z")
 # camera, whose two tilts are observable only through the (tiny) perspective foreshortening,
 # see flat_vs_3d().
 
+
 @dataclass(frozen=True)
 class Geometry:
     """One side's sensors and a true pose: the paper's camera, target ~8 m away."""
@@ -48,17 +49,32 @@ class Geometry:
     sigma_range_m: float
 
 
-def default_geometry(leds_tgt: np.ndarray = geometry.LEDS_TGT, *, distortion=None, sigma_px=0.03,
-                     sigma_range_m=1e-4, rotvec=(0.04, -0.06, 0.02),
-                     t=(0.08, -0.05, geometry.TARGET_DISTANCE_M), aim_tgt=(0.0, 0.05, 0.0)) -> Geometry:
+def default_geometry(
+    leds_tgt: np.ndarray = geometry.LEDS_TGT,
+    *,
+    distortion=None,
+    sigma_px=0.03,
+    sigma_range_m=1e-4,
+    rotvec=(0.04, -0.06, 0.02),
+    t=(0.08, -0.05, geometry.TARGET_DISTANCE_M),
+    aim_tgt=(0.0, 0.05, 0.0),
+) -> Geometry:
     """The simulator's camera, plate and laser (:mod:`pipeline.sim.geometry`), target at ~8 m,
     beam from the simulator's laser origin aimed at ``aim_tgt``; the layout is the simulator's
     unless ``leds_tgt`` is given (the same object: not copied)."""
     R = Rotation.from_rotvec(rotvec)
     t = np.asarray(t, float)
     laser = geometry.aimed_laser(R, t, aim_tgt, sigma_range_m)
-    return Geometry(geometry.camera(distortion), laser, geometry.reflector(), np.asarray(leds_tgt, float), R, t,
-                    sigma_px, sigma_range_m)
+    return Geometry(
+        geometry.camera(distortion),
+        laser,
+        geometry.reflector(),
+        np.asarray(leds_tgt, float),
+        R,
+        t,
+        sigma_px,
+        sigma_range_m,
+    )
 
 
 def simulate(geo: Geometry, n: int, rng: np.random.Generator, R=None, t=None):
@@ -82,8 +98,16 @@ def flat_vs_3d(sigma_px=0.03, sigma_range_m=1e-4) -> dict:
     for name, leds in (("flat", geometry.LEDS_FLAT_TGT), ("3d", geometry.LEDS_TGT)):
         g = default_geometry(leds, sigma_px=sigma_px, sigma_range_m=sigma_range_m)
         for use_range in (True, False):
-            C = crb_covariance(g.camera, g.laser, g.reflector, g.leds_tgt, g.R_cam_tgt, g.t_cam_tgt[None],
-                               sigma_px=sigma_px, sigma_range_m=sigma_range_m if use_range else None)
+            C = crb_covariance(
+                g.camera,
+                g.laser,
+                g.reflector,
+                g.leds_tgt,
+                g.R_cam_tgt,
+                g.t_cam_tgt[None],
+                sigma_px=sigma_px,
+                sigma_range_m=sigma_range_m if use_range else None,
+            )
             p, a = pose_sigmas(C[0])
             out[(name, use_range)] = np.concatenate([p, a])
     return out
@@ -98,22 +122,47 @@ def run(trials: int, seed: int, prior: bool = False) -> dict:
     t_true = np.tile(geo.t_cam_tgt, (trials, 1))
     kw = {}
     if prior:  # previous-frame pose: truth disturbed by 2 mm / 2 mrad
-        kw["prior"] = (Rotation.from_rotvec(rng.normal(0, 2e-3, (trials, 3))) * R_true,
-                       t_true + rng.normal(0, 2e-3, (trials, 3)))
-    sol = solve_poses(geo.camera, geo.laser, geo.reflector, geo.leds_tgt, uv, r,
-                      sigma_px=geo.sigma_px, sigma_range_m=geo.sigma_range_m, **kw)
+        kw["prior"] = (
+            Rotation.from_rotvec(rng.normal(0, 2e-3, (trials, 3))) * R_true,
+            t_true + rng.normal(0, 2e-3, (trials, 3)),
+        )
+    sol = solve_poses(
+        geo.camera,
+        geo.laser,
+        geo.reflector,
+        geo.leds_tgt,
+        uv,
+        r,
+        sigma_px=geo.sigma_px,
+        sigma_range_m=geo.sigma_range_m,
+        **kw,
+    )
     err = pose_error(sol.R_cam_tgt, sol.t_cam_tgt, R_true, t_true)
-    crb = crb_covariance(geo.camera, geo.laser, geo.reflector, geo.leds_tgt, geo.R_cam_tgt,
-                         geo.t_cam_tgt[None], sigma_px=geo.sigma_px, sigma_range_m=geo.sigma_range_m)[0]
+    crb = crb_covariance(
+        geo.camera,
+        geo.laser,
+        geo.reflector,
+        geo.leds_tgt,
+        geo.R_cam_tgt,
+        geo.t_cam_tgt[None],
+        sigma_px=geo.sigma_px,
+        sigma_range_m=geo.sigma_range_m,
+    )[0]
     ok = sol.valid
     e = err[ok]
     nees = np.einsum("ni,nij,nj->n", e, np.linalg.inv(sol.cov[ok]), e)
     return dict(
-        trials=trials, seed=seed, prior=prior, n_valid=int(ok.sum()),
+        trials=trials,
+        seed=seed,
+        prior=prior,
+        n_valid=int(ok.sum()),
         n_ambiguous=int(np.count_nonzero(sol.status & PoseStatus.AMBIGUOUS)),
         n_outlier=int(np.count_nonzero(sol.status & PoseStatus.RANGE_OUTLIER)),
-        rmse=np.sqrt(np.mean(e**2, axis=0)), mean_err=e.mean(axis=0), crb=np.sqrt(np.diag(crb)),
-        nees=nees, chi2=sol.chi2[ok & (sol.dof == 1)],
+        rmse=np.sqrt(np.mean(e**2, axis=0)),
+        mean_err=e.mean(axis=0),
+        crb=np.sqrt(np.diag(crb)),
+        nees=nees,
+        chi2=sol.chi2[ok & (sol.dof == 1)],
         wrong_root=int(np.count_nonzero(np.abs(err[:, 3:]).max(axis=1) > 0.05)),
     )
 
@@ -159,34 +208,57 @@ def main(argv=None) -> int:
     cmd = f"python -m pipeline.studies.montecarlo --out {a.out} --trials {a.trials} --seed {a.seed}"
     unit = ["um", "um", "um", "urad", "urad", "urad"]
     lines = [
-        "# Pose solver Monte-Carlo vs Cramér-Rao bound", "",
-        f"Command: `{cmd}`", "",
+        "# Pose solver Monte-Carlo vs Cramér-Rao bound",
+        "",
+        f"Command: `{cmd}`",
+        "",
         "Geometry (`pipeline.sim.geometry`, the simulator's): paper camera (1600x1200, fx = fy = "
         "7594.59 px, principal point 874.32/618.73), target 8.0 m away, rotation vector (0.04, -0.06, "
         f"0.02) rad, LED layout `geometry.LEDS_TGT` = `{geometry.LEDS_TGT.tolist()}` m in tgt "
         "(the layout of every simulated flight), reflector plate z_tgt = 0, beam from "
         f"{tuple(geometry.LASER_ORIGIN_CAM.tolist())} m in cam aimed at (0, 0.05, 0) m in tgt. "
         "Noise: 0.03 px per centre coordinate, 0.1 mm range. Errors in the solver's parameterisation "
-        "(t_cam_tgt, left rotation vector in cam).", "",
+        "(t_cam_tgt, left rotation vector in cam).",
+        "",
     ]
     for r, title in ((res, "no prior (full P3P path)"), (res_p, "prior = truth + 2 mm / 2 mrad (fast path)")):
-        lines += [f"## {title}", "",
-                  f"trials {r['trials']}, seed {r['seed']}, valid {r['n_valid']}, AMBIGUOUS {r['n_ambiguous']}, "
-                  f"RANGE_OUTLIER {r['n_outlier']}, wrong root (> 0.05 rad) {r['wrong_root']}", "",
-                  "| parameter | RMSE | mean error | CRB one-sigma | RMSE / CRB |", "|---|---|---|---|---|"]
+        lines += [
+            f"## {title}",
+            "",
+            f"trials {r['trials']}, seed {r['seed']}, valid {r['n_valid']}, AMBIGUOUS {r['n_ambiguous']}, "
+            f"RANGE_OUTLIER {r['n_outlier']}, wrong root (> 0.05 rad) {r['wrong_root']}",
+            "",
+            "| parameter | RMSE | mean error | CRB one-sigma | RMSE / CRB |",
+            "|---|---|---|---|---|",
+        ]
         for i, p in enumerate(PARAMS):
-            lines.append(f"| {p} | {r['rmse'][i] * 1e6:.3f} {unit[i]} | {r['mean_err'][i] * 1e6:+.3f} {unit[i]} | "
-                         f"{r['crb'][i] * 1e6:.3f} {unit[i]} | {r['rmse'][i] / r['crb'][i]:.3f} |")
+            lines.append(
+                f"| {p} | {r['rmse'][i] * 1e6:.3f} {unit[i]} | {r['mean_err'][i] * 1e6:+.3f} {unit[i]} | "
+                f"{r['crb'][i] * 1e6:.3f} {unit[i]} | {r['rmse'][i] / r['crb'][i]:.3f} |"
+            )
         n = len(r["nees"])
-        lines += ["", f"NEES mean {r['nees'].mean():.3f} (chi2(6): 6 +- {np.sqrt(12 / n):.3f} one-sigma of the mean); "
-                  f"chi2 mean {r['chi2'].mean():.3f} (chi2(1): 1 +- {np.sqrt(2 / len(r['chi2'])):.3f}).", ""]
-    lines += ["## Flat vs 3-D LED layout (CRB one-sigma at the same pose)", "",
-              f"flat: `{geometry.LEDS_FLAT_TGT.tolist()}`; 3-D: `{geometry.LEDS_TGT.tolist()}` (m, tgt).", "",
-              "| layout | range | tx um | ty um | tz um | thx urad | thy urad | thz urad |", "|---|---|---|---|---|---|---|---|"]
+        lines += [
+            "",
+            f"NEES mean {r['nees'].mean():.3f} (chi2(6): 6 +- {np.sqrt(12 / n):.3f} one-sigma of the mean); "
+            f"chi2 mean {r['chi2'].mean():.3f} (chi2(1): 1 +- {np.sqrt(2 / len(r['chi2'])):.3f}).",
+            "",
+        ]
+    lines += [
+        "## Flat vs 3-D LED layout (CRB one-sigma at the same pose)",
+        "",
+        f"flat: `{geometry.LEDS_FLAT_TGT.tolist()}`; 3-D: `{geometry.LEDS_TGT.tolist()}` (m, tgt).",
+        "",
+        "| layout | range | tx um | ty um | tz um | thx urad | thy urad | thz urad |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
     for (name, use_range), s in fv.items():
         lines.append(f"| {name} | {'yes' if use_range else 'no'} | " + " | ".join(f"{v * 1e6:.2f}" for v in s) + " |")
-    lines += ["", "Figure: `montecarlo.png` (left: RMSE and CRB per parameter, ratio on top; right: NEES "
-              "histogram of the no-prior run against the chi2(6) pdf).", ""]
+    lines += [
+        "",
+        "Figure: `montecarlo.png` (left: RMSE and CRB per parameter, ratio on top; right: NEES "
+        "histogram of the no-prior run against the chi2(6) pdf).",
+        "",
+    ]
     (a.out / "montecarlo.md").write_text("\n".join(lines))
     print("\n".join(lines))
     return 0

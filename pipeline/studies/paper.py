@@ -93,9 +93,23 @@ from pipeline.sim.geometry import PAPER_LEDS_FLAT_TGT, PAPER_LEDS_TGT, PAPER_T_T
 from pipeline.studies.montecarlo import Geometry, default_geometry
 
 __all__ = [
-    "PAPER", "PAPER_LEDS_TGT", "PAPER_LEDS_FLAT_TGT", "PAPER_T_TGT_ANT", "Experiment", "paper_geometry",
-    "experiments", "study_calibration", "measure_run", "run_sequence", "measure_steps", "straightness",
-    "crb_prediction", "layout_crb", "invert_sigma_px", "run_study", "main",
+    "PAPER",
+    "PAPER_LEDS_TGT",
+    "PAPER_LEDS_FLAT_TGT",
+    "PAPER_T_TGT_ANT",
+    "Experiment",
+    "paper_geometry",
+    "experiments",
+    "study_calibration",
+    "measure_run",
+    "run_sequence",
+    "measure_steps",
+    "straightness",
+    "crb_prediction",
+    "layout_crb",
+    "invert_sigma_px",
+    "run_study",
+    "main",
 ]
 
 ARCSEC_PER_RAD = 180.0 / math.pi * 3600.0
@@ -159,8 +173,14 @@ class Experiment:
 def paper_geometry(leds_tgt: np.ndarray = PAPER_LEDS_TGT) -> Geometry:
     """Paper camera and laser at the nominal near-normal pose (``montecarlo.default_geometry``:
     the simulator's camera, plate and laser origin), with the paper-replication target."""
-    return default_geometry(leds_tgt, sigma_px=centroid_crb_px(), sigma_range_m=SIGMA_RANGE_M,
-                            rotvec=ROTVEC_NOMINAL, t=T_NOMINAL, aim_tgt=(0.0, 0.05, 0.0))
+    return default_geometry(
+        leds_tgt,
+        sigma_px=centroid_crb_px(),
+        sigma_range_m=SIGMA_RANGE_M,
+        rotvec=ROTVEC_NOMINAL,
+        t=T_NOMINAL,
+        aim_tgt=(0.0, 0.05, 0.0),
+    )
 
 
 def experiments(geo: Geometry, t_tgt_ant: np.ndarray = PAPER_T_TGT_ANT, n_frames: int = N_FRAMES):
@@ -172,13 +192,19 @@ def experiments(geo: Geometry, t_tgt_ant: np.ndarray = PAPER_T_TGT_ANT, n_frames
     for name in ("omega", "kappa"):
         a = np.asarray(_AXES_CAM[name])
         turn = Rotation.from_rotvec(np.outer(k * STEP_ANGLE_RAD, a))
-        out.append(Experiment(name, "rotation", turn * R0, c_cam + turn.apply(t0 - c_cam), a,
-                              STEP_ANGLE_RAD))
+        out.append(Experiment(name, "rotation", turn * R0, c_cam + turn.apply(t0 - c_cam), a, STEP_ANGLE_RAD))
     for name in ("X", "Z", "XZ"):
         step = STEP_M * np.asarray(_DIRS_CAM[name])
-        out.append(Experiment(name, "translation", Rotation.concatenate([R0] * n_frames),
-                              t0 + np.outer(k, step), step / np.linalg.norm(step),
-                              float(np.linalg.norm(step))))
+        out.append(
+            Experiment(
+                name,
+                "translation",
+                Rotation.concatenate([R0] * n_frames),
+                t0 + np.outer(k, step),
+                step / np.linalg.norm(step),
+                float(np.linalg.norm(step)),
+            )
+        )
     return out
 
 
@@ -189,17 +215,33 @@ def study_calibration(geo: Geometry, t_tgt_ant: np.ndarray = PAPER_T_TGT_ANT) ->
     """The geometry as the calibration of one side, as the measurement engine takes it: centroid
     sigma and laser sigma the study's, no time offsets, camera at the body origin."""
     return SideCalibration(
-        camera=geo.camera, centroid_sigma_px=float(geo.sigma_px), camera_time_offset_s=0.0,
-        R_body_cam=Rotation.identity(), t_body_cam=np.zeros(3), laser=geo.laser, laser_time_offset_s=0.0,
-        leds_tgt=geo.leds_tgt, reflector=geo.reflector, R_tgt_ant=Rotation.identity(),
-        t_tgt_ant=np.asarray(t_tgt_ant, float))
+        camera=geo.camera,
+        centroid_sigma_px=float(geo.sigma_px),
+        camera_time_offset_s=0.0,
+        R_body_cam=Rotation.identity(),
+        t_body_cam=np.zeros(3),
+        laser=geo.laser,
+        laser_time_offset_s=0.0,
+        leds_tgt=geo.leds_tgt,
+        reflector=geo.reflector,
+        R_tgt_ant=Rotation.identity(),
+        t_tgt_ant=np.asarray(t_tgt_ant, float),
+    )
 
 
 def measure_run(frames, cal: SideCalibration, ranges: dict, nominal) -> FrameTable:
     """The frames of one run through the measurement engine (:func:`pipeline.measure.measure_frames`),
     the one the DAG uses: one track segment per run (stamps within one :data:`RESET_NS`)."""
-    return measure_frames(frames, cal, ranges, gps_week=GPS_WEEK, leap_seconds=LEAP_SECONDS, reset_ns=RESET_NS,
-                          range_max_gap_s=RANGE_MAX_GAP_S, nominal=nominal)
+    return measure_frames(
+        frames,
+        cal,
+        ranges,
+        gps_week=GPS_WEEK,
+        leap_seconds=LEAP_SECONDS,
+        reset_ns=RESET_NS,
+        range_max_gap_s=RANGE_MAX_GAP_S,
+        nominal=nominal,
+    )
 
 
 def run_sequence(geo: Geometry, exp: Experiment, rng: np.random.Generator):
@@ -226,17 +268,28 @@ def run_sequence(geo: Geometry, exp: Experiment, rng: np.random.Generator):
     r_true, _ = laser_range(geo.laser, geo.reflector, exp.R_cam_tgt, exp.t_cam_tgt)
     range_m = r_true + rng.normal(0.0, geo.sigma_range_m, n)
     stamps = STAMP0_NS + FRAME_DT_NS * np.arange(n, dtype=np.int64)
-    ranges = {"/t_gps_s": gps_times(stamps, GPS_WEEK, LEAP_SECONDS, 0.0), "/range_m": range_m,
-              "/valid": np.ones(n, bool), "/outlier": np.zeros(n, bool)}
+    ranges = {
+        "/t_gps_s": gps_times(stamps, GPS_WEEK, LEAP_SECONDS, 0.0),
+        "/range_m": range_m,
+        "/valid": np.ones(n, bool),
+        "/outlier": np.zeros(n, bool),
+    }
     # rendered one at a time as the engine reads them (noise drawn in frame order)
     frames = ((int(stamps[k]), render_spots(uv_true[k], (cam.height, cam.width), rng=rng)) for k in range(n))
     table = measure_run(frames, study_calibration(geo), ranges, (geo.R_cam_tgt, geo.t_cam_tgt))
     valid = np.all(np.isfinite(table.q_cam_tgt), axis=1)
     R_est = Rotation.from_quat(np.where(valid[:, None], table.q_cam_tgt, [0.0, 0.0, 0.0, 1.0]))
-    return dict(R_cam_tgt=R_est, t_cam_tgt=table.t_cam_tgt, valid=valid, status=table.status,
-                n_spots=table.n_spots, full_search=table.full_search,
-                ambiguous=(table.status & int(PoseStatus.AMBIGUOUS)) != 0,
-                assigned=np.all(np.isfinite(table.uv_px), axis=(1, 2)), table=table)
+    return dict(
+        R_cam_tgt=R_est,
+        t_cam_tgt=table.t_cam_tgt,
+        valid=valid,
+        status=table.status,
+        n_spots=table.n_spots,
+        full_search=table.full_search,
+        ambiguous=(table.status & int(PoseStatus.AMBIGUOUS)) != 0,
+        assigned=np.all(np.isfinite(table.uv_px), axis=(1, 2)),
+        table=table,
+    )
 
 
 def antenna_points(R_cam_tgt: Rotation, t_cam_tgt: np.ndarray, t_tgt_ant: np.ndarray = PAPER_T_TGT_ANT):
@@ -244,8 +297,13 @@ def antenna_points(R_cam_tgt: Rotation, t_cam_tgt: np.ndarray, t_tgt_ant: np.nda
     return np.asarray(t_cam_tgt, float) + R_cam_tgt.apply(np.asarray(t_tgt_ant, float))
 
 
-def measure_steps(exp: Experiment, R_cam_tgt: Rotation, t_cam_tgt: np.ndarray, valid: np.ndarray,
-                  t_tgt_ant: np.ndarray = PAPER_T_TGT_ANT) -> np.ndarray:
+def measure_steps(
+    exp: Experiment,
+    R_cam_tgt: Rotation,
+    t_cam_tgt: np.ndarray,
+    valid: np.ndarray,
+    t_tgt_ant: np.ndarray = PAPER_T_TGT_ANT,
+) -> np.ndarray:
     """Measured steps (N-1,) [rad or m] between consecutive frames; NaN unless both are valid."""
     valid = np.asarray(valid, bool)
     if exp.kind == "rotation":
@@ -280,8 +338,12 @@ def straightness(p_cam: np.ndarray, plane_normal_cam=(0.0, 0.0, 1.0)) -> dict:
     w = w / np.linalg.norm(w, axis=-1, keepdims=True)
     inplane = np.abs(np.einsum("...kj,...j->...k", perp, w))
     dist3 = np.linalg.norm(perp, axis=-1)
-    out = dict(max_inplane=inplane.max(-1), rms_inplane=np.sqrt((inplane ** 2).mean(-1)),
-               max_3d=dist3.max(-1), rms_3d=np.sqrt((dist3 ** 2).mean(-1)))
+    out = dict(
+        max_inplane=inplane.max(-1),
+        rms_inplane=np.sqrt((inplane**2).mean(-1)),
+        max_3d=dist3.max(-1),
+        rms_3d=np.sqrt((dist3**2).mean(-1)),
+    )
     return {k: (float(v[0]) if squeeze else v) for k, v in out.items()}
 
 
@@ -293,10 +355,17 @@ def _job(args):
     rng = np.random.default_rng([seed, list(LAYOUTS).index(layout), exp_index, repeat])
     res = run_sequence(geo, exp, rng)
     steps = measure_steps(exp, res["R_cam_tgt"], res["t_cam_tgt"], res["valid"])
-    out = dict(layout=layout, name=exp.name, repeat=repeat, steps=steps,
-               n_valid=int(res["valid"].sum()), n_ambiguous=int(res["ambiguous"].sum()),
-               n_unassigned=int((~res["assigned"]).sum()), n_full_search=int(res["full_search"].sum()),
-               n_extra_spots=int(np.sum(np.maximum(res["n_spots"] - 3, 0))))
+    out = dict(
+        layout=layout,
+        name=exp.name,
+        repeat=repeat,
+        steps=steps,
+        n_valid=int(res["valid"].sum()),
+        n_ambiguous=int(res["ambiguous"].sum()),
+        n_unassigned=int((~res["assigned"]).sum()),
+        n_full_search=int(res["full_search"].sum()),
+        n_extra_spots=int(np.sum(np.maximum(res["n_spots"] - 3, 0))),
+    )
     if exp.kind == "translation":
         p = antenna_points(res["R_cam_tgt"], res["t_cam_tgt"])
         out["straightness"] = straightness(p)
@@ -317,12 +386,21 @@ def _step_gradients(exp: Experiment, t_tgt_ant: np.ndarray = PAPER_T_TGT_ANT) ->
 
 
 def _frame_crb(geo: Geometry, exp: Experiment, sigma_px: float) -> np.ndarray:
-    return crb_covariance(geo.camera, geo.laser, geo.reflector, geo.leds_tgt, exp.R_cam_tgt,
-                          exp.t_cam_tgt, sigma_px=sigma_px, sigma_range_m=geo.sigma_range_m)
+    return crb_covariance(
+        geo.camera,
+        geo.laser,
+        geo.reflector,
+        geo.leds_tgt,
+        exp.R_cam_tgt,
+        exp.t_cam_tgt,
+        sigma_px=sigma_px,
+        sigma_range_m=geo.sigma_range_m,
+    )
 
 
-def step_covariance(geo: Geometry, exp: Experiment, sigma_px: float,
-                    t_tgt_ant: np.ndarray = PAPER_T_TGT_ANT) -> np.ndarray:
+def step_covariance(
+    geo: Geometry, exp: Experiment, sigma_px: float, t_tgt_ant: np.ndarray = PAPER_T_TGT_ANT
+) -> np.ndarray:
     """CRB covariance (N-1, N-1) of the step errors: tridiagonal, neighbours share a frame."""
     C = _frame_crb(geo, exp, sigma_px)
     g = _step_gradients(exp, t_tgt_ant)
@@ -340,8 +418,9 @@ def crb_rms(geo: Geometry, exp: Experiment, sigma_px: float) -> float:
     return float(np.sqrt(np.trace(S) / len(S)))
 
 
-def crb_prediction(geo: Geometry, exp: Experiment, sigma_px: float, n_repeats: int,
-                   rng: np.random.Generator, n_samples: int = 4000) -> dict:
+def crb_prediction(
+    geo: Geometry, exp: Experiment, sigma_px: float, n_repeats: int, rng: np.random.Generator, n_samples: int = 4000
+) -> dict:
     """CRB prediction of the step statistics of ``n_repeats`` 21-frame runs (units rad or m).
 
     rms : sqrt(E[RMS^2]); one_frame_sqrt2 : sqrt(2) x the mean one-frame bound of the stepped
@@ -358,7 +437,7 @@ def crb_prediction(geo: Geometry, exp: Experiment, sigma_px: float, n_repeats: i
     v = np.einsum("ni,nij,nj->n", g, C, g)
     L = np.linalg.cholesky(S)
     z = rng.standard_normal((n_samples, max(n_repeats, 1), n)) @ L.T
-    rms = np.sqrt(np.mean(z ** 2, axis=-1))
+    rms = np.sqrt(np.mean(z**2, axis=-1))
     qs = [0.1, 2.5, 50, 97.5, 99.9]
     ind = rng.standard_normal((n_samples, n)) * np.sqrt(np.diag(S))  # same variances, independent
     bias = 0.0
@@ -378,14 +457,20 @@ def crb_prediction(geo: Geometry, exp: Experiment, sigma_px: float, n_repeats: i
         rms_q=np.percentile(rms[:, 0], qs).tolist(),
         mean_rms_q=np.percentile(rms.mean(1), qs).tolist(),
         rms_rel_sd=float(rms[:, 0].std() / rms[:, 0].mean()),
-        rms_rel_sd_independent=float(np.sqrt((ind ** 2).mean(1)).std() / np.sqrt((ind ** 2).mean(1)).mean()),
+        rms_rel_sd_independent=float(np.sqrt((ind**2).mean(1)).std() / np.sqrt((ind**2).mean(1)).mean()),
         sd_mean_step=float(np.sqrt(S.sum()) / n),
         quantile_levels=qs,
     )
 
 
-def crb_straightness(geo: Geometry, exp: Experiment, sigma_px: float, rng: np.random.Generator,
-                     n_samples: int = 4000, t_tgt_ant: np.ndarray = PAPER_T_TGT_ANT) -> dict:
+def crb_straightness(
+    geo: Geometry,
+    exp: Experiment,
+    sigma_px: float,
+    rng: np.random.Generator,
+    n_samples: int = 4000,
+    t_tgt_ant: np.ndarray = PAPER_T_TGT_ANT,
+) -> dict:
     """Sampled straightness (mean and 2.5/50/97.5 % quantiles, m) with CRB antenna-point errors."""
     C = _frame_crb(geo, exp, sigma_px)
     n = len(C)
@@ -396,8 +481,7 @@ def crb_straightness(geo: Geometry, exp: Experiment, sigma_px: float, rng: np.ra
     e = np.einsum("nij,snj->sni", Lp, rng.standard_normal((n_samples, n, 3)))
     p = antenna_points(exp.R_cam_tgt, exp.t_cam_tgt, t_tgt_ant)[None] + e
     s = straightness(p)
-    return {k: dict(mean=float(v.mean()), q=np.percentile(v, [2.5, 50, 97.5]).tolist())
-            for k, v in s.items()}
+    return {k: dict(mean=float(v.mean()), q=np.percentile(v, [2.5, 50, 97.5]).tolist()) for k, v in s.items()}
 
 
 def layout_crb(sigma_px: float | None = None) -> dict:
@@ -411,14 +495,20 @@ def layout_crb(sigma_px: float | None = None) -> dict:
         g = paper_geometry(leds)
         out[name] = {}
         for use_range in (True, False):
-            C = crb_covariance(g.camera, g.laser, g.reflector, g.leds_tgt, g.R_cam_tgt,
-                               g.t_cam_tgt[None], sigma_px=sigma_px,
-                               sigma_range_m=g.sigma_range_m if use_range else None)[0]
+            C = crb_covariance(
+                g.camera,
+                g.laser,
+                g.reflector,
+                g.leds_tgt,
+                g.R_cam_tgt,
+                g.t_cam_tgt[None],
+                sigma_px=sigma_px,
+                sigma_range_m=g.sigma_range_m if use_range else None,
+            )[0]
             p, a = pose_sigmas(C)
             Ra = g.R_cam_tgt.apply(PAPER_T_TGT_ANT)
             G = np.concatenate([np.eye(3), -skew(Ra)], axis=-1)
-            out[name][use_range] = dict(pose=np.concatenate([p, a]),
-                                        ant=np.sqrt(np.diag(G @ C @ G.T)))
+            out[name][use_range] = dict(pose=np.concatenate([p, a]), ant=np.sqrt(np.diag(G @ C @ G.T)))
     return out
 
 
@@ -437,8 +527,7 @@ def depth_sweep(depths_m=(0.0, 0.1, 0.2, 0.25, 0.3, 0.4, 0.5), sigma_px: float |
         row = dict(depth_m=float(h), crb_rms={}, sigma_px_for_paper_rms={})
         for e in experiments(g):
             row["crb_rms"][e.name] = _rms_units(e.name, crb_rms(g, e, sigma_px))
-            row["sigma_px_for_paper_rms"][e.name] = invert_sigma_px(
-                g, e, _rms_units_inv(e.name, PAPER[e.name]["rms"]))
+            row["sigma_px_for_paper_rms"][e.name] = invert_sigma_px(g, e, _rms_units_inv(e.name, PAPER[e.name]["rms"]))
         out.append(row)
     return out
 
@@ -471,20 +560,37 @@ def run_study(repeats: int = 20, flat_repeats: int = 5, seed: int = 2024, jobs: 
     """
     t_start = time.perf_counter()
     sigma_px = centroid_crb_px()
-    tasks = [(lay, i, r, seed) for lay, nrep in (("3d", repeats), ("flat", flat_repeats))
-             for i in range(len(NAMES)) for r in range(nrep)]
+    tasks = [
+        (lay, i, r, seed)
+        for lay, nrep in (("3d", repeats), ("flat", flat_repeats))
+        for i in range(len(NAMES))
+        for r in range(nrep)
+    ]
     if jobs > 1 and len(tasks) > 1:
         with ProcessPoolExecutor(jobs) as ex:
             runs = list(ex.map(_job, tasks, chunksize=max(1, len(tasks) // (8 * jobs))))
     else:
         runs = [_job(t) for t in tasks]
     rng = np.random.default_rng([seed, 99])
-    res = dict(config=dict(
-        repeats=repeats, flat_repeats=flat_repeats, seed=seed, n_frames=N_FRAMES,
-        sigma_px_crb=sigma_px, sigma_range_m=SIGMA_RANGE_M, leds_3d_tgt_m=PAPER_LEDS_TGT.tolist(),
-        leds_flat_tgt_m=PAPER_LEDS_FLAT_TGT.tolist(), t_tgt_ant_m=PAPER_T_TGT_ANT.tolist(),
-        rotvec_nominal_rad=list(ROTVEC_NOMINAL), t_nominal_m=list(T_NOMINAL),
-        step_angle_deg=0.25, step_mm=10.0), experiments={}, layouts={})
+    res = dict(
+        config=dict(
+            repeats=repeats,
+            flat_repeats=flat_repeats,
+            seed=seed,
+            n_frames=N_FRAMES,
+            sigma_px_crb=sigma_px,
+            sigma_range_m=SIGMA_RANGE_M,
+            leds_3d_tgt_m=PAPER_LEDS_TGT.tolist(),
+            leds_flat_tgt_m=PAPER_LEDS_FLAT_TGT.tolist(),
+            t_tgt_ant_m=PAPER_T_TGT_ANT.tolist(),
+            rotvec_nominal_rad=list(ROTVEC_NOMINAL),
+            t_nominal_m=list(T_NOMINAL),
+            step_angle_deg=0.25,
+            step_mm=10.0,
+        ),
+        experiments={},
+        layouts={},
+    )
     geos = {lay: paper_geometry(leds) for lay, leds in LAYOUTS.items()}
     for i, name in enumerate(NAMES):
         entry = dict(paper={k: v for k, v in PAPER[name].items()})
@@ -492,22 +598,25 @@ def run_study(repeats: int = 20, flat_repeats: int = 5, seed: int = 2024, jobs: 
             geo = geos[lay]
             exp = experiments(geo)[i]
             pred = crb_prediction(geo, exp, sigma_px, max(nrep, 1), rng)
-            e = dict(crb=dict(
-                bias=_rms_units(name, pred["bias"]),
-                rms=_rms_units(name, pred["rms"]),
-                one_frame_sqrt2=_rms_units(name, pred["one_frame_sqrt2"]),
-                rms_q=[_rms_units(name, q) for q in pred["rms_q"]],
-                mean_rms_q=[_rms_units(name, q) for q in pred["mean_rms_q"]],
-                rms_rel_sd=pred["rms_rel_sd"], rms_rel_sd_independent=pred["rms_rel_sd_independent"],
-                sd_mean_step=_rms_units(name, pred["sd_mean_step"]),
-                quantile_levels=pred["quantile_levels"],
-                sigma_px_for_paper_rms=invert_sigma_px(geo, exp, _rms_units_inv(name, PAPER[name]["rms"])),
-            ))
+            e = dict(
+                crb=dict(
+                    bias=_rms_units(name, pred["bias"]),
+                    rms=_rms_units(name, pred["rms"]),
+                    one_frame_sqrt2=_rms_units(name, pred["one_frame_sqrt2"]),
+                    rms_q=[_rms_units(name, q) for q in pred["rms_q"]],
+                    mean_rms_q=[_rms_units(name, q) for q in pred["mean_rms_q"]],
+                    rms_rel_sd=pred["rms_rel_sd"],
+                    rms_rel_sd_independent=pred["rms_rel_sd_independent"],
+                    sd_mean_step=_rms_units(name, pred["sd_mean_step"]),
+                    quantile_levels=pred["quantile_levels"],
+                    sigma_px_for_paper_rms=invert_sigma_px(geo, exp, _rms_units_inv(name, PAPER[name]["rms"])),
+                )
+            )
             mine = [r for r in runs if r["layout"] == lay and r["name"] == name]
             if mine:
                 steps = np.array([r["steps"] for r in mine])  # (repeats, 20)
                 err = steps - exp.nominal_step
-                rms = np.sqrt(np.nanmean(err ** 2, axis=1))
+                rms = np.sqrt(np.nanmean(err**2, axis=1))
                 means = np.nanmean(steps, axis=1)
                 e["ours"] = dict(
                     mean_step=_to_report_units(name, float(np.nanmean(means))),
@@ -516,32 +625,47 @@ def run_study(repeats: int = 20, flat_repeats: int = 5, seed: int = 2024, jobs: 
                     rms_sd=_rms_units(name, float(np.nanstd(rms, ddof=1))) if len(mine) > 1 else None,
                     rms_min=_rms_units(name, float(np.nanmin(rms))),
                     rms_max=_rms_units(name, float(np.nanmax(rms))),
-                    rms_pooled=_rms_units(name, float(np.sqrt(np.nanmean(err ** 2)))),
+                    rms_pooled=_rms_units(name, float(np.sqrt(np.nanmean(err**2)))),
                     rms_per_repeat=[_rms_units(name, float(x)) for x in rms],
                     mean_step_per_repeat=[_to_report_units(name, float(x)) for x in means],
                     frac_repeats_le_paper=float(np.mean(_rms_units(name, rms) <= PAPER[name]["rms"])),
-                    n_runs=len(mine), n_steps_missing=int(np.isnan(steps).sum()),
+                    n_runs=len(mine),
+                    n_steps_missing=int(np.isnan(steps).sum()),
                     n_frames_invalid=int(sum(N_FRAMES - r["n_valid"] for r in mine)),
                     n_frames_ambiguous=int(sum(r["n_ambiguous"] for r in mine)),
                     n_frames_unassigned=int(sum(r["n_unassigned"] for r in mine)),
                     n_frames_full_search=int(sum(r["n_full_search"] for r in mine)),
                 )
                 if exp.kind == "translation":
-                    st = {k: np.array([r["straightness"][k] for r in mine]) * 1e3
-                          for k in mine[0]["straightness"]}
+                    st = {k: np.array([r["straightness"][k] for r in mine]) * 1e3 for k in mine[0]["straightness"]}
                     e["ours"]["straightness_mm"] = {
-                        k: dict(mean=float(v.mean()), sd=float(v.std(ddof=1)) if len(v) > 1 else None,
-                                min=float(v.min()), max=float(v.max())) for k, v in st.items()}
+                        k: dict(
+                            mean=float(v.mean()),
+                            sd=float(v.std(ddof=1)) if len(v) > 1 else None,
+                            min=float(v.min()),
+                            max=float(v.max()),
+                        )
+                        for k, v in st.items()
+                    }
             if exp.kind == "translation":
                 cs = crb_straightness(geo, exp, sigma_px, rng)
-                e["crb"]["straightness_mm"] = {k: dict(mean=v["mean"] * 1e3, q=[x * 1e3 for x in v["q"]])
-                                               for k, v in cs.items()}
+                e["crb"]["straightness_mm"] = {
+                    k: dict(mean=v["mean"] * 1e3, q=[x * 1e3 for x in v["q"]]) for k, v in cs.items()
+                }
             entry[lay] = e
         res["experiments"][name] = entry
     lc = layout_crb(sigma_px)
-    res["layouts"] = {lay: {("with_range" if k else "image_only"): dict(
-        t_um=(v["pose"][:3] * 1e6).tolist(), theta_arcsec=(v["pose"][3:] * ARCSEC_PER_RAD).tolist(),
-        ant_um=(v["ant"] * 1e6).tolist()) for k, v in d.items()} for lay, d in lc.items()}
+    res["layouts"] = {
+        lay: {
+            ("with_range" if k else "image_only"): dict(
+                t_um=(v["pose"][:3] * 1e6).tolist(),
+                theta_arcsec=(v["pose"][3:] * ARCSEC_PER_RAD).tolist(),
+                ant_um=(v["ant"] * 1e6).tolist(),
+            )
+            for k, v in d.items()
+        }
+        for lay, d in lc.items()
+    }
     res["depth_sweep"] = depth_sweep(sigma_px=sigma_px)
     res["runtime_s"] = time.perf_counter() - t_start
     return res
@@ -563,75 +687,130 @@ def report_markdown(res: dict, command: str) -> str:
     """tables.md text: Table 4 and 5 (ours | paper | CRB), layout CRB, inversion, interpretation."""
     cfg, ex = res["config"], res["experiments"]
     sig = cfg["sigma_px_crb"]
-    L = ["# Paper section 4 ground experiments, simulated through the image path", "",
-         f"Command: `{command}` ({res['runtime_s']:.0f} s)", "",
-         f"Paper camera (1600x1200, fx = fy = 7594.59 px, principal point 874.32/618.73), target at "
-         f"8.0 m, near-normal pose (rotation vector {cfg['rotvec_nominal_rad']} rad), laser sigma 0.1 mm. "
-         f"Frames rendered with `render_spots` (PAPER_LIKE: centroid CRB {sig:.4f} px) and measured by the "
-         f"DAG's engine, `pipeline.measure.measure_frames` (one track segment per run: a full search and "
-         f"the triple search on the first frame, tracking windows afterwards, `solve_poses` with 3 LEDs + "
-         f"range). Paper-replication LED layout `geometry.PAPER_LEDS_TGT` = `{cfg['leds_3d_tgt_m']}` m "
-         f"(tgt), antenna reference point t_tgt_ant = "
-         f"`{cfg['t_tgt_ant_m']}` m. {cfg['repeats']} repeats of every 21-frame run "
-         f"(flat layout: {cfg['flat_repeats']} repeats).", "",
-         "\"RMS\" = sqrt(mean((step - nominal)^2)) over the 20 steps of one run; ours = mean +- sd over the "
-         "repeats [min, max]; CRB = sqrt(E[RMS^2]) from the per-frame Cramér-Rao bound, with the "
-         "2.5-97.5 % band of one run's RMS in brackets.", ""]
-    L += ["## Table 4: angle steps (0.25 deg)", "",
-          "| run | mean step ours (deg) | paper | RMS ours (\") | paper (\") | CRB (\") [95 % of one run] | "
-          "flat layout: CRB (\") | flat: ours (\") |", "|---|---|---|---|---|---|---|---|"]
+    L = [
+        "# Paper section 4 ground experiments, simulated through the image path",
+        "",
+        f"Command: `{command}` ({res['runtime_s']:.0f} s)",
+        "",
+        f"Paper camera (1600x1200, fx = fy = 7594.59 px, principal point 874.32/618.73), target at "
+        f"8.0 m, near-normal pose (rotation vector {cfg['rotvec_nominal_rad']} rad), laser sigma 0.1 mm. "
+        f"Frames rendered with `render_spots` (PAPER_LIKE: centroid CRB {sig:.4f} px) and measured by the "
+        f"DAG's engine, `pipeline.measure.measure_frames` (one track segment per run: a full search and "
+        f"the triple search on the first frame, tracking windows afterwards, `solve_poses` with 3 LEDs + "
+        f"range). Paper-replication LED layout `geometry.PAPER_LEDS_TGT` = `{cfg['leds_3d_tgt_m']}` m "
+        f"(tgt), antenna reference point t_tgt_ant = "
+        f"`{cfg['t_tgt_ant_m']}` m. {cfg['repeats']} repeats of every 21-frame run "
+        f"(flat layout: {cfg['flat_repeats']} repeats).",
+        "",
+        '"RMS" = sqrt(mean((step - nominal)^2)) over the 20 steps of one run; ours = mean +- sd over the '
+        "repeats [min, max]; CRB = sqrt(E[RMS^2]) from the per-frame Cramér-Rao bound, with the "
+        "2.5-97.5 % band of one run's RMS in brackets.",
+        "",
+    ]
+    L += [
+        "## Table 4: angle steps (0.25 deg)",
+        "",
+        '| run | mean step ours (deg) | paper | RMS ours (") | paper (") | CRB (") [95 % of one run] | '
+        'flat layout: CRB (") | flat: ours (") |',
+        "|---|---|---|---|---|---|---|---|",
+    ]
     for name in ("omega", "kappa"):
         L.append(_row(name, ex[name], 4, 1))
-    L += ["", "## Table 5: rail steps (10 mm; XZ: 10 mm + 10 mm)", "",
-          "| run | mean step ours (mm) | paper | nominal | RMS ours (mm) | paper (mm) | CRB (mm) [95 % of one run] | "
-          "flat layout: CRB (mm) | flat: ours (mm) |", "|---|---|---|---|---|---|---|---|---|"]
+    L += [
+        "",
+        "## Table 5: rail steps (10 mm; XZ: 10 mm + 10 mm)",
+        "",
+        "| run | mean step ours (mm) | paper | nominal | RMS ours (mm) | paper (mm) | CRB (mm) [95 % of one run] | "
+        "flat layout: CRB (mm) | flat: ours (mm) |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
     for name in ("X", "Z", "XZ"):
         L.append(_row(name, ex[name], 3, 3, nominal=True))
     d3 = ex["XZ"]["3d"]
     st_o, st_c = d3["ours"]["straightness_mm"], d3["crb"]["straightness_mm"]
-    L += ["", "Straightness of the XZ run (max perpendicular distance of the 21 antenna points from their "
-          "least-squares 3-D line; in the rail plane = the in-plane component, 3-D = the full distance):", "",
-          "| straightness | ours (mm) | paper (mm) | CRB (mm) [95 %] |", "|---|---|---|---|"]
-    for k, lab in (("max_inplane", "max, in rail plane"), ("rms_inplane", "RMS, in rail plane"),
-                   ("max_3d", "max, 3-D"), ("rms_3d", "RMS, 3-D")):
+    L += [
+        "",
+        "Straightness of the XZ run (max perpendicular distance of the 21 antenna points from their "
+        "least-squares 3-D line; in the rail plane = the in-plane component, 3-D = the full distance):",
+        "",
+        "| straightness | ours (mm) | paper (mm) | CRB (mm) [95 %] |",
+        "|---|---|---|---|",
+    ]
+    for k, lab in (
+        ("max_inplane", "max, in rail plane"),
+        ("rms_inplane", "RMS, in rail plane"),
+        ("max_3d", "max, 3-D"),
+        ("rms_3d", "RMS, 3-D"),
+    ):
         o, c = st_o[k], st_c[k]
-        L.append(f"| {lab} | {_f(o['mean'])} +- {_f(o['sd'])} [{_f(o['min'])}, {_f(o['max'])}] | "
-                 f"{PAPER['straightness_mm'] if k.startswith('max') else '-'} | "
-                 f"{_f(c['mean'])} [{_f(c['q'][0])}, {_f(c['q'][2])}] |")
+        L.append(
+            f"| {lab} | {_f(o['mean'])} +- {_f(o['sd'])} [{_f(o['min'])}, {_f(o['max'])}] | "
+            f"{PAPER['straightness_mm'] if k.startswith('max') else '-'} | "
+            f"{_f(c['mean'])} [{_f(c['q'][0])}, {_f(c['q'][2])}] |"
+        )
     lay = res["layouts"]
-    L += ["", f"## LED layout: one-frame CRB at the nominal pose ({sig:.4f} px, 0.1 mm)", "",
-          "| layout | range | tx um | ty um | tz um | omega \" (cam x) | kappa \" (cam -y) | phi \" (cam z) | "
-          "antenna x um | antenna y um | antenna z um |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+    L += [
+        "",
+        f"## LED layout: one-frame CRB at the nominal pose ({sig:.4f} px, 0.1 mm)",
+        "",
+        '| layout | range | tx um | ty um | tz um | omega " (cam x) | kappa " (cam -y) | phi " (cam z) | '
+        "antenna x um | antenna y um | antenna z um |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
     for name in ("3d", "flat"):
         for k in ("with_range", "image_only"):
             v = lay[name][k]
-            L.append(f"| {name} | {'yes' if k == 'with_range' else 'no'} | "
-                     + " | ".join(f"{x:.1f}" for x in v["t_um"] + v["theta_arcsec"] + v["ant_um"]) + " |")
-    L += ["", "## CRB of a step: the sqrt(2) rule and the neighbour correlation", "",
-          "| run | sqrt(2) x one-frame bound | sqrt(E[RMS^2]) from the step covariance | rel. sd of one RMS "
-          "(steps correlated -1/2) | same if independent | sd of one run's mean step | expected bias of the step |",
-          "|---|---|---|---|---|---|---|"]
+            L.append(
+                f"| {name} | {'yes' if k == 'with_range' else 'no'} | "
+                + " | ".join(f"{x:.1f}" for x in v["t_um"] + v["theta_arcsec"] + v["ant_um"])
+                + " |"
+            )
+    L += [
+        "",
+        "## CRB of a step: the sqrt(2) rule and the neighbour correlation",
+        "",
+        "| run | sqrt(2) x one-frame bound | sqrt(E[RMS^2]) from the step covariance | rel. sd of one RMS "
+        "(steps correlated -1/2) | same if independent | sd of one run's mean step | expected bias of the step |",
+        "|---|---|---|---|---|---|---|",
+    ]
     for name in NAMES:
         c = ex[name]["3d"]["crb"]
-        L.append(f"| {name} | {_f(c['one_frame_sqrt2'], 4)} | {_f(c['rms'], 4)} | {c['rms_rel_sd']:.3f} | "
-                 f"{c['rms_rel_sd_independent']:.3f} | {_f(c['sd_mean_step'], 4)} | {c['bias']:+.4f} |")
+        L.append(
+            f"| {name} | {_f(c['one_frame_sqrt2'], 4)} | {_f(c['rms'], 4)} | {c['rms_rel_sd']:.3f} | "
+            f"{c['rms_rel_sd_independent']:.3f} | {_f(c['sd_mean_step'], 4)} | {c['bias']:+.4f} |"
+        )
     L += ["", "(arcsec for omega/kappa, mm for X/Z/XZ.)"]
-    L += ["", "## Inverting the CRB: centroid sigma that would give the paper's RMS", "",
-          "| run | paper RMS | sigma_px, our 3-D layout | sigma_px, flat layout | ours (CRB of the spots) |",
-          "|---|---|---|---|---|"]
+    L += [
+        "",
+        "## Inverting the CRB: centroid sigma that would give the paper's RMS",
+        "",
+        "| run | paper RMS | sigma_px, our 3-D layout | sigma_px, flat layout | ours (CRB of the spots) |",
+        "|---|---|---|---|---|",
+    ]
     for name in NAMES:
         e = ex[name]
-        u = "\"" if name in ("omega", "kappa") else " mm"
-        L.append(f"| {name} | {PAPER[name]['rms']}{u} | {_f(e['3d']['crb']['sigma_px_for_paper_rms'], 4)} | "
-                 f"{_f(e['flat']['crb']['sigma_px_for_paper_rms'], 4)} | {sig:.4f} |")
-    L += ["", f"Depth sweep (LED 2 raised by h out of the plate, other LEDs fixed): CRB step RMS at {sig:.4f} px, "
-          "and the centroid sigma (px) that would give the paper's RMS:", "",
-          "| h (m) | omega \" | kappa \" | X mm | Z mm | XZ mm | sigma_px for paper: omega | kappa | X | Z | XZ |",
-          "|---|---|---|---|---|---|---|---|---|---|---|"]
+        u = '"' if name in ("omega", "kappa") else " mm"
+        L.append(
+            f"| {name} | {PAPER[name]['rms']}{u} | {_f(e['3d']['crb']['sigma_px_for_paper_rms'], 4)} | "
+            f"{_f(e['flat']['crb']['sigma_px_for_paper_rms'], 4)} | {sig:.4f} |"
+        )
+    L += [
+        "",
+        f"Depth sweep (LED 2 raised by h out of the plate, other LEDs fixed): CRB step RMS at {sig:.4f} px, "
+        "and the centroid sigma (px) that would give the paper's RMS:",
+        "",
+        '| h (m) | omega " | kappa " | X mm | Z mm | XZ mm | sigma_px for paper: omega | kappa | X | Z | XZ |',
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
     for row in res["depth_sweep"]:
-        L.append(f"| {row['depth_m']:.2f} | " + " | ".join(
-            [_f(row["crb_rms"][n], 1 if n in ("omega", "kappa") else 3) for n in NAMES]
-            + [_f(row["sigma_px_for_paper_rms"][n], 4) for n in NAMES]) + " |")
+        L.append(
+            f"| {row['depth_m']:.2f} | "
+            + " | ".join(
+                [_f(row["crb_rms"][n], 1 if n in ("omega", "kappa") else 3) for n in NAMES]
+                + [_f(row["sigma_px_for_paper_rms"][n], 4) for n in NAMES]
+            )
+            + " |"
+        )
     L += ["", "## Interpretation", "", interpretation(res), ""]
     return "\n".join(L)
 
@@ -640,18 +819,31 @@ def _row(name, e, dm, dr, nominal=False):
     o, c, fl = e["3d"].get("ours"), e["3d"]["crb"], e["flat"]
     p = PAPER[name]
     ours_mean = f"{_f(o['mean_step'], dm)}" if o else "-"
-    ours_rms = (f"{_f(o['rms_mean'], dr)} +- {_f(o['rms_sd'], dr)} [{_f(o['rms_min'], dr)}, "
-                f"{_f(o['rms_max'], dr)}]") if o else "-"
+    ours_rms = (
+        (f"{_f(o['rms_mean'], dr)} +- {_f(o['rms_sd'], dr)} [{_f(o['rms_min'], dr)}, {_f(o['rms_max'], dr)}]")
+        if o
+        else "-"
+    )
     flat_ours = "-"
     if fl.get("ours"):
         fo = fl["ours"]
         flat_ours = f"{_f(fo['rms_mean'], dr)} +- {_f(fo['rms_sd'], dr)}"
         if fo["n_frames_invalid"] or fo["n_frames_unassigned"]:
-            flat_ours += (f" ({fo['n_frames_invalid']} of {fo['n_runs'] * N_FRAMES} frames without pose, "
-                          f"{fo['n_frames_unassigned']} not fully assigned)")
-    cols = [name, ours_mean, str(p["mean"])] + ([f"{p['nominal']:.2f}"] if nominal else []) + [
-        ours_rms, str(p["rms"]), f"{_f(c['rms'], dr)} [{_f(c['rms_q'][1], dr)}, {_f(c['rms_q'][3], dr)}]",
-        _f(fl["crb"]["rms"], dr), flat_ours]
+            flat_ours += (
+                f" ({fo['n_frames_invalid']} of {fo['n_runs'] * N_FRAMES} frames without pose, "
+                f"{fo['n_frames_unassigned']} not fully assigned)"
+            )
+    cols = (
+        [name, ours_mean, str(p["mean"])]
+        + ([f"{p['nominal']:.2f}"] if nominal else [])
+        + [
+            ours_rms,
+            str(p["rms"]),
+            f"{_f(c['rms'], dr)} [{_f(c['rms_q'][1], dr)}, {_f(c['rms_q'][3], dr)}]",
+            _f(fl["crb"]["rms"], dr),
+            flat_ours,
+        ]
+    )
     return "| " + " | ".join(cols) + " |"
 
 
@@ -683,9 +875,9 @@ def interpretation(res: dict) -> str:
     pos, ang = ("X", "Z", "XZ"), ("omega", "kappa")
     txt = (
         f"With the paper-like spots (centroid CRB {sig:.4f} px; `detect_spots` reaches it to ~2 %) the "
-        f"CRB of a 0.25 deg step with our 3-D layout is {c3['omega']:.1f}\" (omega) and "
-        f"{c3['kappa']:.1f}\" (kappa), against the paper's 67.7\" and 70.0\"; the same triangle flattened "
-        f"onto the plate facing the camera gives {cf['omega']:.0f}\" and {cf['kappa']:.0f}\" "
+        f'CRB of a 0.25 deg step with our 3-D layout is {c3["omega"]:.1f}" (omega) and '
+        f'{c3["kappa"]:.1f}" (kappa), against the paper\'s 67.7" and 70.0"; the same triangle flattened '
+        f'onto the plate facing the camera gives {cf["omega"]:.0f}" and {cf["kappa"]:.0f}" '
         f"({cf['omega'] / c3['omega']:.0f}x and {cf['kappa'] / c3['kappa']:.0f}x worse), because a face-on "
         f"plane shows its tilts only through second-order foreshortening, and through the 0.15 m lever "
         f"arm this also ruins the antenna-point steps ({cf['X']:.2f}/{cf['Z']:.2f}/{cf['XZ']:.2f} mm). "
@@ -711,9 +903,13 @@ def interpretation(res: dict) -> str:
         f"Under the paper's stated conditions (8 m, near-normal, 3 LEDs 0.8 m apart in X, 0.1 mm "
         f"laser, ideal 1.5 px spots) and a 3-D layout, the simulated RMS (mean over "
         f"{res['config']['repeats']} repeats) is "
-        + ", ".join(f"{n} {ours[n]['rms_mean']:.{1 if n in ang else 3}f} "
-                    f"({'<=' if le[n] else '>'} paper {PAPER[n]['rms']})" for n in NAMES if ours[n])
-        + "; measured/CRB = " + ", ".join(f"{n} {ratio[n]:.2f}" for n in NAMES)
+        + ", ".join(
+            f"{n} {ours[n]['rms_mean']:.{1 if n in ang else 3}f} ({'<=' if le[n] else '>'} paper {PAPER[n]['rms']})"
+            for n in NAMES
+            if ours[n]
+        )
+        + "; measured/CRB = "
+        + ", ".join(f"{n} {ratio[n]:.2f}" for n in NAMES)
         + "; single 21-frame runs at or below the paper: "
         + ", ".join(f"{n} {fr[n]:.0%}" for n in NAMES)
         + f". The margin disappears with centroid noise above ~{min(s3[n] for n in pos):.3f} px "
@@ -722,20 +918,25 @@ def interpretation(res: dict) -> str:
         f"the flat layout every figure is far above the paper's"
     )
     if any(flat_o.values()):
-        txt += (" (image path, flat: " + ", ".join(
-            f"{n} {flat_o[n]['rms_mean']:.{0 if n in ang else 2}f}" for n in NAMES if flat_o[n])
-            + "; measured/CRB " + ", ".join(
-                f"{n} {flat_o[n]['rms_mean'] / cf[n]:.2f}" for n in NAMES if flat_o[n]) + ")")
+        txt += (
+            " (image path, flat: "
+            + ", ".join(f"{n} {flat_o[n]['rms_mean']:.{0 if n in ang else 2}f}" for n in NAMES if flat_o[n])
+            + "; measured/CRB "
+            + ", ".join(f"{n} {flat_o[n]['rms_mean'] / cf[n]:.2f}" for n in NAMES if flat_o[n])
+            + ")"
+        )
     txt += "."
     st = ex["XZ"]["3d"].get("ours", {}).get("straightness_mm", {})
     if st:
         cst = ex["XZ"]["3d"]["crb"]["straightness_mm"]
-        txt += (f" Straightness of the XZ run (max perpendicular distance from the fitted line): "
-                f"{st['max_inplane']['mean']:.3f} mm in the rail plane (CRB {cst['max_inplane']['mean']:.3f}) "
-                f"and {st['max_3d']['mean']:.3f} mm in 3-D (CRB {cst['max_3d']['mean']:.3f}), where the "
-                f"line-of-sight error (0.1 mm laser) dominates; the paper's 0.17 mm is "
-                f"{'above' if st['max_inplane']['mean'] <= 0.17 else 'below'} our in-plane figure and "
-                f"{'above' if st['max_3d']['mean'] <= 0.17 else 'below'} our 3-D one.")
+        txt += (
+            f" Straightness of the XZ run (max perpendicular distance from the fitted line): "
+            f"{st['max_inplane']['mean']:.3f} mm in the rail plane (CRB {cst['max_inplane']['mean']:.3f}) "
+            f"and {st['max_3d']['mean']:.3f} mm in 3-D (CRB {cst['max_3d']['mean']:.3f}), where the "
+            f"line-of-sight error (0.1 mm laser) dominates; the paper's 0.17 mm is "
+            f"{'above' if st['max_inplane']['mean'] <= 0.17 else 'below'} our in-plane figure and "
+            f"{'above' if st['max_3d']['mean'] <= 0.17 else 'below'} our 3-D one."
+        )
     return txt
 
 
@@ -763,8 +964,10 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
     a.out.mkdir(parents=True, exist_ok=True)
     res = run_study(a.repeats, a.flat_repeats, a.seed, a.jobs)
-    cmd = (f"python -m pipeline.studies.paper --out {a.out} --repeats {a.repeats} "
-           f"--flat-repeats {a.flat_repeats} --seed {a.seed} --jobs {a.jobs}")
+    cmd = (
+        f"python -m pipeline.studies.paper --out {a.out} --repeats {a.repeats} "
+        f"--flat-repeats {a.flat_repeats} --seed {a.seed} --jobs {a.jobs}"
+    )
     res["command"] = cmd
     md = report_markdown(res, cmd)
     (a.out / "tables.md").write_text(md)

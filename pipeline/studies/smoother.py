@@ -70,8 +70,8 @@ class Flight:
     pos: object
     t_pulse: np.ndarray
     truth: dict
-    gaps: dict = field(default_factory=dict)   # side -> (kind, t_start, t_stop)
-    zeta: float = 0.0                          # the modes' damping (0: pure sinusoids)
+    gaps: dict = field(default_factory=dict)  # side -> (kind, t_start, t_stop)
+    zeta: float = 0.0  # the modes' damping (0: pure sinusoids)
 
 
 def sample_times(t0, t1, rate_hz, phase_s, jitter_s, rng):
@@ -87,8 +87,9 @@ def sample_times(t0, t1, rate_hz, phase_s, jitter_s, rng):
 def _sbet_like(aircraft: Aircraft, t):
     """What :class:`pipeline.products.PosInterpolator` reads of an SBET, from the true aircraft."""
     _, lat, lon, alt, roll, pitch, heading = aircraft.state(t)
-    return SimpleNamespace(t_gps_s=t, lat_rad=lat, lon_rad=lon, alt_m=alt,
-                           R_ned_body=lambda: R_ned_body(roll, pitch, heading))
+    return SimpleNamespace(
+        t_gps_s=t, lat_rad=lat, lon_rad=lon, alt_m=alt, R_ned_body=lambda: R_ned_body(roll, pitch, heading)
+    )
 
 
 def narrowband(wing, zeta: float, rng, n: int = 30):
@@ -101,8 +102,14 @@ def narrowband(wing, zeta: float, rng, n: int = 30):
     for m in wing.modes:
         f = m.freq_hz + zeta * m.freq_hz * np.tan(np.pi * (rng.random(n) - 0.5) * 0.98)
         for fi, ph in zip(np.abs(f), rng.uniform(0, 2 * np.pi, n)):
-            modes.append(Mode(float(fi), tuple(np.asarray(m.translation_m) / np.sqrt(n)),
-                              tuple(np.asarray(m.rotation_rad) / np.sqrt(n)), float(ph)))
+            modes.append(
+                Mode(
+                    float(fi),
+                    tuple(np.asarray(m.translation_m) / np.sqrt(n)),
+                    tuple(np.asarray(m.rotation_rad) / np.sqrt(n)),
+                    float(ph),
+                )
+            )
     return replace(wing, modes=tuple(modes)), wing.modes
 
 
@@ -115,15 +122,21 @@ def simulate(sc: dict, *, occlusion=None, laser_silent=None, zeta: float = 0.0) 
     rng = np.random.default_rng(int(sc["seed"]))
     leap = leap_seconds_for(__import__("datetime").date.fromisoformat(sc["start_utc"][:10]))
     import datetime as dt
+
     start = dt.datetime.fromisoformat(sc["start_utc"]).replace(tzinfo=dt.timezone.utc)
     gps_abs = start.timestamp() + leap - GPS_EPOCH_UNIX_S
     t0 = gps_abs - (gps_abs // SECONDS_PER_WEEK) * SECONDS_PER_WEEK
     dur = float(sc["duration_s"])
     ac = sc["aircraft"]
-    aircraft = Aircraft(np.deg2rad(ac["lat_deg"]), np.deg2rad(ac["lon_deg"]), float(ac["alt_m"]),
-                        np.deg2rad(ac["heading_deg"]), float(ac["speed_mps"]), t0,
-                        tuple(Mode(float(m["freq_hz"]), tuple(m["translation_m"]), tuple(m["rotation_rad"]))
-                              for m in ac["turbulence"]))
+    aircraft = Aircraft(
+        np.deg2rad(ac["lat_deg"]),
+        np.deg2rad(ac["lon_deg"]),
+        float(ac["alt_m"]),
+        np.deg2rad(ac["heading_deg"]),
+        float(ac["speed_mps"]),
+        t0,
+        tuple(Mode(float(m["freq_hz"]), tuple(m["translation_m"]), tuple(m["rotation_rad"])) for m in ac["turbulence"]),
+    )
     sides = build_sides(sc, rng)
     if zeta > 0:
         for side in SIDES:
@@ -156,22 +169,43 @@ def simulate(sc: dict, *, occlusion=None, laser_silent=None, zeta: float = 0.0) 
         tl, r = tl[keep_l], r[keep_l]
         rg = {"/t_gps_s": tl, "/range_m": r, "/valid": np.ones(tl.size, bool), "/outlier": np.zeros(tl.size, bool)}
         rm, rs = range_at(rg, tf, c.laser.sigma, RANGE_MAX_GAP_S)
-        sol = solve_poses(c.camera, c.laser, c.reflector, c.leds_tgt, uv, rm, sigma_px=c.centroid_sigma_px,
-                          sigma_range_m=np.where(np.isfinite(rs), rs, c.laser.sigma), prior=(R_ct, t_ct),
-                          n_threads=1)
+        sol = solve_poses(
+            c.camera,
+            c.laser,
+            c.reflector,
+            c.leds_tgt,
+            uv,
+            rm,
+            sigma_px=c.centroid_sigma_px,
+            sigma_range_m=np.where(np.isfinite(rs), rs, c.laser.sigma),
+            prior=(R_ct, t_ct),
+            n_threads=1,
+        )
         ok = sol.valid
         q = np.where(ok[:, None], sol.R_cam_tgt.as_quat(), np.nan)
         t = np.where(ok[:, None], sol.t_cam_tgt, np.nan)
         cov = np.where(ok[:, None, None], sol.cov, np.nan)
         R = Rotation.from_quat(np.where(ok[:, None], q, [0, 0, 0, 1]))
-        p, R_ba, cb = chain_to_body(c.R_body_cam, c.t_body_cam, R, np.nan_to_num(t), c.R_tgt_ant, c.t_tgt_ant,
-                                    np.nan_to_num(cov))
+        p, R_ba, cb = chain_to_body(
+            c.R_body_cam, c.t_body_cam, R, np.nan_to_num(t), c.R_tgt_ant, c.t_tgt_ant, np.nan_to_num(cov)
+        )
         qb = R_ba.as_quat()
         p[~ok], qb[~ok], cb[~ok] = np.nan, np.nan, np.nan
-        frames[side] = {"/t_gps_s": tf, "/uv_px": uv, "/q_cam_tgt": q, "/t_cam_tgt": t, "/cov_cam_tgt": cov,
-                        "/status": np.asarray(sol.status, np.uint8), "/ok": ok,
-                        "/saturated": np.zeros((tf.size, 3), bool), "/range_m": rm, "/range_sigma_m": rs,
-                        "/p_body_ant": p, "/q_body_ant": qb, "/cov_body_ant": cb}
+        frames[side] = {
+            "/t_gps_s": tf,
+            "/uv_px": uv,
+            "/q_cam_tgt": q,
+            "/t_cam_tgt": t,
+            "/cov_cam_tgt": cov,
+            "/status": np.asarray(sol.status, np.uint8),
+            "/ok": ok,
+            "/saturated": np.zeros((tf.size, 3), bool),
+            "/range_m": rm,
+            "/range_sigma_m": rs,
+            "/p_body_ant": p,
+            "/q_body_ant": qb,
+            "/cov_body_ant": cb,
+        }
         ranges[side] = rg
     rm_ = float(sc["radar"]["margin_s"])
     t_pulse = t0 + rm_ + np.arange(int(np.floor((dur - 2 * rm_) * sc["radar"]["prf_hz"]))) / sc["radar"]["prf_hz"]
@@ -195,13 +229,17 @@ def track_of(frames: dict) -> AntennaTrack:
     """A side's per-frame :class:`AntennaTrack` from its frames table (as the products load it)."""
     ok = frames["/ok"]
     st = frames["/status"][ok]
-    return AntennaTrack(t_gps_s=frames["/t_gps_s"][ok], p_body_ant=frames["/p_body_ant"][ok],
-                        R_body_ant=Rotation.from_quat(frames["/q_body_ant"][ok]) if ok.any() else None,
-                        cov_body_ant=frames["/cov_body_ant"][ok], status=st,
-                        t_dropped_gps_s=frames["/t_gps_s"][~ok],
-                        range_not_used=(st & int(PoseStatus.RANGE_MISSING | PoseStatus.RANGE_OUTLIER)) != 0,
-                        ambiguous=(st & int(PoseStatus.AMBIGUOUS)) != 0,
-                        saturated=frames["/saturated"][ok].any(axis=1))
+    return AntennaTrack(
+        t_gps_s=frames["/t_gps_s"][ok],
+        p_body_ant=frames["/p_body_ant"][ok],
+        R_body_ant=Rotation.from_quat(frames["/q_body_ant"][ok]) if ok.any() else None,
+        cov_body_ant=frames["/cov_body_ant"][ok],
+        status=st,
+        t_dropped_gps_s=frames["/t_gps_s"][~ok],
+        range_not_used=(st & int(PoseStatus.RANGE_MISSING | PoseStatus.RANGE_OUTLIER)) != 0,
+        ambiguous=(st & int(PoseStatus.AMBIGUOUS)) != 0,
+        saturated=frames["/saturated"][ok].any(axis=1),
+    )
 
 
 def true_model(fl: Flight, side: str, basis) -> sm.MotionModel:
@@ -214,16 +252,28 @@ def true_model(fl: Flight, side: str, basis) -> sm.MotionModel:
     freqs, var = [], []
     for m in getattr(s, "nominal_modes", s.wing.modes):
         # a mode moves the target by translation_m and rotation_rad (body) times sin(w t + phase)
-        y = np.concatenate([R_cam_body.apply(np.asarray(m.translation_m)),
-                            R_cam_body.apply(np.asarray(m.rotation_rad))])
+        y = np.concatenate(
+            [R_cam_body.apply(np.asarray(m.translation_m)), R_cam_body.apply(np.asarray(m.rotation_rad))]
+        )
         freqs.append(m.freq_hz)
         var.append(0.5 * (M @ y) ** 2)
     order = np.argsort(freqs)
     var = np.maximum(np.array(var)[order].T, 1e-8)
     K = len(freqs)
     zeta = np.full((6, K), max(fl.zeta, sm.ZETA_MIN))
-    return sm.MotionModel(R_nom, t_nom, M, M_inv, gain, np.array(freqs)[order], zeta,
-                          var, np.full(6, 100.0), np.full(6, 1e5), {"bound": True})
+    return sm.MotionModel(
+        R_nom,
+        t_nom,
+        M,
+        M_inv,
+        gain,
+        np.array(freqs)[order],
+        zeta,
+        var,
+        np.full(6, 100.0),
+        np.full(6, 1e5),
+        {"bound": True},
+    )
 
 
 def samplers(fl: Flight, estimator: str):
@@ -239,8 +289,9 @@ def samplers(fl: Flight, estimator: str):
             _, basis, _ = sm.side_data(fl.cal[side], fl.frames[side], fl.ranges[side])
             model = true_model(fl, side, basis)
         try:
-            s = sm.smooth_side(fl.cal[side], fl.frames[side], fl.ranges[side], model=model,
-                               estimate_noise=estimator != "bound")
+            s = sm.smooth_side(
+                fl.cal[side], fl.frames[side], fl.ranges[side], model=model, estimate_noise=estimator != "bound"
+            )
         except sm.FitError as err:
             info[side] = f"fallback: {err}"
             out.append(tr)
@@ -285,10 +336,16 @@ def evaluate(fl: Flight, estimator: str) -> dict:
 # --------------------------------------------------------------------------- the sweeps
 
 #: the issue's fast wing modes (0.5-0.8 mm at 11-13 Hz), added to the demo's
-FAST_MODES = {"ant1": [{"freq_hz": 11.3, "amp_m": 0.0008, "amp_rad": 0.00016},
-                       {"freq_hz": 12.8, "amp_m": 0.0005, "amp_rad": 0.0001}],
-              "ant2": [{"freq_hz": 11.7, "amp_m": 0.0007, "amp_rad": 0.00014},
-                       {"freq_hz": 13.0, "amp_m": 0.0006, "amp_rad": 0.00012}]}
+FAST_MODES = {
+    "ant1": [
+        {"freq_hz": 11.3, "amp_m": 0.0008, "amp_rad": 0.00016},
+        {"freq_hz": 12.8, "amp_m": 0.0005, "amp_rad": 0.0001},
+    ],
+    "ant2": [
+        {"freq_hz": 11.7, "amp_m": 0.0007, "amp_rad": 0.00014},
+        {"freq_hz": 13.0, "amp_m": 0.0006, "amp_rad": 0.00012},
+    ],
+}
 ESTIMATORS = ("per_frame", "smoother", "bound")
 
 
@@ -297,8 +354,10 @@ def base_scenario(seed: int, duration_s: float) -> dict:
     from pipeline.cli import REPO
     from pipeline.sim.flight import load_scenario
 
-    return merge(load_scenario(REPO / "config" / "demo.yaml"),
-                 {"seed": seed, "duration_s": duration_s, "radar": {"prf_hz": 1000.0}})
+    return merge(
+        load_scenario(REPO / "config" / "demo.yaml"),
+        {"seed": seed, "duration_s": duration_s, "radar": {"prf_hz": 1000.0}},
+    )
 
 
 def with_modes(sc: dict, extra: dict) -> dict:
@@ -307,24 +366,34 @@ def with_modes(sc: dict, extra: dict) -> dict:
 
 def cases(duration_s: float, quick: bool = False):
     """(sweep, x, scenario(seed), simulate kwargs) of the study."""
+
     def base(seed):
         return base_scenario(seed, duration_s)
 
     rates = (30.0, 100.0) if quick else (25.0, 30.0, 50.0, 100.0)
     for r in rates:
-        yield ("camera rate (Hz), demo + 11-13 Hz modes", r,
-               lambda seed, r=r: with_modes(merge(base(seed), {"camera": {"rate_hz": r}}), FAST_MODES), {})
+        yield (
+            "camera rate (Hz), demo + 11-13 Hz modes",
+            r,
+            lambda seed, r=r: with_modes(merge(base(seed), {"camera": {"rate_hz": r}}), FAST_MODES),
+            {},
+        )
     freqs = (5.0, 13.0) if quick else (2.0, 5.0, 8.0, 11.0, 13.0, 14.0)
     for f in freqs:
-        extra = {s: [{"freq_hz": f * (1.0 if s == "ant1" else 1.03), "amp_m": 0.0008, "amp_rad": 0.00016}]
-                 for s in SIDES}
-        yield ("extra wing mode (Hz), 30 Hz cameras", f,
-               lambda seed, extra=extra: with_modes(merge(base(seed), {"camera": {"rate_hz": 30.0}}), extra), {})
-    for g in ((0.2,) if quick else (0.05, 0.1, 0.2, 0.4)):
+        extra = {
+            s: [{"freq_hz": f * (1.0 if s == "ant1" else 1.03), "amp_m": 0.0008, "amp_rad": 0.00016}] for s in SIDES
+        }
+        yield (
+            "extra wing mode (Hz), 30 Hz cameras",
+            f,
+            lambda seed, extra=extra: with_modes(merge(base(seed), {"camera": {"rate_hz": 30.0}}), extra),
+            {},
+        )
+    for g in (0.2,) if quick else (0.05, 0.1, 0.2, 0.4):
         yield "ant1 LEDs occluded (s), demo", g, base, {"occlusion": ("ant1", 0.45 * duration_s, g)}
-    for g in ((0.3,) if quick else (0.1, 0.3, 0.6)):
+    for g in (0.3,) if quick else (0.1, 0.3, 0.6):
         yield "ant2 laser silent (s), demo", g, base, {"laser_silent": ("ant2", 0.45 * duration_s, g)}
-    for z in ((0.01,) if quick else (0.003, 0.01, 0.03)):
+    for z in (0.01,) if quick else (0.003, 0.01, 0.03):
         yield "narrow-band random modes (damping), demo", z, base, {"zeta": z}
 
 
@@ -337,8 +406,7 @@ def pool(rs: list) -> dict:
     for k in rs[0]:
         vals = [r[k] for r in rs if isinstance(r.get(k), float)]
         if vals and isinstance(rs[0][k], float):
-            out[k] = (float(np.sqrt(np.mean(np.square(vals)))) if k.endswith(_RMS_KEYS)
-                      else float(np.mean(vals)))
+            out[k] = float(np.sqrt(np.mean(np.square(vals)))) if k.endswith(_RMS_KEYS) else float(np.mean(vals))
     out["seeds"] = len(rs)
     return out
 
@@ -357,22 +425,32 @@ def run(seeds=(11, 12, 13, 14, 15), duration_s: float = 4.0, quick: bool = False
             r.update(sweep=sweep, x=x, modes=[q["modes"] for q in per[est]])
             rows.append(r)
         gap = "gap_" if sweep.endswith(", demo") and "gap_valid_pct" in rows[-1] else ""
-        log(f"{sweep} = {x:g}: " + "; ".join(
-            f"{r['estimator']} roll {r.get(gap + 'roll_rms_arcsec', np.nan):.3f}\" "
-            f"(e/s {r.get(gap + 'roll_err_over_sigma', np.nan):.2f}) length "
-            f"{r.get(gap + 'length_rms_mm', np.nan):.4f} mm (e/s {r.get(gap + 'length_err_over_sigma', np.nan):.2f}) "
-            f"valid {r.get(gap + 'valid_pct', r['valid_pct']):.1f} %" for r in rows[-3:])
-            + f"  [{time.monotonic() - t0:.0f} s]")
+        log(
+            f"{sweep} = {x:g}: "
+            + "; ".join(
+                f'{r["estimator"]} roll {r.get(gap + "roll_rms_arcsec", np.nan):.3f}" '
+                f"(e/s {r.get(gap + 'roll_err_over_sigma', np.nan):.2f}) length "
+                f"{r.get(gap + 'length_rms_mm', np.nan):.4f} mm "
+                f"(e/s {r.get(gap + 'length_err_over_sigma', np.nan):.2f}) "
+                f"valid {r.get(gap + 'valid_pct', r['valid_pct']):.1f} %"
+                for r in rows[-3:]
+            )
+            + f"  [{time.monotonic() - t0:.0f} s]"
+        )
     return rows
 
 
-STYLE = {"per_frame": ("o-", "per-frame interpolation"), "smoother": ("s-", "smoother (model fitted)"),
-         "bound": ("^--", "smoother, true motion model")}
+STYLE = {
+    "per_frame": ("o-", "per-frame interpolation"),
+    "smoother": ("s-", "smoother (model fitted)"),
+    "bound": ("^--", "smoother, true motion model"),
+}
 
 
 def plot(rows, path: Path) -> None:
     """Roll and length RMS error and RMS error/sigma against each sweep's variable."""
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
@@ -388,8 +466,13 @@ def plot(rows, path: Path) -> None:
             axes[0, c].semilogy(x, [r.get(pre + "roll_rms_arcsec", np.nan) for r in rr], st_, label=label)
             axes[1, c].semilogy(x, [r.get(pre + "length_rms_mm", np.nan) for r in rr], st_, label=label)
             axes[2, c].plot(x, [r.get(pre + "roll_err_over_sigma", np.nan) for r in rr], st_, label=f"{label}: roll")
-            axes[2, c].plot(x, [r.get(pre + "length_err_over_sigma", np.nan) for r in rr], st_[0] + ":",
-                            color=axes[2, c].lines[-1].get_color(), label=f"{label}: length")
+            axes[2, c].plot(
+                x,
+                [r.get(pre + "length_err_over_sigma", np.nan) for r in rr],
+                st_[0] + ":",
+                color=axes[2, c].lines[-1].get_color(),
+                label=f"{label}: length",
+            )
         where = " (in the gap)" if gap[c] else ""
         axes[0, c].set_title(sw, fontsize=9)
         axes[0, c].set_ylabel(f"roll RMS error{where} (arcsec)")
@@ -408,15 +491,19 @@ def plot(rows, path: Path) -> None:
 
 
 def markdown(rows, args) -> str:
-    lines = ["# The continuous-time estimator against per-frame interpolation (issue 11)", "",
-             f"Command: `python -m pipeline.studies.smoother --out docs/figures` (seeds "
-             f"{' '.join(map(str, args.seeds))}, each figure pooled over them as RMS; {args.duration:g} s flights "
-             "at the measurement level, 1 kHz pulses; "
-             "`pipeline/studies/smoother.py` says how they are simulated). Gap rows: the figures inside "
-             "the gap (pulses valid and errors there); the others: the whole flight.", "",
-             "| sweep | x | estimator | valid % | roll RMS (\") | roll err/sigma | length RMS (mm) | "
-             "length err/sigma | median roll sigma (\") | median length sigma (mm) |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+    lines = [
+        "# The continuous-time estimator against per-frame interpolation (issue 11)",
+        "",
+        f"Command: `python -m pipeline.studies.smoother --out docs/figures` (seeds "
+        f"{' '.join(map(str, args.seeds))}, each figure pooled over them as RMS; {args.duration:g} s flights "
+        "at the measurement level, 1 kHz pulses; "
+        "`pipeline/studies/smoother.py` says how they are simulated). Gap rows: the figures inside "
+        "the gap (pulses valid and errors there); the others: the whole flight.",
+        "",
+        '| sweep | x | estimator | valid % | roll RMS (") | roll err/sigma | length RMS (mm) | '
+        'length err/sigma | median roll sigma (") | median length sigma (mm) |',
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
     for r in rows:
         pre = "gap_" if "gap_valid_pct" in r else ""
         val = r.get(pre + "valid_pct", r["valid_pct"]) if pre else r["valid_pct"]
@@ -424,10 +511,13 @@ def markdown(rows, args) -> str:
         def g(k, fmt):
             v = r.get(pre + k)
             return format(v, fmt) if v is not None else "-"
-        lines.append(f"| {r['sweep']} | {r['x']:g} | {r['estimator']} | {val:.1f} | {g('roll_rms_arcsec', '.3f')} | "
-                     f"{g('roll_err_over_sigma', '.2f')} | {g('length_rms_mm', '.4f')} | "
-                     f"{g('length_err_over_sigma', '.2f')} | {g('roll_sigma_arcsec', '.3f')} | "
-                     f"{g('length_sigma_mm', '.4f')} |")
+
+        lines.append(
+            f"| {r['sweep']} | {r['x']:g} | {r['estimator']} | {val:.1f} | {g('roll_rms_arcsec', '.3f')} | "
+            f"{g('roll_err_over_sigma', '.2f')} | {g('length_rms_mm', '.4f')} | "
+            f"{g('length_err_over_sigma', '.2f')} | {g('roll_sigma_arcsec', '.3f')} | "
+            f"{g('length_sigma_mm', '.4f')} |"
+        )
     return "\n".join(lines) + "\n"
 
 

@@ -27,17 +27,23 @@ from pipeline.sim.flight import load_scenario, merge, simulate
 
 
 def run_one(freq_hz, rate_hz, amp_m, duration_s, seed, workdir) -> dict:
-    sc = merge(load_scenario(REPO / "config" / "demo.yaml"), {
-        "flight_id": f"vib-{freq_hz:g}", "seed": seed, "duration_s": duration_s,
-        "bag": {"format": "ros2-sqlite3", "parts": 1, "encoding": "mono8"},
-        "camera": {"rate_hz": rate_hz}, "laser": {"rate_hz": rate_hz},
-        "sides": {s: {"modes": [{"freq_hz": freq_hz, "amp_m": amp_m, "amp_rad": amp_m / 10.0}]}
-                  for s in ("ant1", "ant2")},
-    })
+    sc = merge(
+        load_scenario(REPO / "config" / "demo.yaml"),
+        {
+            "flight_id": f"vib-{freq_hz:g}",
+            "seed": seed,
+            "duration_s": duration_s,
+            "bag": {"format": "ros2-sqlite3", "parts": 1, "encoding": "mono8"},
+            "camera": {"rate_hz": rate_hz},
+            "laser": {"rate_hz": rate_hz},
+            "sides": {
+                s: {"modes": [{"freq_hz": freq_hz, "amp_m": amp_m, "amp_rad": amp_m / 10.0}]} for s in ("ant1", "ant2")
+            },
+        },
+    )
     sim, out = Path(workdir) / sc["flight_id"] / "sim", Path(workdir) / sc["flight_id"] / "out"
     flight = simulate(sc, sim, output_dir=out)
-    subprocess.run(snakemake_cmd(flight, 2, ["--quiet", "all"]), cwd=REPO, check=True,
-                   capture_output=True)
+    subprocess.run(snakemake_cmd(flight, 2, ["--quiet", "all"]), cwd=REPO, check=True, capture_output=True)
     s = compare(out / "baseline.h5", sim / "truth.h5")
     s["freq_hz"], s["rate_hz"], s["amp_mm"] = freq_hz, rate_hz, amp_m * 1e3
     s["cubic_model_error_mm"] = 1e3 * amp_m * (2 * np.pi * freq_hz / rate_hz) ** 4 / 384
@@ -47,6 +53,7 @@ def run_one(freq_hz, rate_hz, amp_m, duration_s, seed, workdir) -> dict:
 def plot(rows, out: Path, rate_hz: float) -> None:
     """Length and roll-angle errors against the mode frequency, with the reported sigmas."""
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
@@ -92,9 +99,12 @@ def main(argv=None):
         for f in args.freqs:
             rows.append(run_one(f, args.rate, args.amp_mm / 1e3, args.duration, args.seed, tmp))
             r = rows[-1]
-            print(f"{f:6.1f} Hz: length RMS {r['length_rms_mm']:.4f} mm (sigma {r['length_sigma_median_mm']:.4f}, "
-                  f"err/sigma {r['length_error_over_sigma_rms']:.2f}); roll RMS {r['roll_rms_arcsec']:.3f} arcsec "
-                  f"(err/sigma {r['roll_error_over_sigma_rms']:.2f})", flush=True)
+            print(
+                f"{f:6.1f} Hz: length RMS {r['length_rms_mm']:.4f} mm (sigma {r['length_sigma_median_mm']:.4f}, "
+                f"err/sigma {r['length_error_over_sigma_rms']:.2f}); roll RMS {r['roll_rms_arcsec']:.3f} arcsec "
+                f"(err/sigma {r['roll_error_over_sigma_rms']:.2f})",
+                flush=True,
+            )
     (out / "vibration.json").write_text(json.dumps(rows, indent=2, sort_keys=True) + "\n")
     lines = [
         "# Baseline error versus wing vibration frequency",
@@ -105,15 +115,19 @@ def main(argv=None):
         "Command: `python -m pipeline.studies.vibration --out docs/figures` "
         f"(`--rate {args.rate:g} --amp-mm {args.amp_mm:g}`)",
         "",
-        "| mode (Hz) | length RMS (mm) | median length sigma (mm) | length err/sigma | roll RMS (\") | roll err/sigma | cubic model error A(2πf/r)⁴/384 (mm) |",
+        '| mode (Hz) | length RMS (mm) | median length sigma (mm) | length err/sigma | roll RMS (") '
+        "| roll err/sigma | cubic model error A(2πf/r)⁴/384 (mm) |",
         "|---|---|---|---|---|---|---|",
     ]
     for r in rows:
-        lines.append(f"| {r['freq_hz']:g} | {r['length_rms_mm']:.4f} | {r['length_sigma_median_mm']:.4f} | "
-                     f"{r['length_error_over_sigma_rms']:.2f} | {r['roll_rms_arcsec']:.3f} | "
-                     f"{r['roll_error_over_sigma_rms']:.2f} | {r['cubic_model_error_mm']:.5f} |")
+        lines.append(
+            f"| {r['freq_hz']:g} | {r['length_rms_mm']:.4f} | {r['length_sigma_median_mm']:.4f} | "
+            f"{r['length_error_over_sigma_rms']:.2f} | {r['roll_rms_arcsec']:.3f} | "
+            f"{r['roll_error_over_sigma_rms']:.2f} | {r['cubic_model_error_mm']:.5f} |"
+        )
     (out / "vibration.md").write_text("\n".join(lines) + "\n")
     plot(rows, out, args.rate)
+
 
 if __name__ == "__main__":
     main()

@@ -72,8 +72,13 @@ class RunContext:
     def input_files(self) -> dict:
         """``{"bags": [every file of the bags], "sbet", "pulses", "calibration", "config"}``."""
         fl = self.flight
-        return {"bags": bag_files(fl.bags), "sbet": str(fl.sbet), "pulses": str(fl.pulses),
-                "calibration": str(fl.calibration), "config": str(self.config_path)}
+        return {
+            "bags": bag_files(fl.bags),
+            "sbet": str(fl.sbet),
+            "pulses": str(fl.pulses),
+            "calibration": str(fl.calibration),
+            "config": str(self.config_path),
+        }
 
     def unpacked_path(self, k: int) -> Path:
         """The uncompressed copy of bag part ``k`` (rule ``unpack_bag``, deleted after use)."""
@@ -110,19 +115,33 @@ class RunContext:
     # ------------------------------------------------------------------ JSON
 
     def to_json(self) -> str:
-        d = {"version": CONTEXT_VERSION, "config_path": self.config_path, "repo_root": self.repo_root,
-             "flight": self.flight_raw, "calibration": self.calibration_raw,
-             "chunks": [list(c) for c in self.chunks], "unpack": list(self.unpack)}
+        d = {
+            "version": CONTEXT_VERSION,
+            "config_path": self.config_path,
+            "repo_root": self.repo_root,
+            "flight": self.flight_raw,
+            "calibration": self.calibration_raw,
+            "chunks": [list(c) for c in self.chunks],
+            "unpack": list(self.unpack),
+        }
         return json.dumps(d, sort_keys=True, indent=1, allow_nan=False) + "\n"
 
     @classmethod
     def from_json(cls, text: str, source="run.json") -> "RunContext":
         d = json.loads(text)
         if d.get("version") != CONTEXT_VERSION:
-            raise ValueError(f"{source}: run context version {d.get('version')!r}, this code reads "
-                             f"{CONTEXT_VERSION}: rerun the workflow (it rewrites the context)")
-        return cls(d["config_path"], d["repo_root"], d["flight"], d["calibration"],
-                   tuple(tuple(c) for c in d["chunks"]), tuple(d["unpack"]))
+            raise ValueError(
+                f"{source}: run context version {d.get('version')!r}, this code reads "
+                f"{CONTEXT_VERSION}: rerun the workflow (it rewrites the context)"
+            )
+        return cls(
+            d["config_path"],
+            d["repo_root"],
+            d["flight"],
+            d["calibration"],
+            tuple(tuple(c) for c in d["chunks"]),
+            tuple(d["unpack"]),
+        )
 
 
 def run_json_path(output_dir) -> Path:
@@ -168,10 +187,14 @@ def bag_files(bags) -> list[str]:
 
 # ---------------------------------------------------------------------- what each rule uses
 
+
 def _time_base(fl) -> dict:
-    return {"gps_week": fl.gps_week, "leap_seconds": fl.leap_seconds,
-            "leap_seconds_from_table": fl.leap_seconds_from_table,
-            "leap_seconds_override": fl.processing.leap_seconds_override}
+    return {
+        "gps_week": fl.gps_week,
+        "leap_seconds": fl.leap_seconds,
+        "leap_seconds_from_table": fl.leap_seconds_from_table,
+        "leap_seconds_override": fl.processing.leap_seconds_override,
+    }
 
 
 def rule_settings(ctx: RunContext, rule: str, side: str | None = None, index: int | None = None) -> dict:
@@ -196,15 +219,31 @@ def rule_settings(ctx: RunContext, rule: str, side: str | None = None, index: in
     cal = ctx.calibration_raw.get(side) if side else None
     topics = {"image": fl.topics[side].image, "range": fl.topics[side].range} if side else None
     if rule == "decode_ranges":
-        return {"bags": bags, "range_topic": topics["range"], "calibration": cal, **_time_base(fl),
-                "range_max_gap_s": p.range_max_gap_s}
+        return {
+            "bags": bags,
+            "range_topic": topics["range"],
+            "calibration": cal,
+            **_time_base(fl),
+            "range_max_gap_s": p.range_max_gap_s,
+        }
     if rule == "estimate_nominal":
-        return {"bags": bags, "topics": topics, "calibration": cal, **_time_base(fl),
-                "range_max_gap_s": p.range_max_gap_s}
+        return {
+            "bags": bags,
+            "topics": topics,
+            "calibration": cal,
+            **_time_base(fl),
+            "range_max_gap_s": p.range_max_gap_s,
+        }
     if rule == "measure_frames":
-        return {"bags": bags, "image_topic": topics["image"], "calibration": cal, **_time_base(fl),
-                "range_max_gap_s": p.range_max_gap_s, "track_reset_s": p.track_reset_s,
-                "chunk": list(ctx.chunks[index])}
+        return {
+            "bags": bags,
+            "image_topic": topics["image"],
+            "calibration": cal,
+            **_time_base(fl),
+            "range_max_gap_s": p.range_max_gap_s,
+            "track_reset_s": p.track_reset_s,
+            "chunk": list(ctx.chunks[index]),
+        }
     if rule == "chain_frames":
         return {"topics": topics, "calibration": cal}
     if rule == "smooth_motion":
@@ -217,6 +256,7 @@ def rule_settings(ctx: RunContext, rule: str, side: str | None = None, index: in
 
 
 # ---------------------------------------------------------------------- code of a step
+
 
 def _module_file(name: str) -> Path | None:
     rel = Path(*name.split("."))
@@ -242,13 +282,13 @@ def _imports(path: Path, name: str, nested: bool = True) -> set[str]:
     tree = ast.parse(path.read_text(encoding="utf-8"), filename=str(path))
     pkg = name if path.name == "__init__.py" else name.rpartition(".")[0]
     out = set()
-    for node in (ast.walk(tree) if nested else _top_level(tree)):
+    for node in ast.walk(tree) if nested else _top_level(tree):
         if isinstance(node, ast.Import):
             out |= {a.name for a in node.names if a.name.split(".")[0] == "pipeline"}
         elif isinstance(node, ast.ImportFrom):
             if node.level:
                 base = pkg.split(".")
-                base = base[:len(base) - node.level + 1]
+                base = base[: len(base) - node.level + 1]
                 mod = ".".join(base + ([node.module] if node.module else []))
             else:
                 mod = node.module or ""

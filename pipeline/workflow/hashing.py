@@ -55,20 +55,34 @@ def hash_files(ctx, files, out_path) -> None:
             done += len(block)
             if time.monotonic() - last > 30.0:
                 last = time.monotonic()
-                log.info("hashing inputs: %.1f of %.1f GB, %.0f MB/s", done / 1e9, total / 1e9,
-                         done / 1e6 / (last - t0))
+                log.info(
+                    "hashing inputs: %.1f of %.1f GB, %.0f MB/s", done / 1e9, total / 1e9, done / 1e6 / (last - t0)
+                )
+
         out[_rel(ctx, p)] = sha256_file(p, on_block)
         if crc is not None:
             n_crc += crc.checked
             if not crc.chunks and not crc.unchecked:
-                log.warning("%s: MCAP file without chunks (noChunking, the fastwrite preset): no "
-                            "checksums, damage to its pixels cannot be detected (docs/faults.md)", p)
+                log.warning(
+                    "%s: MCAP file without chunks (noChunking, the fastwrite preset): no "
+                    "checksums, damage to its pixels cannot be detected (docs/faults.md)",
+                    p,
+                )
             elif crc.unchecked:
-                log.warning("%s: %d MCAP chunks carry no CRC (written with noChunkCRC, as the zstd_fast "
-                            "and fastwrite presets do): damage to their pixels cannot be detected "
-                            "(docs/faults.md)", p, crc.unchecked)
-    log.info("hashed %d files, %.2f GB in %.1f s; %d MCAP chunk checksums verified", len(files),
-             total / 1e9, time.monotonic() - t0, n_crc)
+                log.warning(
+                    "%s: %d MCAP chunks carry no CRC (written with noChunkCRC, as the zstd_fast "
+                    "and fastwrite presets do): damage to their pixels cannot be detected "
+                    "(docs/faults.md)",
+                    p,
+                    crc.unchecked,
+                )
+    log.info(
+        "hashed %d files, %.2f GB in %.1f s; %d MCAP chunk checksums verified",
+        len(files),
+        total / 1e9,
+        time.monotonic() - t0,
+        n_crc,
+    )
     tmp = Path(out_path).with_suffix(".tmp")
     write_text(tmp, json.dumps(out, sort_keys=True, indent=1))
     tmp.replace(out_path)

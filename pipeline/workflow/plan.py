@@ -68,12 +68,18 @@ def check_output_dir(flight, config_path) -> None:
     while not p.exists() and p != p.parent:
         p = p.parent
     if not p.is_dir():
-        raise InputError(config_path, "output_dir", value, f"{p} exists and is not a directory",
-                         "choose another output_dir")
+        raise InputError(
+            config_path, "output_dir", value, f"{p} exists and is not a directory", "choose another output_dir"
+        )
     if not os.access(p, os.W_OK | os.X_OK):
         what = "is not writable" if p == out else f"cannot be created: {p} is not writable"
-        raise InputError(config_path, "output_dir", value, f"{out} {what}",
-                         "choose a writable output_dir or fix its permissions / mount")
+        raise InputError(
+            config_path,
+            "output_dir",
+            value,
+            f"{out} {what}",
+            "choose a writable output_dir or fix its permissions / mount",
+        )
 
 
 def check_output_links(flight, config_path) -> None:
@@ -93,10 +99,14 @@ def check_output_links(flight, config_path) -> None:
                 found += [Path(root) / n for n in dirs + files if (Path(root) / n).is_symlink()]
     if found:
         more = f" and {len(found) - 1} more" if len(found) > 1 else ""
-        raise InputError(config_path, "output_dir", value,
-                         f"{found[0]} is a symbolic link (to {os.readlink(found[0])}){more}: the run "
-                         "would write through it, outside output_dir",
-                         "remove the links, or choose another output_dir")
+        raise InputError(
+            config_path,
+            "output_dir",
+            value,
+            f"{found[0]} is a symbolic link (to {os.readlink(found[0])}){more}: the run "
+            "would write through it, outside output_dir",
+            "remove the links, or choose another output_dir",
+        )
 
 
 def output_dir_busy(output_dir) -> str | None:
@@ -140,17 +150,26 @@ def lock_output_dir(flight, config_path, owner: str) -> None:
         out.mkdir(parents=True, exist_ok=True)
         fd = os.open(out / LOCK_NAME, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW | os.O_CLOEXEC, 0o644)
     except OSError as err:
-        raise InputError(config_path, "output_dir", value, f"cannot open the run lock "
-                         f"{out / LOCK_NAME}: {err.strerror}", "fix its permissions, or choose "
-                         "another output_dir") from None
+        raise InputError(
+            config_path,
+            "output_dir",
+            value,
+            f"cannot open the run lock {out / LOCK_NAME}: {err.strerror}",
+            "fix its permissions, or choose another output_dir",
+        ) from None
     f = os.fdopen(fd, "r+", encoding="utf-8")
     try:
         fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
     except OSError:
         holder = f.read().strip() or "another process"
         f.close()
-        raise InputError(config_path, "output_dir", value, f"another run is using this output_dir "
-                         f"({holder})", "wait for it to end, or choose another output_dir") from None
+        raise InputError(
+            config_path,
+            "output_dir",
+            value,
+            f"another run is using this output_dir ({holder})",
+            "wait for it to end, or choose another output_dir",
+        ) from None
     f.seek(0)
     f.truncate()
     f.write(owner + "\n")
@@ -179,10 +198,14 @@ def check_leap_at(flight, config_path, stamp_ns: int) -> None:
         return
     table = leap_seconds_for(int(stamp_ns))
     if table != flight.leap_seconds:
-        raise InputError(config_path, "leap_seconds", flight.leap_seconds,
-                         f"GPS-UTC at the start of the recording ({day}) is {table} s by the table "
-                         "in pipeline/timebase.py", "remove leap_seconds to use the table, or, if the "
-                         "table is wrong, set processing.leap_seconds_override: true")
+        raise InputError(
+            config_path,
+            "leap_seconds",
+            flight.leap_seconds,
+            f"GPS-UTC at the start of the recording ({day}) is {table} s by the table in pipeline/timebase.py",
+            "remove leap_seconds to use the table, or, if the "
+            "table is wrong, set processing.leap_seconds_override: true",
+        )
 
 
 def plan_from_file(config_path, snakemake_config: dict | None = None, repo_root=None) -> RunContext:
@@ -199,13 +222,16 @@ def plan_from_file(config_path, snakemake_config: dict | None = None, repo_root=
         from snakemake.common.configfile import load_configfile
 
         own = load_configfile(str(config_path))
-        extra = sorted(k for k in set(own) | set(snakemake_config)
-                       if own.get(k, ...) != snakemake_config.get(k, ...))
+        extra = sorted(k for k in set(own) | set(snakemake_config) if own.get(k, ...) != snakemake_config.get(k, ...))
         if extra:
-            raise InputError(config_path, "snakemake config", extra,
-                             "differs from the flight config file (--config or a second --configfile): "
-                             "the flight config file is the whole configuration",
-                             "edit the flight config file instead")
+            raise InputError(
+                config_path,
+                "snakemake config",
+                extra,
+                "differs from the flight config file (--config or a second --configfile): "
+                "the flight config file is the whole configuration",
+                "edit the flight config file instead",
+            )
     return make_plan(d, config_path, repo_root=repo_root)
 
 
@@ -217,8 +243,7 @@ def make_plan(config: dict, config_path, repo_root=None) -> RunContext:
     directory, as in the Snakemake run)."""
     config_path = Path(config_path)
     repo_root = Path.cwd() if repo_root is None else Path(repo_root)
-    flight = flight_from_dict(config, file=config_path, base_dir=config_dir(config_path),
-                              repo_root=repo_root)
+    flight = flight_from_dict(config, file=config_path, base_dir=config_dir(config_path), repo_root=repo_root)
     calibration_raw, _ = read_calibration(flight.calibration)  # fail now, before any job starts
     check_output_dir(flight, config_path)
     check_output_links(flight, config_path)
@@ -226,19 +251,29 @@ def make_plan(config: dict, config_path, repo_root=None) -> RunContext:
     chunk_ns = int(round(p.chunk_seconds * NS))
     reset_ns = int(round(p.track_reset_s * NS))
     if chunk_ns % reset_ns:
-        raise InputError(config_path, "processing.chunk_seconds", p.chunk_seconds,
-                         f"must be a multiple of processing.track_reset_s = {p.track_reset_s}")
+        raise InputError(
+            config_path,
+            "processing.chunk_seconds",
+            p.chunk_seconds,
+            f"must be a multiple of processing.track_reset_s = {p.track_reset_s}",
+        )
     start, stop = bag_span_ns(flight.bags)
     check_leap_at(flight, config_path, start)
     check_topics(flight, config_path)
     span = frame_span_ns(flight, (start, stop))
     n_chunks = span[1] // chunk_ns - span[0] // chunk_ns + 1
     if n_chunks > MAX_CHUNKS:
-        raise InputError(config_path, "processing.chunk_seconds", p.chunk_seconds,
-                         f"cuts the {(span[1] - span[0]) / NS:.0f} s recording into {n_chunks} chunks "
-                         f"per side, more than {MAX_CHUNKS}", "choose a longer chunk_seconds")
+        raise InputError(
+            config_path,
+            "processing.chunk_seconds",
+            p.chunk_seconds,
+            f"cuts the {(span[1] - span[0]) / NS:.0f} s recording into {n_chunks} chunks "
+            f"per side, more than {MAX_CHUNKS}",
+            "choose a longer chunk_seconds",
+        )
     chunks = chunk_grid(*span, chunk_ns)
     from pipeline.io.bags import compressed_ros1_parts
 
-    return RunContext(str(config_path), str(repo_root), flight.raw, calibration_raw, chunks,
-                      tuple(compressed_ros1_parts(flight.bags)))
+    return RunContext(
+        str(config_path), str(repo_root), flight.raw, calibration_raw, chunks, tuple(compressed_ros1_parts(flight.bags))
+    )

@@ -20,8 +20,9 @@ log = logging.getLogger("pipeline")
 
 def main(smk, step) -> None:
     handlers = [logging.StreamHandler(open_write(smk.log[0])), logging.StreamHandler(sys.stderr)]
-    logging.basicConfig(level=logging.INFO, handlers=handlers, force=True,
-                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    logging.basicConfig(
+        level=logging.INFO, handlers=handlers, force=True, format="%(asctime)s %(levelname)s %(name)s: %(message)s"
+    )
     name = step.__name__.rpartition(".")[2]
     ctx = context.load(smk.params["run_json"])
     try:

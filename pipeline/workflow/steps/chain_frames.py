@@ -10,9 +10,19 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from pipeline.chain import chain_to_body
-from pipeline.consistency import (MAX_RANGE_DISAGREEMENT_SCALE, MAX_WINDOW_MEAN_Z2, RANGE_INCONSISTENT, REPEATED_FRAME,
-                                  REPEATED_FRAME_TOL_SIGMA, WINDOW_S, check_range_agreement,
-                                  range_disagreement_scale, range_disagreement_windows, range_z2, repeated_frames)
+from pipeline.consistency import (
+    MAX_RANGE_DISAGREEMENT_SCALE,
+    MAX_WINDOW_MEAN_Z2,
+    RANGE_INCONSISTENT,
+    REPEATED_FRAME,
+    REPEATED_FRAME_TOL_SIGMA,
+    WINDOW_S,
+    check_range_agreement,
+    range_disagreement_scale,
+    range_disagreement_windows,
+    range_z2,
+    repeated_frames,
+)
 from pipeline.io.h5 import read_h5, write_h5
 from pipeline.measure import FrameTable
 from pipeline.resection import UNUSABLE
@@ -24,15 +34,21 @@ def run(ctx, inputs, outputs, wildcards) -> None:
     side = wildcards.side
     fl = ctx.flight
     cal = ctx.calibration[side]
-    table = FrameTable.concat(FrameTable.from_dict({k[1:]: v for k, v in read_h5(p).items()})
-                              for p in inputs.chunks)
+    table = FrameTable.concat(FrameTable.from_dict({k[1:]: v for k, v in read_h5(p).items()}) for p in inputs.chunks)
     order = np.argsort(table.t_gps_s, kind="stable")
     table = FrameTable(**{k: v[order] for k, v in table.to_dict().items()})
     ok = (table.status & int(UNUSABLE)) == 0
     ok &= _consistency(fl, side, cal, table, ok)
     R = Rotation.from_quat(np.where(ok[:, None], table.q_cam_tgt, [0, 0, 0, 1]))
-    p, R_ba, cov = chain_to_body(cal.R_body_cam, cal.t_body_cam, R, np.nan_to_num(table.t_cam_tgt),
-                                 cal.R_tgt_ant, cal.t_tgt_ant, np.nan_to_num(table.cov_cam_tgt))
+    p, R_ba, cov = chain_to_body(
+        cal.R_body_cam,
+        cal.t_body_cam,
+        R,
+        np.nan_to_num(table.t_cam_tgt),
+        cal.R_tgt_ant,
+        cal.t_tgt_ant,
+        np.nan_to_num(table.cov_cam_tgt),
+    )
     q = R_ba.as_quat()
     p[~ok], q[~ok], cov[~ok] = np.nan, np.nan, np.nan
     ds = {f"/{k}": (v, {}) for k, v in table.to_dict().items()}
@@ -49,22 +65,48 @@ def _consistency(fl, side, cal, table: FrameTable, ok) -> np.ndarray:
     scale, n = range_disagreement_scale(z2)
     bad, worst = range_disagreement_windows(table.t_gps_s, z2)
     bad &= ok & ~rep
-    log.info("%s consistency: %d repeated pictures; laser - image range over the flight: robust RMS "
-             "%.3f sigma over %d frames (limit %g); largest mean z^2 over %g s windows %.3f (limit %g), "
-             "%d frames in failed windows", side, int(rep.sum()), scale, n, MAX_RANGE_DISAGREEMENT_SCALE,
-             WINDOW_S, worst, MAX_WINDOW_MEAN_Z2, int(bad.sum()))
-    check_range_agreement(side, z2, file=f"{fl.config_path}, {fl.calibration}",
-                          topics={f"topics.{side}.image": fl.topics[side].image,
-                                  f"topics.{side}.range": fl.topics[side].range})
+    log.info(
+        "%s consistency: %d repeated pictures; laser - image range over the flight: robust RMS "
+        "%.3f sigma over %d frames (limit %g); largest mean z^2 over %g s windows %.3f (limit %g), "
+        "%d frames in failed windows",
+        side,
+        int(rep.sum()),
+        scale,
+        n,
+        MAX_RANGE_DISAGREEMENT_SCALE,
+        WINDOW_S,
+        worst,
+        MAX_WINDOW_MEAN_Z2,
+        int(bad.sum()),
+    )
+    check_range_agreement(
+        side,
+        z2,
+        file=f"{fl.config_path}, {fl.calibration}",
+        topics={f"topics.{side}.image": fl.topics[side].image, f"topics.{side}.range": fl.topics[side].range},
+    )
     if rep.any():
-        log.warning("%s: %d frames are the previous picture again (LED centres equal to %g x centroid_sigma: "
-                    "a frozen camera or frame grabber), first at stamp %d; their pulses are flagged "
-                    "ANT%s_REPEATED_FRAMES", side, int(rep.sum()), REPEATED_FRAME_TOL_SIGMA,
-                    int(table.stamp_ns[rep][0]), side[-1])
+        log.warning(
+            "%s: %d frames are the previous picture again (LED centres equal to %g x centroid_sigma: "
+            "a frozen camera or frame grabber), first at stamp %d; their pulses are flagged "
+            "ANT%s_REPEATED_FRAMES",
+            side,
+            int(rep.sum()),
+            REPEATED_FRAME_TOL_SIGMA,
+            int(table.stamp_ns[rep][0]),
+            side[-1],
+        )
     if bad.any():
-        log.warning("%s: %d frames where the laser range disagrees with the images over %g s (mean z^2 > %g), "
-                    "first at stamp %d; their pulses are invalid, ANT%s_RANGE_INCONSISTENT", side, int(bad.sum()),
-                    WINDOW_S, MAX_WINDOW_MEAN_Z2, int(table.stamp_ns[bad][0]), side[-1])
+        log.warning(
+            "%s: %d frames where the laser range disagrees with the images over %g s (mean z^2 > %g), "
+            "first at stamp %d; their pulses are invalid, ANT%s_RANGE_INCONSISTENT",
+            side,
+            int(bad.sum()),
+            WINDOW_S,
+            MAX_WINDOW_MEAN_Z2,
+            int(table.stamp_ns[bad][0]),
+            side[-1],
+        )
     table.status[rep] |= np.uint8(REPEATED_FRAME)
     table.status[bad] |= np.uint8(RANGE_INCONSISTENT)
     return ~(rep | bad)

@@ -25,8 +25,14 @@ def run(ctx, inputs, outputs, wildcards) -> None:
     t, _ = read_pulses(fl.pulses)
     t_pos = sbet.t_gps_s
     grid = check_time_base(fl, t_pos, t)  # nominal SBET interval, no leap second in the flight
-    summary = {"sbet_records": len(sbet), "sbet_span_gps_s": [float(t_pos[0]), float(t_pos[-1])],
-               "sbet_interval_s": grid.dt_s, "sbet_grid_rows": grid.n, "sbet_off_grid_s": grid.max_offset_s,
-               "pulses": int(t.size), "pulse_span_gps_s": [float(t[0]), float(t[-1])]}
+    summary = {
+        "sbet_records": len(sbet),
+        "sbet_span_gps_s": [float(t_pos[0]), float(t_pos[-1])],
+        "sbet_interval_s": grid.dt_s,
+        "sbet_grid_rows": grid.n,
+        "sbet_off_grid_s": grid.max_offset_s,
+        "pulses": int(t.size),
+        "pulse_span_gps_s": [float(t[0]), float(t[-1])],
+    }
     log.info("inputs: %s", json.dumps(summary, sort_keys=True))
     write_h5(outputs.inputs, {}, {"summary": json.dumps(summary, sort_keys=True)})

@@ -21,20 +21,39 @@ def run(ctx, inputs, outputs, wildcards) -> None:
     rs = read_ranges(ctx.read_bags, fl.topics[side].range, stats=stats)
     # GPS time with the laser's time offset; spikes marked here, before the readings are
     # interpolated to the frame times
-    table = range_table(rs.stamp_ns, rs.range_m, rs.valid, cal, gps_week=fl.gps_week,
-                        leap_seconds=fl.leap_seconds, max_gap_s=fl.processing.range_max_gap_s)
+    table = range_table(
+        rs.stamp_ns,
+        rs.range_m,
+        rs.valid,
+        cal,
+        gps_week=fl.gps_week,
+        leap_seconds=fl.leap_seconds,
+        max_gap_s=fl.processing.range_max_gap_s,
+    )
     log.info("%s %s: %s", side, fl.topics[side].range, json.dumps(stats, sort_keys=True))
     if stats.get("out_of_order") or stats.get("duplicates"):
-        log.warning("%s: %d range messages out of stamp order, %d duplicates dropped",
-                    side, stats["out_of_order"], stats["duplicates"])
+        log.warning(
+            "%s: %d range messages out of stamp order, %d duplicates dropped",
+            side,
+            stats["out_of_order"],
+            stats["duplicates"],
+        )
     if stats.get("invalid"):
-        log.warning("%s: %d range readings invalid (NaN, inf or outside [min_range, max_range])",
-                    side, stats["invalid"])
+        log.warning(
+            "%s: %d range readings invalid (NaN, inf or outside [min_range, max_range])", side, stats["invalid"]
+        )
     outlier = table["/outlier"]
     stats["outliers"] = int(outlier.sum())
     if stats["outliers"]:
-        log.warning("%s: %d range readings rejected as outliers (inconsistent with their neighbours, "
-                    "pipeline.measure.range_outliers) at stamps %s", side, stats["outliers"],
-                    rs.stamp_ns[outlier][:20].tolist())
-    write_h5(outputs.ranges, {k: (table[k], {}) for k in ("/stamp_ns", "/t_gps_s", "/range_m", "/valid", "/outlier")},
-             {"stats": json.dumps(stats, sort_keys=True)})
+        log.warning(
+            "%s: %d range readings rejected as outliers (inconsistent with their neighbours, "
+            "pipeline.measure.range_outliers) at stamps %s",
+            side,
+            stats["outliers"],
+            rs.stamp_ns[outlier][:20].tolist(),
+        )
+    write_h5(
+        outputs.ranges,
+        {k: (table[k], {}) for k in ("/stamp_ns", "/t_gps_s", "/range_m", "/valid", "/outlier")},
+        {"stats": json.dumps(stats, sort_keys=True)},
+    )

@@ -39,15 +39,27 @@ def measure_chunk(ctx, side: str, chunk: int, ranges: dict, nominal, reorder_buf
     t_start = time.monotonic()
 
     def progress(n_done):
-        log.info("%s chunk %d: %d frames measured, %.1f frames/s", side, chunk, n_done,
-                 n_done / max(time.monotonic() - t_start, 1e-9))
+        log.info(
+            "%s chunk %d: %d frames measured, %.1f frames/s",
+            side,
+            chunk,
+            n_done,
+            n_done / max(time.monotonic() - t_start, 1e-9),
+        )
 
     frames = iter_images(ctx.read_bags, topic, start_ns, stop_ns, stats=stats, reorder_buffer=reorder_buffer)
     table = measure_frames(
-        frames, cal, ranges, gps_week=fl.gps_week, leap_seconds=fl.leap_seconds,
-        reset_ns=int(round(fl.processing.track_reset_s * 1e9)), range_max_gap_s=fl.processing.range_max_gap_s,
-        nominal=nominal, progress=progress,
-        check_size=lambda stamp_ns, image: check_image_size(fl.bags, topic, stamp_ns, image, cal, fl.calibration))
+        frames,
+        cal,
+        ranges,
+        gps_week=fl.gps_week,
+        leap_seconds=fl.leap_seconds,
+        reset_ns=int(round(fl.processing.track_reset_s * 1e9)),
+        range_max_gap_s=fl.processing.range_max_gap_s,
+        nominal=nominal,
+        progress=progress,
+        check_size=lambda stamp_ns, image: check_image_size(fl.bags, topic, stamp_ns, image, cal, fl.calibration),
+    )
     return table, stats
 
 
@@ -63,11 +75,19 @@ def run(ctx, inputs, outputs, wildcards) -> None:
         table, stats = measure_chunk(ctx, side, chunk, ranges, nominal, None)
     log.info("%s chunk %d [%d, %d) ns: %s", side, chunk, start_ns, stop_ns, json.dumps(stats, sort_keys=True))
     if stats.get("out_of_order") or stats.get("duplicates"):
-        log.warning("%s chunk %d: %d image messages out of stamp order (sorted), %d duplicates dropped",
-                    side, chunk, stats["out_of_order"], stats["duplicates"])
+        log.warning(
+            "%s chunk %d: %d image messages out of stamp order (sorted), %d duplicates dropped",
+            side,
+            chunk,
+            stats["out_of_order"],
+            stats["duplicates"],
+        )
     _log_status(side, table)
-    write_h5(outputs.frames, {f"/{k}": (v, {}) for k, v in table.to_dict().items()},
-             {"stats": json.dumps(stats, sort_keys=True)})
+    write_h5(
+        outputs.frames,
+        {f"/{k}": (v, {}) for k, v in table.to_dict().items()},
+        {"stats": json.dumps(stats, sort_keys=True)},
+    )
 
 
 def _log_status(side, table: FrameTable) -> None:
@@ -78,9 +98,18 @@ def _log_status(side, table: FrameTable) -> None:
         if k:
             log.warning("%s: %d frames %s", side, k, bit.name)
     if len(table):
-        log.info("%s: %d frames, %d full searches, %d spots rejected", side, len(table),
-                 int(table.full_search.sum()), int(table.n_rejected.sum()))
+        log.info(
+            "%s: %d frames, %d full searches, %d spots rejected",
+            side,
+            len(table),
+            int(table.full_search.sum()),
+            int(table.n_rejected.sum()),
+        )
         n_sat = int(table.saturated.sum())
         if n_sat:  # handled: the centres stay unbiased (docs/leds.md, docs/faults.md)
-            log.warning("%s: %d LED spots saturated in %d frames (centred on the flat top; kept)",
-                        side, n_sat, int(table.saturated.any(axis=1).sum()))
+            log.warning(
+                "%s: %d LED spots saturated in %d frames (centred on the flat top; kept)",
+                side,
+                n_sat,
+                int(table.saturated.any(axis=1).sum()),
+            )

@@ -22,6 +22,7 @@ log = logging.getLogger("pipeline")
 def run(ctx, inputs, outputs, wildcards) -> None:
     side = wildcards["side"]
     t0 = time.monotonic()
-    info = write_motion(outputs.motion, ctx.calibration[side], read_h5(inputs.frames), read_h5(inputs.ranges),
-                        log_name=side)
+    info = write_motion(
+        outputs.motion, ctx.calibration[side], read_h5(inputs.frames), read_h5(inputs.ranges), log_name=side
+    )
     log.info("%s motion (%.1f s): %s", side, time.monotonic() - t0, json.dumps(info, sort_keys=True))

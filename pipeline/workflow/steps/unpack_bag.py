@@ -22,6 +22,13 @@ def run(ctx, inputs, outputs, wildcards) -> None:
     t0 = time.monotonic()
     Path(outputs.unpacked).parent.mkdir(parents=True, exist_ok=True)
     st = unpack_ros1(src, outputs.unpacked)
-    log.info("%s: %d chunks decompressed once into %s: %d messages, %.2f -> %.2f GB in %.1f s", src,
-             st["chunks"], outputs.unpacked, st["messages"], st["bytes_in"] / 1e9, st["bytes_out"] / 1e9,
-             time.monotonic() - t0)
+    log.info(
+        "%s: %d chunks decompressed once into %s: %d messages, %.2f -> %.2f GB in %.1f s",
+        src,
+        st["chunks"],
+        outputs.unpacked,
+        st["messages"],
+        st["bytes_in"] / 1e9,
+        st["bytes_out"] / 1e9,
+        time.monotonic() - t0,
+    )

@@ -23,8 +23,17 @@ from pipeline.io.h5 import read_h5
 from pipeline.io.product import root_attributes, write_baseline_blocks, write_trajectories
 from pipeline.io.pulses import read_pulses
 from pipeline.io.sbet import read_sbet
-from pipeline.products import (AntennaTrack, PosInterpolator, SigmaPolicy, baseline_blocks, check_time_base,
-                               orbit_coverage, products_epoch, sbet_coverage, trajectories_at)
+from pipeline.products import (
+    AntennaTrack,
+    PosInterpolator,
+    SigmaPolicy,
+    baseline_blocks,
+    check_time_base,
+    orbit_coverage,
+    products_epoch,
+    sbet_coverage,
+    trajectories_at,
+)
 from pipeline.resection import PoseStatus
 from pipeline.workflow.hashing import provenance
 
@@ -72,8 +81,11 @@ def samplers(ctx, inputs):
     from pipeline.smoother import open_samplers
 
     policy = SigmaPolicy(p.max_length_sigma_m, p.max_roll_sigma_rad)
-    log.info("estimator smoother: pulses valid where length sigma <= %g m and roll sigma <= %g rad",
-             policy.max_length_sigma_m, policy.max_roll_sigma_rad)
+    log.info(
+        "estimator smoother: pulses valid where length sigma <= %g m and roll sigma <= %g rad",
+        policy.max_length_sigma_m,
+        policy.max_roll_sigma_rad,
+    )
     return open_samplers(tracks, list(inputs.motion), ctx.calibration, p.max_gap_s), policy
 
 
@@ -83,9 +95,12 @@ def load_track(path) -> AntennaTrack:
     ok = d["/ok"]
     st = d["/status"][ok]
     return AntennaTrack(
-        t_gps_s=d["/t_gps_s"][ok], p_body_ant=d["/p_body_ant"][ok],
+        t_gps_s=d["/t_gps_s"][ok],
+        p_body_ant=d["/p_body_ant"][ok],
         R_body_ant=Rotation.from_quat(d["/q_body_ant"][ok]) if ok.any() else None,
-        cov_body_ant=d["/cov_body_ant"][ok], status=st, t_dropped_gps_s=d["/t_gps_s"][~ok],
+        cov_body_ant=d["/cov_body_ant"][ok],
+        status=st,
+        t_dropped_gps_s=d["/t_gps_s"][~ok],
         range_not_used=(st & int(PoseStatus.RANGE_MISSING | PoseStatus.RANGE_OUTLIER)) != 0,
         ambiguous=(st & int(PoseStatus.AMBIGUOUS)) != 0,
         saturated=d["/saturated"][ok].any(axis=1),
@@ -99,19 +114,36 @@ def log_sbet_coverage(fl, t_sbet, t_pulse) -> None:
     c = sbet_coverage(t_sbet, t_pulse, fl.processing.pos_max_gap_s)
     log.info("SBET coverage: %s", json.dumps(c, sort_keys=True))
     if c["n_gaps"]:
-        log.warning("SBET %s: %d gaps longer than processing.pos_max_gap_s = %g s; pulses in them are "
-                    "flagged POS_NO_DATA", fl.sbet, c["n_gaps"], fl.processing.pos_max_gap_s)
+        log.warning(
+            "SBET %s: %d gaps longer than processing.pos_max_gap_s = %g s; pulses in them are flagged POS_NO_DATA",
+            fl.sbet,
+            c["n_gaps"],
+            fl.processing.pos_max_gap_s,
+        )
     if c["pulses_outside"]:
-        log.warning("pulses %s: %d of %d pulses outside the SBET span [%.6f, %.6f]; flagged POS_NO_DATA",
-                    fl.pulses, c["pulses_outside"], len(t_pulse), t_sbet[0], t_sbet[-1])
+        log.warning(
+            "pulses %s: %d of %d pulses outside the SBET span [%.6f, %.6f]; flagged POS_NO_DATA",
+            fl.pulses,
+            c["pulses_outside"],
+            len(t_pulse),
+            t_sbet[0],
+            t_sbet[-1],
+        )
 
 
 def write_trajectories_logged(traj, grid, epoch, attrs: dict, out_path) -> None:
     """``trajectories.h5``: both antennas on the grid of the SBET records."""
     for k in (1, 2):
-        log.info("antenna %d: %d of %d POS epochs valid, rows %d .. %d of the grid (%g s from %.6f s)", k,
-                 int(traj[k]["valid"].sum()), grid.n, traj[k]["row0"], traj[k]["row0"] + len(traj[k]["valid"]),
-                 grid.dt_s, grid.t0_gps_s)
+        log.info(
+            "antenna %d: %d of %d POS epochs valid, rows %d .. %d of the grid (%g s from %.6f s)",
+            k,
+            int(traj[k]["valid"].sum()),
+            grid.n,
+            traj[k]["row0"],
+            traj[k]["row0"] + len(traj[k]["valid"]),
+            grid.dt_s,
+            grid.t0_gps_s,
+        )
     write_trajectories(out_path, traj, grid, epoch, attrs)
 
 
@@ -126,8 +158,9 @@ def write_baseline(fl, tracks, pos, attrs: dict, out_path, pulses, coverage, epo
 
     def blocks():
         nonlocal last
-        for a, arrays in baseline_blocks(t, tracks[0], tracks[1], pos, radar, fl.processing.max_gap_s,
-                                         coverage=coverage, sigma_policy=policy):
+        for a, arrays in baseline_blocks(
+            t, tracks[0], tracks[1], pos, radar, fl.processing.max_gap_s, coverage=coverage, sigma_policy=policy
+        ):
             v = arrays["/quality/valid"]
             stats["valid"] += int(v.sum())
             stats["length_sum"] += float(np.nansum(arrays["/baseline/length"]))
@@ -145,6 +178,9 @@ def write_baseline(fl, tracks, pos, attrs: dict, out_path, pulses, coverage, epo
     log.info("%d pulses, %d valid (%.2f %%)", t.size, nv, 100.0 * nv / t.size if t.size else 0.0)
     if nv:
         s_len, s_roll = np.concatenate(stats["s_len"]), np.concatenate(stats["s_roll"])
-        log.info("baseline length %.6f m (mean), sigma %.3f mm (median); roll sigma %.2f arcsec (median)",
-                 stats["length_sum"] / nv, 1e3 * np.nanmedian(s_len) if np.isfinite(s_len).any() else np.nan,
-                 np.rad2deg(np.nanmedian(s_roll)) * 3600 if np.isfinite(s_roll).any() else np.nan)
+        log.info(
+            "baseline length %.6f m (mean), sigma %.3f mm (median); roll sigma %.2f arcsec (median)",
+            stats["length_sum"] / nv,
+            1e3 * np.nanmedian(s_len) if np.isfinite(s_len).any() else np.nan,
+            np.rad2deg(np.nanmedian(s_roll)) * 3600 if np.isfinite(s_roll).any() else np.nan,
+        )

@@ -7,5 +7,9 @@ from __future__ import annotations
 def run(ctx, inputs, outputs, wildcards) -> None:
     from pipeline.report import write_report
 
-    write_report(outputs.report, baseline=inputs.baseline, calibration=ctx.calibration,
-                 frames={side: inputs[side] for side in ("ant1", "ant2")})
+    write_report(
+        outputs.report,
+        baseline=inputs.baseline,
+        calibration=ctx.calibration,
+        frames={side: inputs[side] for side in ("ant1", "ant2")},
+    )
