@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import shutil
 import time
 
@@ -75,6 +76,13 @@ def test_summary_matches_product(small_flight, report_copy):
     assert s["pulses"] == v.size and s["valid"] == int(v.sum())
     assert s["length_sigma_median_mm"] == pytest.approx(1e3 * np.median(p["/baseline/length_sigma"][v]))
     assert s["flag_counts"]["ANT1_NO_MEASUREMENT"] == int(np.sum(p["/quality/flags"] & 1))
+    # radar.wavelength: the height of one phase cycle, lambda r sin(theta) / (B cos(theta - alpha))
+    with h5py.File(report_copy / "baseline.h5", "r") as f:
+        radar = json.loads(f.attrs["provenance"])["flight_config"]["radar"]
+    B, alpha = np.median(p["/baseline/length"][v]), np.median(p["/baseline/roll_angle"][v])
+    th = radar["look_angle"]
+    expect = radar["wavelength"] * radar["slant_range"] * np.sin(th) / (B * np.cos(th - alpha))
+    assert s["height_of_ambiguity_m"] == pytest.approx(expect, rel=1e-6)
     for side in ("ant1", "ant2"):
         d = s["sides"][side]
         f = read_h5(report_copy / "work" / side / "frames.h5")

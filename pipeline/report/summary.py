@@ -41,6 +41,19 @@ def side_summary(Fr: dict | None) -> dict:
     return out
 
 
+def height_of_ambiguity(radar: dict, length_m: float, roll_rad: float) -> float:
+    """The height of one 2 pi phase cycle, m, of a one-transmit-two-receive interferometer:
+    ``lambda r sin(theta) / B_perp`` with ``B_perp = B cos(theta - alpha)`` (``radar.wavelength``,
+    ``slant_range``, ``look_angle`` of the flight config; ``B``, ``alpha`` the median baseline
+    length and roll angle). NaN without the radar keys or a baseline."""
+    try:
+        lam, r, theta = (float(radar[k]) for k in ("wavelength", "slant_range", "look_angle"))
+    except (KeyError, TypeError, ValueError):
+        return float("nan")
+    b_perp = length_m * np.cos(theta - roll_rad)
+    return float(lam * r * np.sin(theta) / b_perp) if np.isfinite(b_perp) and b_perp > 0 else float("nan")
+
+
 def summary_of(ld: dict) -> dict:
     P = ld["P"]
     n = P["n"]
@@ -63,6 +76,9 @@ def summary_of(ld: dict) -> dict:
         ("roll", "roll_median_deg", 180 / np.pi),
     ):
         s[name] = scale * P["med"][key].value() if key in P["med"] and P["valid"] else float("nan")
+    s["height_of_ambiguity_m"] = height_of_ambiguity(
+        ld["flight_config"].get("radar", {}), s["length_median_m"], np.deg2rad(s["roll_median_deg"])
+    )
     s["flag_counts"] = {name: P["bit_counts"][b] for b, (name, _) in ld["bits"].items()}
     # bits set in the data but not described in the attributes
     undocumented = [b for b in range(32) if P["bit_counts"][b] and b not in ld["bits"]]
@@ -102,7 +118,7 @@ def format_summary(s: dict) -> str:
         lines.append(
             f"median sigma: length {s['length_sigma_median_mm']:.4f} mm, roll "
             f"{s['roll_sigma_median_arcsec']:.3f} arcsec; median predicted height error "
-            f"{s['height_error_median_m']:.4f} m"
+            f"{s['height_error_median_m']:.4f} m; height of ambiguity {s['height_of_ambiguity_m']:.1f} m"
         )
     for side, d in s["sides"].items():
         if d.get("available"):
