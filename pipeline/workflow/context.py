@@ -19,7 +19,7 @@ import hashlib
 import json
 import os
 from dataclasses import dataclass
-from functools import cached_property
+from functools import cached_property, lru_cache
 from pathlib import Path
 
 #: Version of the ``run.json`` layout (a job refuses a context of another version).
@@ -258,6 +258,7 @@ def rule_settings(ctx: RunContext, rule: str, side: str | None = None, index: in
 # ---------------------------------------------------------------------- code of a step
 
 
+@lru_cache(maxsize=None)
 def _module_file(name: str) -> Path | None:
     rel = Path(*name.split("."))
     for p in (PACKAGE_ROOT.parent / rel.with_suffix(".py"), PACKAGE_ROOT.parent / rel / "__init__.py"):
@@ -276,7 +277,8 @@ def _top_level(tree):
             todo += list(ast.iter_child_nodes(node))
 
 
-def _imports(path: Path, name: str, nested: bool = True) -> set[str]:
+@lru_cache(maxsize=None)  # every step's closure walks the same modules: each is parsed once per process
+def _imports(path: Path, name: str, nested: bool = True) -> frozenset[str]:
     """The ``pipeline`` modules a module imports, at the top or (``nested``) also inside
     functions (they may run)."""
     tree = ast.parse(path.read_text(encoding="utf-8"), filename=str(path))
@@ -302,7 +304,7 @@ def _imports(path: Path, name: str, nested: bool = True) -> set[str]:
     for m in list(out):
         parts = m.split(".")
         out |= {".".join(parts[:i]) for i in range(1, len(parts))}
-    return out
+    return frozenset(out)
 
 
 def module_closure(*names: str, nested: bool = True) -> list[str]:
