@@ -4,6 +4,8 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 CORES  ?= all
 FLIGHT ?= config/demo.yaml
+# pytest-xdist workers of make test (each test file on one worker: its module fixtures once)
+TEST_WORKERS ?= 2
 
 .PHONY: venv test demo run paper bench fuzz clean lint
 
@@ -17,7 +19,7 @@ $(VENV)/.installed: requirements.lock pyproject.toml
 venv: $(VENV)/.installed
 
 test: venv
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadfile
 
 # ruff (lint and format check, pyproject.toml) and snakemake --lint (scripts/snakemake_lint.py:
 # which lints are accepted and why), on the demo flight config (simulated by make demo, or by

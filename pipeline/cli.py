@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import subprocess
 import sys
 import time
@@ -38,15 +39,23 @@ def cmd_simulate(args) -> int:
     return EXIT_OK
 
 
-def snakemake_cmd(flight, cores, extra=()) -> list[str]:
-    """The Snakemake command line that processes a flight (run from the repository root)."""
+def snakemake_dir() -> Path:
+    """Snakemake's working directory, where it keeps ``.snakemake/`` (job metadata, locks, logs):
+    the repository, or the folder ``INSAR_SNAKEMAKE_DIR`` names (the test suite gives each
+    pytest-xdist worker its own). Every path of a run is absolute, so this changes nothing else."""
+    return Path(os.environ.get("INSAR_SNAKEMAKE_DIR") or REPO)
+
+
+def snakemake_cmd(flight, cores, extra=(), repo=None) -> list[str]:
+    """The Snakemake command line that processes a flight (run from the repository root);
+    ``repo``: the Snakefile of another copy of the repository, run in that copy."""
     exe = Path(sys.executable).with_name("snakemake")
     return [
         str(exe),
         "--snakefile",
-        str(REPO / "Snakefile"),
+        str(Path(repo or REPO) / "Snakefile"),
         "--directory",
-        str(REPO),
+        str(repo or snakemake_dir()),
         "--cores",
         str(cores),
         "--configfile",
@@ -58,21 +67,24 @@ def snakemake_cmd(flight, cores, extra=()) -> list[str]:
     ]
 
 
-def _unlock_if_stale(flight, extra) -> None:
-    """Remove Snakemake's lock of a killed run: stale when no Snakemake process runs in the
-    repository (pipeline.workflow.locks); otherwise Snakemake says which files are locked."""
+def _unlock_if_stale(output_dir) -> None:
+    """Remove the Snakemake lock files a killed run of this output_dir left (the caller has
+    checked that no live run holds the output_dir: pipeline.workflow.locks says why that makes
+    them stale). Other runs' lock files are kept; Snakemake says which files are locked."""
     from pipeline.workflow.locks import stale_locks
 
-    stale = stale_locks(REPO)
+    stale = stale_locks(snakemake_dir(), output_dir)
     if not stale:
         return
     _progress(
-        f"removing the stale Snakemake lock of an interrupted run ({len(stale)} lock files in "
-        f"{REPO / '.snakemake' / 'locks'}; no Snakemake process is running there)"
+        f"removing the stale Snakemake lock of an interrupted run of {output_dir} ({len(stale)} lock files in "
+        f"{snakemake_dir() / '.snakemake' / 'locks'}; no run holds that output_dir)"
     )
-    subprocess.call(
-        snakemake_cmd(flight, 1, [*extra, "--unlock"]), cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
-    )
+    for p in stale:
+        try:
+            p.unlink()
+        except FileNotFoundError:
+            pass
 
 
 def _input_error_logged(output_dir, since: float) -> bool:
@@ -115,7 +127,7 @@ def cmd_run(args) -> int:
     extra = []
     if args.profile:
         extra += ["--workflow-profile", str(args.profile)]
-    _unlock_if_stale(args.flight, extra)
+    _unlock_if_stale(flight.output_dir)
     t_start = time.time()
     rc = subprocess.call(snakemake_cmd(args.flight, cores, extra), cwd=REPO)
     out = flight.output_dir

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import subprocess
 from pathlib import Path
 
@@ -12,6 +13,23 @@ from pipeline.cli import REPO, snakemake_cmd
 from pipeline.sim.flight import load_scenario, merge, simulate
 
 SMALL = REPO / "tests" / "data" / "small_scenario.yaml"
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _snakemake_dir_per_worker(tmp_path_factory):
+    """Under pytest-xdist (make test) each worker's Snakemake runs keep their ``.snakemake/`` in
+    the worker's own folder (pipeline.cli.snakemake_dir): Snakemake removes the whole
+    ``.snakemake/locks/`` when a run ends, which would race with another worker's run starting
+    in the same directory. A plain ``pytest`` keeps the repository's, as a user's run does."""
+    worker = os.environ.get("PYTEST_XDIST_WORKER")
+    if not worker or os.environ.get("INSAR_SNAKEMAKE_DIR"):
+        yield
+        return
+    d = tmp_path_factory.getbasetemp() / f"snakemake-{worker}"
+    d.mkdir(exist_ok=True)
+    os.environ["INSAR_SNAKEMAKE_DIR"] = str(d)
+    yield
+    del os.environ["INSAR_SNAKEMAKE_DIR"]
 
 
 def run_dag(flight_yaml, cores=2, check=True, extra=()):

@@ -31,7 +31,7 @@ import pytest
 
 from conftest import REPO
 from mutate import copy_records, write_records
-from pipeline.cli import EXIT_INPUT, EXIT_OK, main, snakemake_cmd
+from pipeline.cli import EXIT_INPUT, EXIT_OK, main, snakemake_cmd, snakemake_dir
 from pipeline.consistency import (
     MAX_RANGE_DISAGREEMENT_SCALE,
     MAX_WINDOW_MEAN_Z2,
@@ -42,6 +42,7 @@ from pipeline.consistency import (
 from pipeline.flags import INVALIDATING, Flag
 from pipeline.io.h5 import read_h5
 from pipeline.validate import errors_in, validate
+from pipeline.workflow.locks import stale_locks
 from test_faults import FLOATS, PER_FRAME, PRODUCTS, assert_error, base, flags_of, near, run  # noqa: F401 (base: fixture)
 
 CAM = {"ant1": "/cam1/image_raw", "ant2": "/cam2/image_raw"}
@@ -389,9 +390,10 @@ def test_interrupted_or_failed_rerun_keeps_the_last_good_products(sbase, tmp_pat
     proc.wait()
     assert list(staging.glob(".baseline.h5.*.tmp")), "not killed while writing the products"
     assert {p: _sha(out / p) for p in PRODUCTS} == before
-    assert list((REPO / ".snakemake" / "locks").glob("*.lock")), "the killed run left no lock"
+    assert stale_locks(snakemake_dir(), out), "the killed run left no lock"
     # 3. the next run: no manual --unlock
     assert main(["run", str(changed), "--cores", "2"]) == EXIT_OK
+    assert not stale_locks(snakemake_dir(), out)
     for p in PRODUCTS:
         assert _sha(out / p) != before[p]
         with h5py.File(out / p, "r") as f:

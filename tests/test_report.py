@@ -486,30 +486,14 @@ def test_snakemake_report_has_one_caption_per_figure(small_flight, tmp_path):
     import json
     import re
     import subprocess
-    import sys
-    from pathlib import Path
 
-    from pipeline.cli import REPO
+    from pipeline.cli import REPO, snakemake_cmd
     from pipeline.report import FIGURE_TEXT
 
     sim, _ = small_flight
     out = tmp_path / "smk_report.html"
-    exe = Path(sys.executable).with_name("snakemake")
     proc = subprocess.run(
-        [
-            str(exe),
-            "--snakefile",
-            str(REPO / "Snakefile"),
-            "--directory",
-            str(REPO),
-            "--configfile",
-            str(sim / "flight.yaml"),
-            "--report",
-            str(out),
-        ],
-        cwd=REPO,
-        capture_output=True,
-        text=True,
+        snakemake_cmd(sim / "flight.yaml", 1, ["--report", str(out)]), cwd=REPO, capture_output=True, text=True
     )
     assert proc.returncode == 0, proc.stderr[-4000:]
     page = out.read_text(encoding="utf-8")

@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-from pipeline.cli import REPO
+from pipeline.cli import REPO, snakemake_cmd
 from pipeline.io.config import check_flight
 from pipeline.sim.flight import load_scenario, simulate
 from pipeline.validate import errors_in, validate
@@ -106,23 +106,7 @@ def test_validate_and_the_dag_accept_the_same_files(tiny_flight, tmp_path, case)
         )
     )
     v = errors_in(validate(p, repo_root=REPO))
-    dry = subprocess.run(
-        [
-            str(Path(sys.executable).with_name("snakemake")),
-            "--snakefile",
-            str(REPO / "Snakefile"),
-            "--directory",
-            str(REPO),
-            "--configfile",
-            str(p),
-            "-n",
-            "--quiet",
-            "all",
-        ],
-        cwd=REPO,
-        capture_output=True,
-        text=True,
-    )
+    dry = subprocess.run(snakemake_cmd(p, 1, ["-n", "--quiet", "all"]), cwd=REPO, capture_output=True, text=True)
     assert (not v) == ok, v
     assert (dry.returncode == 0) == ok, dry.stderr[-2000:]
     assert (not check_flight(p, repo_root=REPO)) == ok
@@ -133,23 +117,7 @@ def test_validate_and_the_dag_accept_the_same_files(tiny_flight, tmp_path, case)
 
 def _dry_jobs(repo: Path, flight: Path) -> list[str]:
     """``rule[side]`` of every job a dry run of the copy of the repository would run."""
-    proc = subprocess.run(
-        [
-            str(Path(sys.executable).with_name("snakemake")),
-            "--snakefile",
-            str(repo / "Snakefile"),
-            "--directory",
-            str(repo),
-            "--configfile",
-            str(flight),
-            "-n",
-            "--cores",
-            "2",
-        ],
-        cwd=repo,
-        capture_output=True,
-        text=True,
-    )
+    proc = subprocess.run(snakemake_cmd(flight, 2, ["-n"], repo=repo), cwd=repo, capture_output=True, text=True)
     assert proc.returncode == 0, proc.stderr[-3000:]
     jobs, rule = [], None
     for line in proc.stdout.splitlines():
@@ -178,22 +146,7 @@ def processed_copy(tiny_flight, tmp_path_factory):
     d["output_dir"] = str(tiny_flight.parent.parent / "rerun-out")
     flight.write_text(yaml.safe_dump(d, sort_keys=False))
     proc = subprocess.run(
-        [
-            str(Path(sys.executable).with_name("snakemake")),
-            "--snakefile",
-            str(repo / "Snakefile"),
-            "--directory",
-            str(repo),
-            "--configfile",
-            str(flight),
-            "--cores",
-            "2",
-            "--quiet",
-            "all",
-        ],
-        cwd=repo,
-        capture_output=True,
-        text=True,
+        snakemake_cmd(flight, 2, ["--quiet", "all"], repo=repo), cwd=repo, capture_output=True, text=True
     )
     assert proc.returncode == 0, proc.stderr[-4000:]
     assert _dry_jobs(repo, flight) == []
@@ -261,17 +214,7 @@ def test_a_job_parsing_the_snakefile_does_not_open_the_recording(processed_copy)
     db = next((flight.parent / d["bags"][0]).glob("*.db3"))
     keep = db.read_bytes()
     target = str(out / "work" / "hashes" / "inputs.json")
-    cmd = [
-        str(Path(sys.executable).with_name("snakemake")),
-        "--snakefile",
-        str(repo / "Snakefile"),
-        "--directory",
-        str(repo),
-        "-n",
-        target,
-        "--configfile",
-        str(flight),
-    ]
+    cmd = snakemake_cmd(flight, 1, ["-n", target], repo=repo)
     try:
         db.write_bytes(b"\0" * 4096)
         main = subprocess.run(cmd, cwd=repo, capture_output=True, text=True)

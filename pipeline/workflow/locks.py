@@ -1,11 +1,18 @@
 """Snakemake's directory lock after a killed run (issue 13).
 
-Snakemake locks the files of a run in ``<working dir>/.snakemake/locks/`` and removes the lock
-when it ends; a run that is killed (kill -9, a lost node, a closed terminal) leaves it, and every
-later run that touches those files stops with "Directory cannot be locked" until
-``snakemake --unlock``. The lock files record no process, so a lock is known to be stale when no
-Snakemake process is running in that working directory at all: then no live run holds any of
-its locks. :func:`stale_locks` says so; ``insar-baseline run`` then unlocks before it starts.
+Snakemake locks the files of a run in ``<working dir>/.snakemake/locks/`` (``N.input.lock``,
+``N.output.lock``: one file name a line) and removes the lock when it ends; a run that is killed
+(kill -9, a lost node, a closed terminal) leaves it, and every later run that touches those
+files stops with "Directory cannot be locked" until ``snakemake --unlock``.
+
+The lock files record no process. What tells a dead run's lock from a live one's is the run lock
+of the output_dir (:func:`pipeline.workflow.plan.lock_output_dir`): every run holds an ``flock``
+on ``<output_dir>/.insar-baseline.lock`` for its whole life, and the kernel releases it when the
+process dies. So when that flock is free, no live run works in that output_dir, and every
+Snakemake lock file naming a file inside it belongs to a run that is gone: :func:`stale_locks`
+lists exactly those, and ``insar-baseline run`` removes them (and only them) before it starts.
+The locks of a live run of another flight from the same checkout are left alone; ``snakemake
+--unlock`` would remove every lock in the directory, theirs too.
 """
 
 from __future__ import annotations
@@ -20,43 +27,25 @@ def lock_files(workdir) -> list[Path]:
     return sorted(p for p in d.glob("*.lock") if p.is_file()) if d.is_dir() else []
 
 
-def _snakemake_workdir(argv: list[str], cwd: str) -> str | None:
-    """The working directory of a Snakemake command line, or None if it is not Snakemake."""
-    if not argv:
-        return None
-    names = [os.path.basename(a) for a in argv[:3]]
-    if not ("snakemake" in names or (len(argv) > 2 and argv[1] == "-m" and argv[2] == "snakemake")):
-        return None
-    d = None
-    for i, a in enumerate(argv):
-        if a in ("--directory", "-d") and i + 1 < len(argv):
-            d = argv[i + 1]
-        elif a.startswith("--directory="):
-            d = a.split("=", 1)[1]
-    return os.path.realpath(os.path.join(cwd, d) if d else cwd)
+def _inside(path: str, root: str) -> bool:
+    return path == root or path.startswith(root + os.sep)
 
 
-def live_snakemake(workdir) -> list[tuple[int, str]]:
-    """Snakemake processes running in ``workdir`` on this machine: (pid, command line)."""
-    want = os.path.realpath(workdir)
+def stale_locks(workdir, output_dir) -> list[Path]:
+    """The lock files in ``workdir`` that name a file inside ``output_dir``.
+
+    Stale only if no live run holds the output_dir's run lock: the caller checks that first
+    (:func:`pipeline.workflow.plan.output_dir_busy` is None)."""
+    root = os.path.realpath(output_dir)
     out = []
-    for p in Path("/proc").iterdir():
-        if not p.name.isdigit() or int(p.name) == os.getpid():
-            continue
+    for lock in lock_files(workdir):
         try:
-            argv = (p / "cmdline").read_bytes().split(b"\0")
-            argv = [a.decode(errors="replace") for a in argv if a]
-            cwd = os.readlink(p / "cwd")
-        except OSError:  # gone, or not ours to read
+            names = lock.read_text(encoding="utf-8", errors="replace").splitlines()
+        except OSError:  # removed meanwhile by the run that wrote it
             continue
-        if _snakemake_workdir(argv, cwd) == want:
-            out.append((int(p.name), " ".join(argv)))
+        for name in names:
+            name = name.strip()
+            if name and _inside(os.path.realpath(os.path.join(workdir, name)), root):
+                out.append(lock)
+                break
     return out
-
-
-def stale_locks(workdir) -> list[Path]:
-    """Lock files in ``workdir`` that no live run can hold (none while Snakemake runs there)."""
-    locks = lock_files(workdir)
-    if not locks or live_snakemake(workdir):
-        return []
-    return locks
