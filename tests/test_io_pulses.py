@@ -91,16 +91,12 @@ def test_missing_file(tmp_path):
         read_pulses(tmp_path / "none.csv")
 
 
-def test_large_file_fast(tmp_path):
-    import time
-
+def test_large_file_round_trip(tmp_path):  # its speed: not a timed test (make bench)
     n = 1_000_000
     t = 300000.0 + np.arange(n) * 2e-4
     p = tmp_path / "big.csv"
     write_pulses(p, t)
-    t0 = time.perf_counter()
     t2, i2 = read_pulses(p)
-    assert time.perf_counter() - t0 < 10.0
     np.testing.assert_array_equal(t2, t)
     assert i2[-1] == n - 1
 

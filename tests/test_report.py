@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import shutil
-import time
 
 import h5py
 import numpy as np
@@ -48,9 +47,7 @@ def report_copy(small_flight, tmp_path_factory):
 
 def test_report_with_truth(small_flight, report_copy):
     sim, _ = small_flight
-    t0 = time.perf_counter()
-    index = _write(report_copy, truth=sim / "truth.h5")
-    assert time.perf_counter() - t0 < 10.0
+    index = _write(report_copy, truth=sim / "truth.h5")  # its speed: make bench (write_report's seconds)
     assert index == report_copy / "report" / "index.html"
     html = _check_figures(index, FIGURES + TRUTH_FIGURES)
     assert "Accuracy against the truth" in html
