@@ -537,87 +537,234 @@ class Knots:
         return int(self.t_s.size)
 
 
-def rts_smooth(ev: Events, model: MotionModel, knot_mask):
-    """Kalman filter + RTS smoother of all channels over the events.
+#: time chunks of :func:`rts_smooth`: about sqrt(events / CHUNK_EVENTS_PER_ROOT) of them, none
+#: shorter than CHUNK_MIN_EVENTS (a step's numpy call overhead against the work of its batched
+#: arrays, measured: docs/performance.md)
+CHUNK_MIN_EVENTS = 64
+CHUNK_EVENTS_PER_ROOT = 4.0
+
+
+def chunk_starts(knot_mask, n_chunks: int) -> np.ndarray:
+    """Starts (B,) of about ``n_chunks`` near-equal chunks of the event line for :func:`rts_smooth`.
+
+    A chunk starts right after a knot (or before the first knot, or after the last), so that it
+    ends at a knot: the backward pass's running cross covariance with the next knot then starts
+    every chunk as the chunk's last smoothed covariance, which the chunk combination gives."""
+    knot_mask = np.asarray(knot_mask, bool)
+    E = knot_mask.size
+    kn = np.flatnonzero(knot_mask)
+    allowed = np.ones(E, bool)
+    if kn.size:
+        allowed[kn[0] + 1 : kn[-1] + 1] = False
+        allowed[kn[:-1] + 1] = True
+    cand = np.flatnonzero(allowed)
+    targets = np.floor(np.arange(max(int(n_chunks), 1)) * E / max(int(n_chunks), 1)).astype(np.int64)
+    return np.unique(cand[np.clip(np.searchsorted(cand, targets), 0, cand.size - 1)])
+
+
+def _filter_elements(d, o, Q, z, r, gain, P_shape):
+    """Each chunk's element of the associative filtering operator (Sarkka & Garcia-Fernandez,
+    "Temporal parallelization of Bayesian smoothers", IEEE TAC 66, 2021) from the chunk's events
+    in order: the Kalman filter of the chunk's
+    states *given* the state ``x0`` before it, ``x | x0 ~ N(A x0 + b, C)``, and the
+    likelihood of its measurements as a function of ``x0``, ``exp(-x0^T J x0 / 2 + eta^T x0)``.
+
+    Per event: predict ``A <- F A``, ``b <- F b``, ``C <- F C F^T + Q``; update with the
+    innovation ``e = z - h b`` of variance ``S = h C h^T + r`` and the gain ``k = C h^T / S``:
+    ``A <- A - k (h A)``, ``b <- b + k e``, ``C <- C - k h C``, ``J <- J + (h A)^T (h A) / S``,
+    ``eta <- eta + (h A)^T e / S`` (with ``h A`` before the update). Arrays batch last
+    (:func:`_predict`'s band form); ``d, o`` (L, K1, 2, B), ``Q`` (L, K1, 2, 2, B), ``z, r,
+    gain`` (L, B). Returns A, b, C, J, eta ((K1, 2, K1, 2, B) or (K1, 2, B))."""
+    K1, B = P_shape[0], P_shape[-1]
+    A = np.zeros(P_shape)
+    _block_diagonal(A)[...] = np.eye(2)[None, :, :, None]
+    b = np.zeros((K1, 2, B))
+    C = np.zeros(P_shape)
+    C_diag = _block_diagonal(C)
+    J = np.zeros(P_shape)
+    eta = np.zeros((K1, 2, B))
+    for s in range(d.shape[0]):
+        ds, os_ = d[s][:, :, None, None], o[s][:, :, None, None]
+        A = ds * A + os_ * A[:, ::-1]
+        b = _predict(b, C, d[s], o[s], Q[s], C_diag)
+        PH = C[:, :, :, 0].sum(2)
+        S = PH[:, 0].sum(0) + r[s]
+        g = gain[s] / S
+        v = A[:, 0].sum(0)  # h A, (K1, 2, B)
+        e = z[s] - b[:, 0].sum(0)
+        k = PH * g
+        A -= k[:, :, None, None] * v[None, None]
+        b = b + k * e
+        C -= k[:, :, None, None] * PH[None, None]
+        J += (g * v)[:, :, None, None] * v[None, None]
+        eta += v * (g * e)
+    return A, b, C, J, eta
+
+
+def rts_smooth(ev: Events, model: MotionModel, knot_mask, n_chunks: int | None = None):
+    """Kalman filter + Rauch-Tung-Striebel smoother of all channels over the events, in time
+    chunks batched together.
 
     Returns Knots at the events of ``knot_mask`` and the smoothed residuals (E, C) with their
-    variances (for the outlier gates)."""
-    C = 6
+    variances (for the outlier gates). The same estimator as the sequential filter and smoother,
+    to rounding (``tests/test_smoother.py`` holds it against a textbook sequential
+    implementation), organised so that numpy's per-call overhead on the small per-event arrays
+    is paid once per chunk step instead of once per event (the associative filtering and
+    smoothing elements of Sarkka & Garcia-Fernandez 2021, :func:`_filter_elements`, with
+    sequential chunks as the leaves of the scan):
+
+    1. the event line is cut into about ``n_chunks`` chunks (:func:`chunk_starts`, each padded
+       to one length with identity events); every chunk's filtering element
+       (:func:`_filter_elements`) is computed at once, batched over the chunks;
+    2. the elements are combined in order (one small step per chunk): with the filtered
+       ``N(m, P)`` before a chunk, the one after it is ``N(A (I + P J)^-1 (m + P eta) + b,
+       A (I + P J)^-1 P A^T + C)``;
+    3. the Kalman filter is run in every chunk from that state, batched over the chunks; per
+       event it keeps the smoother gain into it ``G = P_f F^T P_p^-1`` (of the previous event),
+       ``g = x_f - G x_p`` and ``L = P_f - G F P_f``, so that the RTS step is the affine map
+       ``x_s <- G x_s + g``, ``P_s <- G P_s G^T + L``;
+    4. the backward pass on the same two levels: each chunk's composed map (``E = G_a ... G_b``
+       and the accumulated ``g``, ``L``: their smoothing elements) batched, combined from the last chunk (the
+       smoothed state at every chunk's end), then every chunk from its end, keeping the knots
+       and, with the running ``Cov(x_k, x_m) = G_k+1 ... G_m P_s,m`` back to the previous knot,
+       each knot's cross covariance with the next.
+
+    ``n_chunks``: default about sqrt(E / :data:`CHUNK_EVENTS_PER_ROOT`), one chunk below
+    2 :data:`CHUNK_MIN_EVENTS` events.
+    """
+    C = ev.z.shape[1]
     K = len(model.freqs_hz)
-    n = 2 * (K + 1)
-    hi = np.flatnonzero(h_vector(K))
+    K1, n = K + 1, 2 * (K + 1)
     E = len(ev.t_s)
-    xf = np.empty((E, n, C))
-    Pf = np.empty((E, n, n, C))
-    xp = np.empty((E, n, C))
-    Pp = np.empty((E, n, n, C))
-    Fs = np.empty((E, K + 1, 2, 2, C))
-    x = np.zeros((K + 1, 2, C))
-    P = stationary_cov(model.ou_var, model.var)
-    P_diag = _block_diagonal(P)
-    meas = np.isfinite(ev.z)
-    gain = meas.astype(float)
-    z0 = np.where(meas, ev.z, 0.0)
-    any_meas = meas.any(axis=1)
-    dts = np.diff(ev.t_s, prepend=ev.t_s[0] if E else 0.0)
-    for a in range(0, E, _BLOCK):
-        F, Q = transition_blocks(
-            dts[a : a + _BLOCK], model.ou_var, model.ou_tau_s, model.freqs_hz, model.zeta, model.var
-        )
-        Fs[a : a + F.shape[0]] = F
-        d, o, Q = band(F, Q)
-        for e in range(F.shape[0]):
-            i = a + e
-            x = _predict(x, P, d[e], o[e], Q[e], P_diag)
-            xp[i], Pp[i] = x.reshape(n, C), P.reshape(n, n, C)
-            if any_meas[i]:
-                x, _, _ = _update(x, P, z0[i], ev.r[i], gain[i])
-                P[...] = 0.5 * (P + P.transpose(2, 3, 0, 1, 4))
-            xf[i], Pf[i] = x.reshape(n, C), P.reshape(n, n, C)
-    pa = np.arange(n)
-    pa[0::2] += 1
-    pa[1::2] -= 1
-    # backward pass (channels first for the solves); knots keep mean, cov and the cross
-    # covariance with the next knot: Cov(x_k, x_j) = G_k ... G_{j-1} P_j for k < j (RTS)
-    xf, Pf = np.moveaxis(xf, -1, 1), np.moveaxis(Pf, -1, 1)
-    xp, Pp = np.moveaxis(xp, -1, 1), np.moveaxis(Pp, -1, 1)
     kn = np.flatnonzero(knot_mask)
     Kn = kn.size
+    k_cross = np.zeros((Kn, C, n, n))
+    if E == 0:
+        empty = np.full((0, C), np.nan)
+        return Knots(ev.t_s[kn], np.empty((0, C, n)), np.empty((0, C, n, n)), k_cross, ev.is_frame[kn]), empty, empty
+    if n_chunks is None:
+        n_chunks = int(np.clip(np.rint(np.sqrt(E / CHUNK_EVENTS_PER_ROOT)), 1, max(E // CHUNK_MIN_EVENTS, 1)))
+    starts = chunk_starts(knot_mask, n_chunks)
+    Bc = starts.size
+    B = Bc * C
+    lens = np.diff(np.append(starts, E))
+    L = int(lens.max())
+    step = np.arange(L)[:, None]
+    grid = np.where(step < lens[None, :], starts[None, :] + step, E)  # (L, Bc); E: an identity event
+    pad = grid == E
+    # transitions of every event (index E: the identity), batch last, on the (L, ..., Bc * C) grid
+    dts = np.diff(ev.t_s, prepend=ev.t_s[0])
+    F, Q = transition_blocks(dts, model.ou_var, model.ou_tau_s, model.freqs_hz, model.zeta, model.var)
+    d, o, Q = band(F, Q)
+    d = np.concatenate([d, np.ones((1,) + d.shape[1:])])
+    o = np.concatenate([o, np.zeros((1,) + o.shape[1:])])
+    Q = np.concatenate([Q, np.zeros((1,) + Q.shape[1:])])
+
+    def on_grid(a):  # (E + 1, ..., C) -> (L, ..., Bc * C)
+        g = np.moveaxis(a[grid], 1, -2)
+        return np.ascontiguousarray(g).reshape(g.shape[:-2] + (B,))
+
+    d, o, Q = on_grid(d), on_grid(o), on_grid(Q)
+    meas = np.isfinite(ev.z)
+    z = on_grid(np.concatenate([np.where(meas, ev.z, 0.0), np.zeros((1, C))]))
+    gain = on_grid(np.concatenate([meas.astype(float), np.zeros((1, C))]))
+    r = on_grid(np.repeat(np.append(ev.r, 1.0)[:, None], C, 1))
+    eye = np.eye(n)
+    # 1-2: the filtered state before each chunk (chunk 0: the prior)
+    x_in = np.zeros((Bc, C, n))
+    P_in = np.empty((Bc, C, n, n))
+    P_in[0] = np.moveaxis(stationary_cov(model.ou_var, model.var).reshape(n, n, C), -1, 0)
+    if Bc > 1:
+        A, b, Cc, J, eta = (
+            np.moveaxis(a.reshape((n,) * ((a.ndim - 1) // 2) + (Bc, C)), (-2, -1), (0, 1))
+            for a in _filter_elements(d, o, Q, z, r, gain, (K1, 2, K1, 2, B))
+        )
+        for c in range(1, Bc):
+            m, P = x_in[c - 1], P_in[c - 1]
+            rhs = np.concatenate([(m + (P @ eta[c - 1][..., None])[..., 0])[..., None], P], -1)
+            X = np.linalg.solve(eye + P @ J[c - 1], rhs)  # (I + P J)^-1 (m + P eta), (I + P J)^-1 P
+            x_in[c] = (A[c - 1] @ X[..., :1])[..., 0] + b[c - 1]
+            Pn = A[c - 1] @ X[..., 1:] @ np.swapaxes(A[c - 1], 1, 2) + Cc[c - 1]
+            P_in[c] = 0.5 * (Pn + np.swapaxes(Pn, 1, 2))
+    # 3: the filter in every chunk (batch last: the band form of F); the RTS maps (batch first)
+    x = np.ascontiguousarray(np.moveaxis(x_in, (0, 1), (-2, -1))).reshape(K1, 2, B)
+    P = np.ascontiguousarray(np.moveaxis(P_in, (0, 1), (-2, -1))).reshape(K1, 2, K1, 2, B)
+    G = np.empty((L, B, n, n))
+    Lm = np.empty((L, B, n, n))
+    g = np.empty((L, B, n))
+    for s in range(L):
+        FP = d[s][:, :, None, None] * P + o[s][:, :, None, None] * P[:, ::-1]  # F P_f (previous event)
+        Pp = FP * d[s][None, None] + FP[:, :, :, ::-1] * o[s][None, None]
+        _block_diagonal(Pp)[...] += Q[s]
+        xp = d[s] * x + o[s] * x[:, ::-1]
+        FP_b = np.moveaxis(FP.reshape(n, n, B), -1, 0)
+        Gt = np.linalg.solve(np.moveaxis(Pp.reshape(n, n, B), -1, 0), FP_b)  # G^T = P_p^-1 F P_f
+        G[s] = np.swapaxes(Gt, 1, 2)
+        Lm[s] = np.moveaxis(P.reshape(n, n, B), -1, 0) - G[s] @ FP_b
+        g[s] = np.moveaxis(x.reshape(n, B), -1, 0) - (G[s] @ np.moveaxis(xp.reshape(n, B), -1, 0)[..., None])[..., 0]
+        # the update with the event's measurement (:func:`_update`)
+        PH = Pp[:, :, :, 0].sum(2)
+        S = PH[:, 0].sum(0) + r[s]
+        k = PH * (gain[s] / S)
+        x = xp + k * (z[s] - xp[:, 0].sum(0))
+        Pp -= k[:, :, None, None] * PH[None, None]
+        P = 0.5 * (Pp + Pp.transpose(2, 3, 0, 1, 4))
+    padB = np.repeat(pad, C, axis=1)
+    G[padB], Lm[padB], g[padB] = eye, 0.0, 0.0
+    Lm = 0.5 * (Lm + np.swapaxes(Lm, -1, -2))
+    # 4: the smoothed state at every chunk's end (the last: the filtered one), then every chunk
+    x_end = np.empty((Bc, C, n))
+    P_end = np.empty((Bc, C, n, n))
+    x_end[-1] = np.moveaxis(x.reshape(n, Bc, C)[:, -1], 0, -1)
+    P_end[-1] = np.moveaxis(P.reshape(n, n, Bc, C)[:, :, -1], -1, 0)
+    if Bc > 1:
+        Em = np.broadcast_to(eye, (B, n, n)).copy()
+        La = np.zeros((B, n, n))
+        ga = np.zeros((B, n))
+        for s in range(L - 1, -1, -1):
+            Em = G[s] @ Em
+            La = G[s] @ La @ np.swapaxes(G[s], 1, 2) + Lm[s]
+            ga = (G[s] @ ga[..., None])[..., 0] + g[s]
+        Em, La, ga = (a_.reshape((Bc, C) + a_.shape[1:]) for a_ in (Em, La, ga))
+        for c in range(Bc - 2, -1, -1):
+            x_end[c] = (Em[c + 1] @ x_end[c + 1][..., None])[..., 0] + ga[c + 1]
+            Pn = Em[c + 1] @ P_end[c + 1] @ np.swapaxes(Em[c + 1], 1, 2) + La[c + 1]
+            P_end[c] = 0.5 * (Pn + np.swapaxes(Pn, 1, 2))
+    knot_e = np.append(np.asarray(knot_mask, bool), False)
+    kpos_e = np.append(np.cumsum(knot_mask) - 1, -1)
+    is_knot, kpos = knot_e[grid], kpos_e[grid]
+    prev = np.where(pad | (grid == 0), E, grid - 1)
+    prev_knot, prev_kpos = knot_e[prev], kpos_e[prev]
     k_mean = np.empty((Kn, C, n))
     k_cov = np.empty((Kn, C, n, n))
-    k_cross = np.zeros((Kn, C, n, n))
-    res = np.full((E, C), np.nan)
-    res_var = np.full((E, C), np.nan)
-    if E == 0:
-        return Knots(ev.t_s[kn], k_mean, k_cov, k_cross, ev.is_frame[kn]), res, res_var
-    xs, Ps = xf[E - 1], Pf[E - 1]
-    eye = np.broadcast_to(np.eye(n), (C, n, n))
-    prod = eye.copy()
-    kpos = Kn - 1
-    next_Ps = None
-    for i in range(E - 1, -1, -1):
-        if i < E - 1:
-            Fb = Fs[i + 1]  # (K1, 2, 2, C)
-            d = np.stack([Fb[:, 0, 0], Fb[:, 1, 1]], 1).reshape(n, C).T  # (C, n): F[i, i]
-            o = np.stack([Fb[:, 0, 1], Fb[:, 1, 0]], 1).reshape(n, C).T  # F[i, partner(i)]
-            FPf = d[:, :, None] * Pf[i] + o[:, :, None] * Pf[i][:, pa]  # F Pf
-            Gt = np.linalg.solve(Pp[i + 1], FPf)  # G^T = Pp^-1 F Pf
-            G = np.swapaxes(Gt, 1, 2)
-            xs = xf[i] + np.einsum("bij,bj->bi", G, xs - xp[i + 1])
-            Ps = Pf[i] + G @ (Ps - Pp[i + 1]) @ Gt
-            Ps = 0.5 * (Ps + np.swapaxes(Ps, 1, 2))
-            prod = G @ prod
-        ze = ev.z[i]
-        res[i] = ze - xs[:, hi].sum(-1)
-        res_var[i] = ev.r[i] - Ps[:, hi][:, :, hi].sum((-1, -2))
-        if kpos >= 0 and kn[kpos] == i:
-            k_mean[kpos], k_cov[kpos] = xs, Ps
-            if next_Ps is not None:
-                k_cross[kpos] = prod @ next_Ps
-            next_Ps = Ps
-            prod = eye.copy()
-            kpos -= 1
-    return Knots(ev.t_s[kn], k_mean, k_cov, k_cross, ev.is_frame[kn]), res, res_var
+    hxs = np.empty((L, Bc, C))
+    hPsh = np.empty((L, Bc, C))
+    xs = x_end.reshape(B, n)
+    Ps = P_end.reshape(B, n, n)
+    Cr = Ps.copy()  # Cov(x_k, x_m | all), m the next knot (a chunk ends at a knot, or no knot follows)
+    for s in range(L - 1, -1, -1):
+        hxs[s] = xs[:, 0::2].sum(-1).reshape(Bc, C)
+        hPsh[s] = Ps[:, 0::2, 0::2].sum((-1, -2)).reshape(Bc, C)
+        ks = np.flatnonzero(is_knot[s])
+        if ks.size:
+            k_mean[kpos[s, ks]] = xs.reshape(Bc, C, n)[ks]
+            k_cov[kpos[s, ks]] = Ps.reshape(Bc, C, n, n)[ks]
+        xs = (G[s] @ xs[..., None])[..., 0] + g[s]
+        Ps = G[s] @ Ps @ np.swapaxes(G[s], 1, 2) + Lm[s]
+        Ps = 0.5 * (Ps + np.swapaxes(Ps, 1, 2))
+        Cr = G[s] @ Cr
+        ks = np.flatnonzero(prev_knot[s])
+        if ks.size:
+            Cv, Pv = Cr.reshape(Bc, C, n, n), Ps.reshape(Bc, C, n, n)
+            k_cross[prev_kpos[s, ks]] = Cv[ks]
+            Cv[ks] = Pv[ks]
+    # the per-event residuals for the gates
+    real = ~pad
+    hxs_e = np.empty((E, C))
+    hPsh_e = np.empty((E, C))
+    hxs_e[grid[real]] = hxs[real]
+    hPsh_e[grid[real]] = hPsh[real]
+    return Knots(ev.t_s[kn], k_mean, k_cov, k_cross, ev.is_frame[kn]), ev.z - hxs_e, ev.r[:, None] - hPsh_e
 
 
 # --------------------------------------------------------------------------- fitting

@@ -16,6 +16,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from scipy.linalg import expm
+from scipy.spatial.transform import Rotation
 
 from pipeline import smoother as sm
 from pipeline.flags import Flag
@@ -194,3 +195,111 @@ def test_windows_bound_the_memory_and_keep_the_sigmas_honest(monkeypatch, occlud
     m2, v2, _ = sm.channel_positions(many.knots, one.model, t)
     assert np.all(v2 >= 0.99 * v1)
     assert np.max(np.abs(m1 - m2) / np.sqrt(v2)) < 3.0
+
+
+def _textbook_smoother(ev, model, knot):
+    """The sequential Kalman filter and Rauch-Tung-Striebel smoother with dense matrices, per
+    channel, as in the textbooks (the oracle of :func:`pipeline.smoother.rts_smooth`)."""
+    C = ev.z.shape[1]
+    K = len(model.freqs_hz)
+    n = 2 * (K + 1)
+    h = sm.h_vector(K)
+    E = len(ev.t_s)
+    dts = np.diff(ev.t_s, prepend=ev.t_s[0])
+    Phi, Q = sm.transition(dts, model.ou_var, model.ou_tau_s, model.freqs_hz, model.zeta, model.var)
+    kn = np.flatnonzero(knot)
+    out_m, out_c, out_x = np.zeros((kn.size, C, n)), np.zeros((kn.size, C, n, n)), np.zeros((kn.size, C, n, n))
+    res, rv = np.full((E, C), np.nan), np.full((E, C), np.nan)
+    for c in range(C):
+        x = np.zeros(n)
+        P = np.diag(np.r_[model.ou_var[c], 1.0, np.repeat(model.var[c], 2)])
+        xf, Pf, xp, Pp = [], [], [], []
+        for i in range(E):
+            x, P = Phi[i, c] @ x, Phi[i, c] @ P @ Phi[i, c].T + Q[i, c]
+            xp.append(x)
+            Pp.append(P)
+            if np.isfinite(ev.z[i, c]):
+                k = P @ h / (h @ P @ h + ev.r[i])
+                x, P = x + k * (ev.z[i, c] - h @ x), P - np.outer(k, h @ P)
+            xf.append(x)
+            Pf.append(P)
+        xs, Ps = [None] * E, [None] * E
+        Gs = [None] * E
+        xs[-1], Ps[-1] = xf[-1], Pf[-1]
+        for i in range(E - 2, -1, -1):
+            Gs[i] = Pf[i] @ Phi[i + 1, c].T @ np.linalg.inv(Pp[i + 1])
+            xs[i] = xf[i] + Gs[i] @ (xs[i + 1] - xp[i + 1])
+            Ps[i] = Pf[i] + Gs[i] @ (Ps[i + 1] - Pp[i + 1]) @ Gs[i].T
+        for j, (a, b) in enumerate(zip(kn, np.r_[kn[1:], -1])):
+            out_m[j, c], out_c[j, c] = xs[a], Ps[a]
+            if b >= 0:
+                prod = np.eye(n)
+                for i in range(a, b):
+                    prod = prod @ Gs[i]
+                out_x[j, c] = prod @ Ps[b]
+        res[:, c] = ev.z[:, c] - np.array([h @ v for v in xs])
+        rv[:, c] = ev.r - np.array([h @ M @ h for M in Ps])
+    return out_m, out_c, out_x, res, rv
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_the_chunked_smoother_is_the_sequential_one(seed):
+    """rts_smooth (time chunks batched, Sarkka & Garcia-Fernandez's elements between them) gives
+    the textbook sequential filter + RTS smoother's knots and residuals, for any number of chunks,
+    on random models and time lines (frames, laser readings, unused events, gaps, two events at
+    the same time)."""
+    rng = np.random.default_rng(seed)
+    K, C = 2, 6
+    model = sm.MotionModel(
+        Rotation.identity(),
+        np.zeros(3),
+        np.eye(6),
+        np.eye(6),
+        1.0,
+        np.sort(rng.uniform(1.0, 12.0, K)),
+        10.0 ** rng.uniform(-7, -1.5, (C, K)),
+        10.0 ** rng.uniform(-1, 3, (C, K)),
+        10.0 ** rng.uniform(-1, 3, C),
+        10.0 ** rng.uniform(-1, 3, C),
+    )
+    tf = np.cumsum(rng.uniform(0.008, 0.012, 160))
+    tf = np.delete(tf, np.arange(60, 75))  # a gap of the frames
+    tl = np.sort(rng.uniform(tf[0], tf[-1], 90))
+    tl[3] = tf[10]  # a reading at a frame's time
+    data = sm.SideData(
+        tf,
+        rng.standard_normal((tf.size, C)) * 3,
+        rng.uniform(0.8, 1.2, tf.size),
+        tl,
+        rng.standard_normal(tl.size),
+        np.full(tl.size, 0.5),
+    )
+    ev = sm.make_events(data)
+    ev.z[rng.random(len(ev.t_s)) < 0.05] = np.nan  # unused measurements
+    knot = ev.is_frame | (rng.random(len(ev.t_s)) < 0.2)
+    m0, c0, x0, r0, v0 = _textbook_smoother(ev, model, knot)
+    s = np.sqrt(np.einsum("kcii->kci", c0))
+    ss = s[..., :, None] * s[..., None, :]
+    ss_next = s[..., :, None] * np.roll(s, -1, axis=0)[..., None, :]
+    for n_chunks in (None, 1, 3, 11, 40):
+        kn, res, rv = sm.rts_smooth(ev, model, knot, n_chunks=n_chunks)
+        np.testing.assert_allclose(kn.mean / s, m0 / s, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(kn.cov / ss, c0 / ss, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(kn.cross / ss_next, x0 / ss_next, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(res / np.sqrt(np.abs(v0)), r0 / np.sqrt(np.abs(v0)), rtol=0, atol=1e-9)
+        np.testing.assert_allclose(rv, v0, rtol=1e-9)
+        assert kn.cross[-1].max() == 0.0
+
+
+def test_chunks_start_where_the_running_cross_covariance_can_restart():
+    rng = np.random.default_rng(4)
+    knot = rng.random(500) < 0.3
+    knot[:40] = knot[-30:] = False
+    kn = np.flatnonzero(knot)
+    for n in (1, 5, 17, 100):
+        st_ = sm.chunk_starts(knot, n)
+        assert st_[0] == 0 and np.all(np.diff(st_) > 0) and st_[-1] < knot.size
+        ok = (st_ <= kn[0]) | (st_ > kn[-1]) | knot[np.maximum(st_ - 1, 0)]
+        assert ok.all()
+        assert abs(st_.size - n) <= max(1, n // 5)
+
