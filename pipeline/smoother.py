@@ -1071,19 +1071,97 @@ def smooth(data: SideData, model: MotionModel, dt_frame_s: float, info=None) -> 
 
 # --------------------------------------------------------------------------- between knots
 
-#: queries evaluated at once between knots (the (Q, 6, n, n) temporaries stay a few MB)
-QUERY_BLOCK = 1024
+#: queries evaluated at once between knots (the (Q, 6, 2n) temporaries stay a few MB)
+QUERY_BLOCK = 4096
+#: queries of one knot interval evaluated in one small product (a long gap is split)
+GROUP_QUERIES = 32
+
+
+def _exp_difference(e_d, e_t, x):
+    """``exp(x)`` for ``x = -a (d - tau)`` as ``e_d / e_t`` (``e^(-a d)``, ``e^(-a tau)``), or
+    directly where ``e_t`` may have underflowed (a damped mode across a long gap of knots)."""
+    if np.min(e_t) > 1e-250:
+        return e_d / e_t
+    return np.exp(x)
+
+
+def conditional_rows(tau_s, d_s, model: MotionModel, interval=None):
+    """The position rows of the conditional between two knots, per query and channel.
+
+    For knots a, b (``tau = t - t_a``, ``d = t_b - t_a``) the model's conditional (Barfoot et
+    al. 2014) is ``x(t) = A x_a + P x_b + w``, ``P = Q(tau) Phi(d - tau)^T Q(d)^-1``,
+    ``A = Phi(tau) - P Phi(d)``, ``Cov w = Q(tau) - P Phi(d - tau) Q(tau)``, all block diagonal
+    (the OU block and one 2 x 2 block per mode). The position ``h x`` needs only the first row
+    of every block of ``A`` and ``P`` and the first diagonal entry of every block of ``Cov w``:
+    written out here block by block from the closed forms of :func:`transition_blocks`, with
+    ``u = Q(tau)[0, :] Phi(d - tau)^T`` serving both ``P`` and ``Cov w`` (``Q(tau)`` is
+    symmetric), the terms of ``d`` once per interval and ``Phi(d - tau)`` from those of ``d``
+    and ``tau`` (``e^(-a (d - tau)) = e^(-a d) / e^(-a tau)`` and the angle difference).
+
+    tau_s : (M,) s; d_s : (M,) s, or (U,) with ``interval`` (M,) the interval of each query.
+    Returns hA, hP (M, 6, n) and the position's own variance ``h Cov(w) h^T`` (M, 6).
+    """
+    tau = np.asarray(tau_s, float)[:, None]
+    d = np.asarray(d_s, float)[:, None]
+    at = slice(None) if interval is None else np.asarray(interval)
+    ou_var, ou_tau, freqs, zeta, var = model.params()
+    M, C, K = tau.shape[0], ou_var.size, len(freqs)
+    hA = np.zeros((M, C, K + 1, 2))
+    hP = np.zeros((M, C, K + 1, 2))
+    # the OU block (its second state, the constant, is neither moved nor driven)
+    e_t = np.exp(-tau / ou_tau)
+    e_d = np.exp(-d / ou_tau)[at]
+    q_t = ou_var * -np.expm1(-2.0 * tau / ou_tau)
+    u0 = q_t * _exp_difference(e_d, e_t, -(d[at] - tau) / ou_tau)
+    p0 = u0 / (ou_var * -np.expm1(-2.0 * d / ou_tau))[at]
+    hP[:, :, 0, 0] = p0
+    hA[:, :, 0, 0] = e_t - p0 * e_d
+    q_w = q_t - p0 * u0
+    for k, f in enumerate(freqs):
+        w = 2 * np.pi * f
+        z = zeta[:, k]
+        a = z * w
+        wd = w * np.sqrt(1.0 - z * z)
+        r, m, v = a / wd, w / wd, var[:, k]
+        # the interval: Phi(d) and Q(d)^-1
+        e, c, s = np.exp(-a * d), np.cos(wd * d), np.sin(wd * d)
+        e2 = e * e
+        om = -np.expm1(-2 * a * d)
+        q00 = v * (om - e2 * (2 * r * c * s + 2 * r * r * s * s))
+        q11 = v * (om - e2 * (-2 * r * c * s + 2 * r * r * s * s))
+        q01 = v * 2 * e2 * m * r * s * s
+        det = q00 * q11 - q01 * q01
+        i00, i01, i11 = (x_[at] for x_ in (q11 / det, -q01 / det, q00 / det))
+        e_d, c_d, s_d = e[at], c[at], s[at]
+        fd00, fd01, fd11 = e_d * (c_d + r * s_d), e_d * m * s_d, e_d * (c_d - r * s_d)
+        # the query: Phi(tau) and Q(tau), row 0
+        e, c, s = np.exp(-a * tau), np.cos(wd * tau), np.sin(wd * tau)
+        e2 = e * e
+        qt00 = v * (-np.expm1(-2 * a * tau) - e2 * (2 * r * c * s + 2 * r * r * s * s))
+        qt01 = v * 2 * e2 * m * r * s * s
+        # Phi(d - tau)
+        e_r, c_r, s_r = _exp_difference(e_d, e, -a * (d[at] - tau)), c_d * c + s_d * s, s_d * c - c_d * s
+        fr01 = e_r * m * s_r
+        u0 = qt00 * e_r * (c_r + r * s_r) + qt01 * fr01
+        u1 = -qt00 * fr01 + qt01 * e_r * (c_r - r * s_r)
+        p0 = u0 * i00 + u1 * i01
+        p1 = u0 * i01 + u1 * i11
+        hP[:, :, k + 1, 0], hP[:, :, k + 1, 1] = p0, p1
+        hA[:, :, k + 1, 0] = e * (c + r * s) - (p0 * fd00 - p1 * fd01)
+        hA[:, :, k + 1, 1] = e * m * s - (p0 * fd01 + p1 * fd11)
+        q_w = q_w + qt00 - (p0 * u0 + p1 * u1)
+    return hA.reshape(M, C, -1), hP.reshape(M, C, -1), q_w
 
 
 def channel_positions(knots: Knots, model: MotionModel, t_query):
     """Mean (M, 6) and variance (M, 6) of every channel's position at query times, and the
-    inside mask (M,): the model's conditional given the two bracketing knots (exact for a
-    linear Gauss-Markov model), with their smoothed joint distribution. Outside the knots'
-    span the values are NaN (never extrapolated).
-
-    For knots a, b (tau = t - t_a, d = t_b - t_a): P = Q(tau) Phi(d - tau)^T Q(d)^-1,
-    x(t) = (Phi(tau) - P Phi(d)) x_a + P x_b + w, Cov w = Q(tau) - P Phi(d - tau) Q(tau).
-    ``knots`` arrays may be h5py datasets: only the rows around the queries are read.
+    inside mask (M,): the model's conditional given the two bracketing knots
+    (:func:`conditional_rows`; exact for a linear Gauss-Markov model), with their smoothed joint
+    distribution: with ``v = (hA, hP)`` and ``Sigma`` the joint covariance of the two knots,
+    ``mean = v (x_a, x_b)``, ``var = h Cov(w) h^T + v Sigma v^T``. The queries of one interval
+    share its ``Sigma`` in one small matrix product (at most :data:`GROUP_QUERIES` rows). Outside
+    the knots' span the values are NaN (never extrapolated). ``knots`` arrays may be h5py
+    datasets: only the rows around the queries are read.
     """
     tq = np.asarray(t_query, float)
     tk = np.asarray(knots.t_s)
@@ -1093,77 +1171,80 @@ def channel_positions(knots: Knots, model: MotionModel, t_query):
     if tk.size == 0:
         return mean, var, np.zeros(M, bool)
     inside = (tq >= tk[0]) & (tq <= tk[-1])
-    K = len(model.freqs_hz)
-    h = h_vector(K)
-    par = (model.ou_var, model.ou_tau_s, model.freqs_hz, model.zeta, model.var)
+    h = h_vector(len(model.freqs_hz))
     idx = np.flatnonzero(inside)
     if tk.size == 1:
-        sel = idx
-        mean[sel] = np.asarray(knots.mean[0]) @ h
-        var[sel] = np.einsum("i,cij,j->c", h, np.asarray(knots.cov[0]), h)
+        mean[idx] = np.asarray(knots.mean[0]) @ h
+        var[idx] = np.einsum("i,cij,j->c", h, np.asarray(knots.cov[0]), h)
         return mean, var, inside
+    n = h.size
     for s in range(0, idx.size, QUERY_BLOCK):
         q = idx[s : s + QUERY_BLOCK]
         t = tq[q]
         j = np.clip(np.searchsorted(tk, t, side="right") - 1, 0, tk.size - 2)
         j0, j1 = int(j.min()), int(j.max()) + 2
-        jj = j - j0
         km = np.asarray(knots.mean[j0:j1])
         kc = np.asarray(knots.cov[j0:j1])
         kx = np.asarray(knots.cross[j0:j1])
-        tau = t - tk[j]
-        # the interval's terms once per knot interval, the query's per query; only row 0 of each
-        # block of P and A (h picks the first state of every block) and Qc[0, 0] are needed:
-        # P0 = (Q(tau)[0, :] Phi(d - tau)^T) Q(d)^-1, A0 = Phi(tau)[0, :] - P0 Phi(d),
-        # Qc00 = Q(tau)[0, 0] - P0 (Phi(d - tau) Q(tau)[:, 0])  (all 2 x 2 blocks, (Q, C, K1, 2))
         ju, inv = np.unique(j, return_inverse=True)
-        Pd, Qd = (x_[inv] for x_ in transition_blocks(tk[ju + 1] - tk[ju], *par, batch_first=True))
-        Pt, Qt = transition_blocks(tau, *par, batch_first=True)
-        Pr, _ = transition_blocks(tk[j + 1] - t, *par, batch_first=True)
-        Qd[..., 0, 1, 1] = 1.0  # the unobserved constant: no process noise, A = 1
-        det = Qd[..., 0, 0] * Qd[..., 1, 1] - Qd[..., 0, 1] * Qd[..., 1, 0]
-        q0 = Qt[..., 0, :]  # Q(tau)[0, :]
-        u = np.stack([(q0 * Pr[..., 0, :]).sum(-1), (q0 * Pr[..., 1, :]).sum(-1)], -1)  # q0 Pr^T
-        P0 = (
-            np.stack(
-                [
-                    u[..., 0] * Qd[..., 1, 1] - u[..., 1] * Qd[..., 1, 0],
-                    -u[..., 0] * Qd[..., 0, 1] + u[..., 1] * Qd[..., 0, 0],
-                ],
-                -1,
-            )
-            / det[..., None]
-        )
-        A0 = Pt[..., 0, :] - (P0[..., :, None] * Pd).sum(-2)
-        w_ = (Pr * Qt[..., None, :, 0]).sum(-1)  # Phi(d - tau) Q(tau)[:, 0]
-        Qc00 = Qt[..., 0, 0] - (P0 * w_).sum(-1)
-        nq = t.size
-        hA = A0.reshape(nq, 6, -1)
-        hB = P0.reshape(nq, 6, -1)
-        ma, mb = km[jj], km[jj + 1]
-        mean[q] = (hA * ma).sum(-1) + (hB * mb).sum(-1)
-        # h Cov h^T of x(t): the conditional's own part and the knots' joint covariance
-        v = Qc00.sum(-1)
-        a_, b_ = hA[..., None, :], hB[..., :, None]
-        v += (a_ @ kc[jj] @ hA[..., :, None])[..., 0, 0]
-        v += 2 * (a_ @ kx[jj] @ b_)[..., 0, 0]
-        v += (hB[..., None, :] @ kc[jj + 1] @ b_)[..., 0, 0]
-        var[q] = v
+        hA, hP, q_w = conditional_rows(t - tk[j], tk[ju + 1] - tk[ju], model, inv)
+        v = np.concatenate([hA, hP], -1)  # (Q, 6, 2n)
+        u = ju - j0
+        mean[q] = (v * np.concatenate([km[u], km[u + 1]], -1)[inv]).sum(-1)
+        # groups of the queries of one interval (a long one split), each one product with its Sigma
+        order = np.argsort(inv, kind="stable")
+        first = np.r_[0, np.flatnonzero(np.diff(inv[order])) + 1]
+        rank = np.arange(q.size) - np.repeat(first, np.diff(np.r_[first, q.size]))
+        grp = np.empty(q.size, np.int64)
+        row = np.empty(q.size, np.int64)
+        key = inv[order] * (q.size // GROUP_QUERIES + 1) + rank // GROUP_QUERIES
+        gk, g_of = np.unique(key, return_inverse=True)
+        grp[order], row[order] = g_of, rank % GROUP_QUERIES
+        gu = u[gk // (q.size // GROUP_QUERIES + 1)]  # knot a of each group
+        Sig = np.empty((gk.size, 6, 2 * n, 2 * n))
+        Sig[..., :n, :n] = kc[gu]
+        Sig[..., :n, n:] = kx[gu]
+        Sig[..., n:, :n] = np.swapaxes(kx[gu], -1, -2)
+        Sig[..., n:, n:] = kc[gu + 1]
+        V = np.zeros((gk.size, 6, min(GROUP_QUERIES, int(row.max()) + 1), 2 * n))
+        V[grp, :, row] = v
+        var[q] = q_w + ((V @ Sig) * V).sum(-1)[grp, :, row]
     return mean, var, inside
 
 
-def pose_at(knots: Knots, model: MotionModel, t_query):
-    """Target pose in ``cam`` and its 6 x 6 covariance at query times.
+def antenna_at(side: SmoothedSide, t_query):
+    """The antenna in ``body`` at query times: :func:`pipeline.chain.chain_to_body` (eqs 1, 3)
+    of the pose :func:`channel_positions` gives, written for this one use so that it costs
+    ~1 us a query: the pose ``y = M^-1 w``, ``R_cam_tgt = exp(y_theta) R_nom``; quaternions
+    composed with numpy (:func:`pipeline.frames.quat_mul`: scipy's ``Rotation.__mul__`` costs
+    0.7 us a rotation) as ``q_body_ant = q_body_cam exp(y_theta) (q_nom q_tgt_ant)``; and, the
+    channels being independent, the covariance ``T diag(var) T^T`` with ``T = J M^-1``
+    (``J`` the chain's Jacobian, :func:`pipeline.chain.chain_to_body`), only its position block
+    and attitude diagonal.
 
-    Returns R_cam_tgt (Rotation of M, identity outside), t_cam_tgt (M, 3) m, cov (M, 6, 6) in
-    (t m, theta_cam rad), inside (M,)."""
-    mean, var, inside = channel_positions(knots, model, t_query)
+    Returns p_body (M, 3) m, q_body_xyzw (M, 4), pos_cov (M, 3, 3) m^2, att_var (M, 3) rad^2
+    (NaN outside) and inside (M,)."""
+    from pipeline.frames import quat_mul
+
+    model = side.model
+    R_body_cam, t_body_cam, R_tgt_ant, t_tgt_ant = side.chain
+    mean, var, inside = channel_positions(side.knots, model, t_query)
     y = np.where(inside[:, None], mean, 0.0) @ model.M_inv.T
-    cov = np.einsum("ic,mc,jc->mij", model.M_inv, np.where(inside[:, None], var, 0.0), model.M_inv)
-    R, t = y_to_pose(y, model.R_nom, model.t_nom)
-    t[~inside] = np.nan
-    cov[~inside] = np.nan
-    return R, t, cov, inside
+    var = np.where(inside[:, None], var, 0.0)
+    R_theta = Rotation.from_rotvec(y[:, 3:])
+    M_bc = R_body_cam.as_matrix()
+    r_cam = R_theta.apply(model.R_nom.apply(np.asarray(t_tgt_ant, float)))  # R_cam_tgt t_tgt_ant
+    p = np.asarray(t_body_cam, float) + (model.t_nom + y[:, :3] + r_cam) @ M_bc.T  # eq (1)
+    q_nt = (model.R_nom * R_tgt_ant).as_quat()
+    q = quat_mul(quat_mul(R_body_cam.as_quat(), R_theta.as_quat()), q_nt)  # eq (3)
+    # T = J M^-1: position rows M_bc (M^-1[:3] - [r_cam]x M^-1[3:]), attitude rows M_bc M^-1[3:]
+    Mt, Mr = model.M_inv[:3], model.M_inv[3:]
+    T_p = (M_bc @ Mt)[None] - np.einsum("ij,mjc->mic", M_bc, np.cross(r_cam[:, None, :], Mr.T[None]).transpose(0, 2, 1))
+    pos_cov = np.einsum("mic,mc,mjc->mij", T_p, var, T_p)
+    att_var = var @ ((M_bc @ Mr) ** 2).T
+    out = ~inside
+    p[out], q[out], pos_cov[out], att_var[out] = np.nan, np.nan, np.nan, np.nan
+    return p, q, pos_cov, att_var, inside
 
 
 # --------------------------------------------------------------------------- one side, end to end
@@ -1253,17 +1334,10 @@ class SmoothedSampler:
         self.max_gap_s = float(max_gap_s)
 
     def __call__(self, t_query):
-        from pipeline.chain import chain_to_body
         from pipeline.products import Sampled, frame_flags
 
         tq = np.asarray(t_query, float)
-        R, t, cov, inside = pose_at(self.side.knots, self.side.model, tq)
-        R_body_cam, t_body_cam, R_tgt_ant, t_tgt_ant = self.side.chain
-        p, R_ba, c = chain_to_body(
-            R_body_cam, t_body_cam, R, np.nan_to_num(t), R_tgt_ant, t_tgt_ant, np.nan_to_num(cov)
-        )
-        q = R_ba.as_quat() if len(tq) else np.zeros((0, 4))
-        p[~inside], q[~inside], c[~inside] = np.nan, np.nan, np.nan
+        p, q, pos_cov, att_var, inside = antenna_at(self.side, tq)
         flags = frame_flags(self.track, tq, inside)
         tf, tl = self.side.t_frames_s, self.side.t_laser_s
         k = np.searchsorted(tf, tq)
@@ -1275,9 +1349,7 @@ class SmoothedSampler:
             flags["near_range_not_used"] = inside & (d > 0.5 * self.max_gap_s)
         else:
             flags["near_range_not_used"] = inside.copy()
-        return Sampled(
-            p, q, c[:, :3, :3], np.diagonal(c[:, 3:, 3:], axis1=1, axis2=2).copy(), inside, **flags, bridged=bridged
-        )
+        return Sampled(p, q, pos_cov, att_var, inside, **flags, bridged=bridged)
 
 
 class FallbackSampler:

@@ -303,3 +303,57 @@ def test_chunks_start_where_the_running_cross_covariance_can_restart():
         assert ok.all()
         assert abs(st_.size - n) <= max(1, n // 5)
 
+
+def test_conditional_rows_are_the_dense_conditional():
+    """conditional_rows (closed forms per block, Phi(d - tau) from the terms of d and tau) gives
+    the position rows of the dense conditional A = Phi(tau) - P Phi(d), P = Q(tau) Phi(d -
+    tau)^T Q(d)^-1 and h (Q(tau) - P Phi(d - tau) Q(tau)) h^T."""
+    rng = np.random.default_rng(2)
+    K, C = 3, 6
+    model = sm.MotionModel(
+        Rotation.identity(), np.zeros(3), np.eye(6), np.eye(6), 1.0,
+        np.array([1.3, 4.1, 8.7]), 10.0 ** rng.uniform(-9, -0.5, (C, K)), 10.0 ** rng.uniform(-1, 3, (C, K)),
+        10.0 ** rng.uniform(-1, 3, C), 10.0 ** rng.uniform(-2, 3, C),
+    )  # fmt: skip
+    d = np.r_[rng.uniform(0.003, 0.02, 40), 0.3]
+    tau = d * np.r_[rng.uniform(0, 1, 40), 0.5]
+    tau[0], tau[1] = 0.0, d[1]
+    hA, hP, q_w = sm.conditional_rows(tau, d, model)
+    par = model.params()
+    Pt, Qt = sm.transition(tau, *par)
+    Pr, _ = sm.transition(d - tau, *par)
+    Pd, Qd = sm.transition(d, *par)
+    Qd[..., 1, 1] = 1.0  # the unobserved constant (no noise): any non-zero value
+    P = Qt @ np.swapaxes(Pr, -1, -2) @ np.linalg.inv(Qd)
+    A = Pt - P @ Pd
+    W = Qt - P @ Pr @ Qt
+    h = sm.h_vector(K)
+    np.testing.assert_allclose(hP, np.einsum("i,mcij->mcj", h, P), rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(hA, np.einsum("i,mcij->mcj", h, A), rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(q_w, np.einsum("i,mcij,j->mc", h, W, h), rtol=1e-7, atol=1e-14 * q_w.max())
+    np.testing.assert_array_equal(hA[0], np.tile(h, (C, 1)))  # tau = 0: h x_a
+    np.testing.assert_array_equal(hP[0], 0.0)
+    np.testing.assert_allclose(hP[1], np.tile(h, (C, 1)), rtol=0, atol=1e-12)  # tau = d: h x_b
+    np.testing.assert_allclose(hA[1], 0.0, rtol=0, atol=1e-12)
+
+
+def test_the_samplers_chain_is_chain_to_body():
+    """antenna_at (the sampler's pose and covariance) equals pipeline.chain.chain_to_body of the
+    pose and covariance the channel positions give."""
+    from pipeline.chain import chain_to_body
+
+    fl = st.simulate(scenario(duration_s=1.0))
+    s = sm.smooth_side(fl.cal["ant1"], fl.frames["ant1"], fl.ranges["ant1"])
+    t = np.linspace(s.knots.t_s[0] - 0.01, s.knots.t_s[-1], 301)
+    p, q, pos_cov, att_var, inside = sm.antenna_at(s, t)
+    mean, var, ins = sm.channel_positions(s.knots, s.model, t)
+    m = s.model
+    y = mean[ins] @ m.M_inv.T
+    cov = np.einsum("ic,mc,jc->mij", m.M_inv, var[ins], m.M_inv)
+    R, t_ct = sm.y_to_pose(y, m.R_nom, m.t_nom)
+    p0, R0, c0 = chain_to_body(*s.chain[:2], R, t_ct, *s.chain[2:], cov)
+    assert np.array_equal(inside, ins) and not inside[0] and np.isnan(p[0]).all()
+    np.testing.assert_allclose(p[ins], p0, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(q[ins], R0.as_quat(), rtol=0, atol=1e-14)  # the same sign too
+    np.testing.assert_allclose(pos_cov[ins], c0[:, :3, :3], rtol=1e-10, atol=1e-24)
+    np.testing.assert_allclose(att_var[ins], np.diagonal(c0[:, 3:, 3:], axis1=1, axis2=2), rtol=1e-10)
