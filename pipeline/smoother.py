@@ -128,6 +128,12 @@ def h_vector(n_modes: int) -> np.ndarray:
     return h
 
 
+def _distinct(a, b):
+    """The distinct pairs (U, 2) of two (B,) parameter arrays and the index (B,) of each member's."""
+    u, i = np.unique(np.stack([np.asarray(a, float), np.asarray(b, float)], 1), axis=0, return_inverse=True)
+    return u, i.ravel()
+
+
 def transition_blocks(dt, ou_var, ou_tau, freqs, zeta, var, batch_first: bool = False):
     """Transition and process noise over ``dt`` as 2 x 2 blocks, batch last.
 
@@ -150,28 +156,33 @@ def transition_blocks(dt, ou_var, ou_tau, freqs, zeta, var, batch_first: bool = 
         F = Fv = np.zeros((E, K + 1, 2, 2, B))
         Q = Qv = np.zeros((E, K + 1, 2, 2, B))
     F, Q, F_out, Q_out = Fv, Qv, F, Q
-    F[:, 0, 0, 0] = np.exp(-dt / ou_tau[None, :])
+    # each block from the distinct parameters of the batch only (a fit's candidates share most
+    # of them; exp, cos, sin cost ~20 ns a value here), the same numbers as for every member
+    ou_u, ou_i = _distinct(ou_var, ou_tau)
+    ou_var_u, ou_tau_u = ou_u[None, :, 0], ou_u[None, :, 1]
+    F[:, 0, 0, 0] = np.exp(-dt / ou_tau_u)[:, ou_i]
     F[:, 0, 1, 1] = 1.0
-    Q[:, 0, 0, 0] = ou_var[None, :] * -np.expm1(-2.0 * dt / ou_tau[None, :])
+    Q[:, 0, 0, 0] = (ou_var_u * -np.expm1(-2.0 * dt / ou_tau_u))[:, ou_i]
     for k, f in enumerate(freqs):
         w = 2 * np.pi * f
-        z = zeta[:, k][None, :]
+        mode_u, mode_i = _distinct(zeta[:, k], var[:, k])
+        z = mode_u[None, :, 0]
         a = z * w
         wd = w * np.sqrt(1.0 - z * z)
         e = np.exp(-a * dt)
         c, s = np.cos(wd * dt), np.sin(wd * dt)
         r = a / wd
-        F[:, k + 1, 0, 0] = e * (c + r * s)
-        F[:, k + 1, 0, 1] = e * (w / wd) * s
-        F[:, k + 1, 1, 0] = -e * (w / wd) * s
-        F[:, k + 1, 1, 1] = e * (c - r * s)
+        F[:, k + 1, 0, 0] = (e * (c + r * s))[:, mode_i]
+        F[:, k + 1, 0, 1] = (e * (w / wd) * s)[:, mode_i]
+        F[:, k + 1, 1, 0] = (-e * (w / wd) * s)[:, mode_i]
+        F[:, k + 1, 1, 1] = (e * (c - r * s))[:, mode_i]
         # F F^T = e^2 [[1 + 2rcs + 2r^2 s^2, -2 (w/wd) r s^2], [., 1 - 2rcs + 2r^2 s^2]]
-        v = var[:, k][None, :]
+        v = mode_u[None, :, 1]
         one_m_e2 = -np.expm1(-2 * a * dt)
         e2 = e * e
-        Q[:, k + 1, 0, 0] = v * (one_m_e2 - e2 * (2 * r * c * s + 2 * r * r * s * s))
-        Q[:, k + 1, 1, 1] = v * (one_m_e2 - e2 * (-2 * r * c * s + 2 * r * r * s * s))
-        Q[:, k + 1, 0, 1] = Q[:, k + 1, 1, 0] = v * 2 * e2 * (w / wd) * r * s * s
+        Q[:, k + 1, 0, 0] = (v * (one_m_e2 - e2 * (2 * r * c * s + 2 * r * r * s * s)))[:, mode_i]
+        Q[:, k + 1, 1, 1] = (v * (one_m_e2 - e2 * (-2 * r * c * s + 2 * r * r * s * s)))[:, mode_i]
+        Q[:, k + 1, 0, 1] = Q[:, k + 1, 1, 0] = (v * 2 * e2 * (w / wd) * r * s * s)[:, mode_i]
     return F_out, Q_out
 
 
@@ -478,13 +489,21 @@ def _update(x, P, z, r, gain):
     return x, S, inn
 
 
-def kalman_loglik(ev: Events, ou_var, ou_tau, freqs, zeta, var, channels, innovations: bool = False):
+#: parameter sets at most for which :func:`kalman_loglik` runs in time chunks (larger batches
+#: already fill numpy's arrays: the chunks' extra work would cost more than the calls they save)
+LOGLIK_CHUNK_MAX_BATCH = 12
+
+
+def kalman_loglik(ev: Events, ou_var, ou_tau, freqs, zeta, var, channels, innovations: bool = False, n_chunks=None):
     """Log-likelihood (B,) of the events under B parameter sets; set b models channel
     ``channels[b]`` (its values ``ev.z[:, channels[b]]``; NaN: not measured). Arrays are
     batch-last ("structure of arrays") and the block-diagonal transitions are applied blockwise:
     stacked small matmuls were 10x slower; the per-event cost is mostly numpy's call overhead,
-    so every parameter set and channel goes through one pass. ``innovations``: also return the
-    innovations and their variances (E, B) (NaN where not measured)."""
+    so every parameter set and channel goes through one pass, and a small batch (at most
+    :data:`LOGLIK_CHUNK_MAX_BATCH` sets) runs in time chunks batched together as in
+    :func:`rts_smooth` (the filter from each chunk's entry state, :func:`chunk_entries`).
+    ``innovations``: also return the innovations and their variances (E, B) (NaN where not
+    measured)."""
     B = len(channels)
     K = len(freqs)
     z = ev.z[:, channels]
@@ -500,13 +519,36 @@ def kalman_loglik(ev: Events, ou_var, ou_tau, freqs, zeta, var, channels, innova
     S_all = np.ones((E, B))
     inn_all = np.zeros((E, B))
     dts = np.diff(ev.t_s, prepend=ev.t_s[0])
-    for a in range(0, E, _BLOCK):
-        d, o, Q = band(*transition_blocks(dts[a : a + _BLOCK], ou_var, ou_tau, freqs, zeta, var))
-        for e in range(d.shape[0]):
-            i = a + e
-            x = _predict(x, P, d[e], o[e], Q[e], P_diag)
-            if any_meas[i]:
-                x, S_all[i], inn_all[i] = _update(x, P, z[i], r[i], gain[i])
+    if n_chunks is None:
+        n_chunks = default_chunks(E) if B <= LOGLIK_CHUNK_MAX_BATCH else 1
+    if n_chunks > 1 and E:
+        grid = chunk_grid(np.zeros(E, bool), n_chunks)
+        L, Bc = grid.shape
+        d, o, Q = band(*transition_blocks(dts, ou_var, ou_tau, freqs, zeta, var))
+        d, o, Q, z, gain, r = (
+            on_grid(a_, grid, v_)
+            for a_, v_ in ((d, 1.0), (o, 0.0), (Q, 0.0), (z, 0.0), (gain, 0.0), (np.repeat(r[:, None], B, 1), 1.0))
+        )
+        n = 2 * (K + 1)
+        x_in, P_in = chunk_entries(d, o, Q, z, r, gain, np.zeros((B, n)), np.moveaxis(P.reshape(n, n, B), -1, 0))
+        x = np.ascontiguousarray(np.moveaxis(x_in, (0, 1), (-2, -1))).reshape(K + 1, 2, Bc * B)
+        P = np.ascontiguousarray(np.moveaxis(P_in, (0, 1), (-2, -1))).reshape(K + 1, 2, K + 1, 2, Bc * B)
+        P_diag = _block_diagonal(P)
+        S_g, inn_g = np.empty((L, Bc * B)), np.empty((L, Bc * B))
+        for s in range(L):
+            x = _predict(x, P, d[s], o[s], Q[s], P_diag)
+            x, S_g[s], inn_g[s] = _update(x, P, z[s], r[s], gain[s])
+        real = grid < E
+        S_all[grid[real]] = S_g.reshape(L, Bc, B)[real]
+        inn_all[grid[real]] = inn_g.reshape(L, Bc, B)[real]
+    else:
+        for a in range(0, E, _BLOCK):
+            d, o, Q = band(*transition_blocks(dts[a : a + _BLOCK], ou_var, ou_tau, freqs, zeta, var))
+            for e in range(d.shape[0]):
+                i = a + e
+                x = _predict(x, P, d[e], o[e], Q[e], P_diag)
+                if any_meas[i]:
+                    x, S_all[i], inn_all[i] = _update(x, P, z[i], r[i], gain[i])
     ll = -0.5 * np.sum(np.where(meas, np.log(2 * np.pi * S_all) + inn_all**2 / S_all, 0.0), axis=0)
     if innovations:
         return ll, np.where(meas, inn_all, np.nan), np.where(meas, S_all, np.nan)
@@ -601,6 +643,59 @@ def _filter_elements(d, o, Q, z, r, gain, P_shape):
     return A, b, C, J, eta
 
 
+def default_chunks(E: int) -> int:
+    """The number of time chunks for ``E`` events (:data:`CHUNK_EVENTS_PER_ROOT`, :data:`CHUNK_MIN_EVENTS`)."""
+    return int(np.clip(np.rint(np.sqrt(E / CHUNK_EVENTS_PER_ROOT)), 1, max(E // CHUNK_MIN_EVENTS, 1)))
+
+
+def chunk_grid(knot_mask, n_chunks: int) -> np.ndarray:
+    """The event index (L, B) of every step of every chunk (:func:`chunk_starts`), ``E`` (an
+    identity event) where a chunk shorter than the longest is padded at its end."""
+    E = np.asarray(knot_mask).size
+    starts = chunk_starts(knot_mask, n_chunks)
+    lens = np.diff(np.append(starts, E))
+    step = np.arange(int(lens.max()))[:, None]
+    return np.where(step < lens[None, :], starts[None, :] + step, E)
+
+
+def on_grid(a, grid, pad_value: float) -> np.ndarray:
+    """Per-event arrays (E, ..., N) on the chunk grid (L, B) as (L, ..., B * N), batch (chunk,
+    member) last; the padding events get ``pad_value``."""
+    a = np.concatenate([a, np.full((1,) + a.shape[1:], pad_value)])
+    g = np.moveaxis(a[grid], 1, -2)
+    return np.ascontiguousarray(g).reshape(g.shape[:-2] + (-1,))
+
+
+def chunk_entries(d, o, Q, z, r, gain, x0, P0):
+    """The filtered state before every chunk: ``x0`` (N, n), ``P0`` (N, n, n) before the first;
+    before each later one the combination of the state before the previous chunk with that
+    chunk's element (:func:`_filter_elements`; Sarkka & Garcia-Fernandez 2021): with ``N(m, P)``
+    before it, ``N(A (I + P J)^-1 (m + P eta) + b, A (I + P J)^-1 P A^T + C)`` after it.
+    Arguments on the chunk grid (:func:`on_grid`, band form). Returns x_in (B, N, n), P_in
+    (B, N, n, n)."""
+    N, n = x0.shape
+    K1 = n // 2
+    Bc = d.shape[-1] // N
+    x_in = np.zeros((Bc, N, n))
+    P_in = np.empty((Bc, N, n, n))
+    x_in[0], P_in[0] = x0, P0
+    if Bc == 1:
+        return x_in, P_in
+    A, b, Cc, J, eta = (
+        np.moveaxis(a.reshape((n,) * ((a.ndim - 1) // 2) + (Bc, N)), (-2, -1), (0, 1))
+        for a in _filter_elements(d, o, Q, z, r, gain, (K1, 2, K1, 2, Bc * N))
+    )
+    eye = np.eye(n)
+    for c in range(1, Bc):
+        m, P = x_in[c - 1], P_in[c - 1]
+        rhs = np.concatenate([(m + (P @ eta[c - 1][..., None])[..., 0])[..., None], P], -1)
+        X = np.linalg.solve(eye + P @ J[c - 1], rhs)  # (I + P J)^-1 (m + P eta), (I + P J)^-1 P
+        x_in[c] = (A[c - 1] @ X[..., :1])[..., 0] + b[c - 1]
+        Pn = A[c - 1] @ X[..., 1:] @ np.swapaxes(A[c - 1], 1, 2) + Cc[c - 1]
+        P_in[c] = 0.5 * (Pn + np.swapaxes(Pn, 1, 2))
+    return x_in, P_in
+
+
 def rts_smooth(ev: Events, model: MotionModel, knot_mask, n_chunks: int | None = None):
     """Kalman filter + Rauch-Tung-Striebel smoother of all channels over the events, in time
     chunks batched together.
@@ -642,50 +737,27 @@ def rts_smooth(ev: Events, model: MotionModel, knot_mask, n_chunks: int | None =
     if E == 0:
         empty = np.full((0, C), np.nan)
         return Knots(ev.t_s[kn], np.empty((0, C, n)), np.empty((0, C, n, n)), k_cross, ev.is_frame[kn]), empty, empty
-    if n_chunks is None:
-        n_chunks = int(np.clip(np.rint(np.sqrt(E / CHUNK_EVENTS_PER_ROOT)), 1, max(E // CHUNK_MIN_EVENTS, 1)))
-    starts = chunk_starts(knot_mask, n_chunks)
-    Bc = starts.size
+    grid = chunk_grid(knot_mask, default_chunks(E) if n_chunks is None else n_chunks)
+    L, Bc = grid.shape
     B = Bc * C
-    lens = np.diff(np.append(starts, E))
-    L = int(lens.max())
-    step = np.arange(L)[:, None]
-    grid = np.where(step < lens[None, :], starts[None, :] + step, E)  # (L, Bc); E: an identity event
     pad = grid == E
-    # transitions of every event (index E: the identity), batch last, on the (L, ..., Bc * C) grid
-    dts = np.diff(ev.t_s, prepend=ev.t_s[0])
-    F, Q = transition_blocks(dts, model.ou_var, model.ou_tau_s, model.freqs_hz, model.zeta, model.var)
-    d, o, Q = band(F, Q)
-    d = np.concatenate([d, np.ones((1,) + d.shape[1:])])
-    o = np.concatenate([o, np.zeros((1,) + o.shape[1:])])
-    Q = np.concatenate([Q, np.zeros((1,) + Q.shape[1:])])
-
-    def on_grid(a):  # (E + 1, ..., C) -> (L, ..., Bc * C)
-        g = np.moveaxis(a[grid], 1, -2)
-        return np.ascontiguousarray(g).reshape(g.shape[:-2] + (B,))
-
-    d, o, Q = on_grid(d), on_grid(o), on_grid(Q)
+    d, o, Q = band(*transition_blocks(np.diff(ev.t_s, prepend=ev.t_s[0]), *model.params()))
     meas = np.isfinite(ev.z)
-    z = on_grid(np.concatenate([np.where(meas, ev.z, 0.0), np.zeros((1, C))]))
-    gain = on_grid(np.concatenate([meas.astype(float), np.zeros((1, C))]))
-    r = on_grid(np.repeat(np.append(ev.r, 1.0)[:, None], C, 1))
+    d, o, Q, z, gain, r = (
+        on_grid(a_, grid, v_)
+        for a_, v_ in (
+            (d, 1.0),
+            (o, 0.0),
+            (Q, 0.0),
+            (np.where(meas, ev.z, 0.0), 0.0),
+            (meas.astype(float), 0.0),
+            (np.repeat(ev.r[:, None], C, 1), 1.0),
+        )
+    )
     eye = np.eye(n)
     # 1-2: the filtered state before each chunk (chunk 0: the prior)
-    x_in = np.zeros((Bc, C, n))
-    P_in = np.empty((Bc, C, n, n))
-    P_in[0] = np.moveaxis(stationary_cov(model.ou_var, model.var).reshape(n, n, C), -1, 0)
-    if Bc > 1:
-        A, b, Cc, J, eta = (
-            np.moveaxis(a.reshape((n,) * ((a.ndim - 1) // 2) + (Bc, C)), (-2, -1), (0, 1))
-            for a in _filter_elements(d, o, Q, z, r, gain, (K1, 2, K1, 2, B))
-        )
-        for c in range(1, Bc):
-            m, P = x_in[c - 1], P_in[c - 1]
-            rhs = np.concatenate([(m + (P @ eta[c - 1][..., None])[..., 0])[..., None], P], -1)
-            X = np.linalg.solve(eye + P @ J[c - 1], rhs)  # (I + P J)^-1 (m + P eta), (I + P J)^-1 P
-            x_in[c] = (A[c - 1] @ X[..., :1])[..., 0] + b[c - 1]
-            Pn = A[c - 1] @ X[..., 1:] @ np.swapaxes(A[c - 1], 1, 2) + Cc[c - 1]
-            P_in[c] = 0.5 * (Pn + np.swapaxes(Pn, 1, 2))
+    P0 = np.moveaxis(stationary_cov(model.ou_var, model.var).reshape(n, n, C), -1, 0)
+    x_in, P_in = chunk_entries(d, o, Q, z, r, gain, np.zeros((C, n)), P0)
     # 3: the filter in every chunk (batch last: the band form of F); the RTS maps (batch first)
     x = np.ascontiguousarray(np.moveaxis(x_in, (0, 1), (-2, -1))).reshape(K1, 2, B)
     P = np.ascontiguousarray(np.moveaxis(P_in, (0, 1), (-2, -1))).reshape(K1, 2, K1, 2, B)

@@ -291,6 +291,30 @@ def test_the_chunked_smoother_is_the_sequential_one(seed):
         assert kn.cross[-1].max() == 0.0
 
 
+def test_the_chunked_likelihood_is_the_sequential_one():
+    """kalman_loglik in time chunks (small batches) gives the sequential pass's log-likelihoods,
+    innovations and their variances; transition_blocks gives every member the numbers of its own
+    parameters also where a batch repeats them (the fit's candidates)."""
+    rng = np.random.default_rng(5)
+    fl = st.simulate(scenario(duration_s=1.0))
+    data, basis, _ = sm.side_data(fl.cal["ant1"], fl.frames["ant1"], fl.ranges["ant1"])
+    ev = sm.make_events(data)
+    ev.z[rng.random(len(ev.t_s)) < 0.05] = np.nan
+    K = 2
+    par = (10.0 ** rng.uniform(-1, 3, 6), 10.0 ** rng.uniform(-1, 3, 6), np.array([1.3, 4.1]))
+    zeta, var = 10.0 ** rng.uniform(-7, -1.5, (6, K)), 10.0 ** rng.uniform(-1, 3, (6, K))
+    ll0, inn0, S0 = sm.kalman_loglik(ev, *par, zeta, var, np.arange(6), innovations=True, n_chunks=1)
+    for n_chunks in (None, 3, 17):
+        ll, inn, S = sm.kalman_loglik(ev, *par, zeta, var, np.arange(6), innovations=True, n_chunks=n_chunks)
+        np.testing.assert_allclose(ll, ll0, rtol=1e-11)
+        np.testing.assert_allclose(inn / np.sqrt(S0), inn0 / np.sqrt(S0), rtol=0, atol=1e-9)
+        np.testing.assert_allclose(S, S0, rtol=1e-9)
+    rep = lambda a: np.concatenate([a, a[::-1]])  # noqa: E731
+    F2, Q2 = sm.transition_blocks(np.diff(ev.t_s), rep(par[0]), rep(par[1]), par[2], rep(zeta), rep(var))
+    F1, Q1 = sm.transition_blocks(np.diff(ev.t_s), *par, zeta, var)
+    assert np.array_equal(F2[..., :6], F1) and np.array_equal(Q2[..., 6:], Q1[..., ::-1])
+
+
 def test_chunks_start_where_the_running_cross_covariance_can_restart():
     rng = np.random.default_rng(4)
     knot = rng.random(500) < 0.3
