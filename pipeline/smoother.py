@@ -1458,9 +1458,52 @@ def open_samplers(tracks, motion_paths, cal: dict, max_gap_s: float) -> list:
 
 # --------------------------------------------------------------------------- motion.h5
 
-#: layout version of ``motion.h5``
-MOTION_VERSION = 1
+#: layout version of ``motion.h5`` (2: the knots without the constant state, covariances packed)
+MOTION_VERSION = 2
 _MODEL_FIELDS = ("t_nom", "M", "M_inv", "freqs_hz", "zeta", "var", "ou_var", "ou_tau_s")
+
+
+def stored_states(n_state: int) -> np.ndarray:
+    """The states ``motion.h5`` keeps of a knot: all but the unobserved constant (state 1, the
+    second of the OU block). It has mean 0, variance 1 and no correlation with any other state
+    or time, and the position rows of the conditional between knots are 0 there
+    (:func:`conditional_rows`), so it changes no sample; dropping it keeps 2K + 1 of 2K + 2."""
+    return np.r_[0, 2:n_state]
+
+
+def pack_knots(mean, cov, cross):
+    """The knot arrays as ``motion.h5`` stores them: the :func:`stored_states` (m of them) of the
+    mean (K, 6, m) and the cross covariance with the next knot (K, 6, m, m), the covariance as
+    its upper triangle, row by row (K, 6, m (m + 1) / 2): 4.0 kB a knot with 3 modes instead of
+    6.5 kB. The covariances are exactly symmetric (:func:`rts_smooth`), so the round trip
+    :func:`unpack_knots` is exact."""
+    keep = stored_states(mean.shape[-1])
+    iu = np.triu_indices(keep.size)
+    c = cov[..., keep[:, None], keep]
+    return mean[..., keep], c[..., iu[0], iu[1]], cross[..., keep[:, None], keep]
+
+
+def unpack_knots(kind: str, a, n_state: int) -> np.ndarray:
+    """One array of :func:`pack_knots` (``kind``: mean, cov or cross) back in the layout of
+    :class:`Knots`, the constant state restored (mean 0, variance 1, cross covariance 1)."""
+    keep = stored_states(n_state)
+    m = keep.size
+    a = np.asarray(a)
+    lead = a.shape[: a.ndim - (1 if kind in ("mean", "cov") else 2)]
+    if kind == "mean":
+        out = np.zeros(lead + (n_state,))
+        out[..., keep] = a
+        return out
+    out = np.zeros(lead + (n_state, n_state))
+    if kind == "cov":
+        iu = np.triu_indices(m)
+        full = np.empty(lead + (m, m))
+        full[..., iu[0], iu[1]] = a
+        full[..., iu[1], iu[0]] = a
+        a = full
+    out[..., keep[:, None], keep] = a
+    out[..., 1, 1] = 1.0
+    return out
 
 
 def write_motion(path, cal, frames: dict, ranges: dict, log_name: str = "") -> dict:
@@ -1491,7 +1534,8 @@ def write_motion(path, cal, frames: dict, ranges: dict, log_name: str = "") -> d
     K, ns = len(model.freqs_hz), model.n_state
     used_f = np.ones(data.t_frame_s.size, bool)
     used_l = np.ones(data.t_laser_s.size, bool)
-    need = n * 6 * (ns + 2 * ns * ns) * 8
+    m = stored_states(ns).size
+    need = n * 6 * (m + m * (m + 1) // 2 + m * m) * 8
     with H5Writer(path, {"version": MOTION_VERSION, "fallback": ""}, need) as w:
         w.create("/model/q_nom_xyzw", None, None, data=model.R_nom.as_quat())
         for f in _MODEL_FIELDS:
@@ -1499,13 +1543,16 @@ def write_motion(path, cal, frames: dict, ranges: dict, log_name: str = "") -> d
         w.create("/model/laser_gain", None, None, data=np.float64(model.laser_gain))
         w.create("/knots/t_s", (n,), np.float64)
         w.create("/knots/is_frame", (n,), np.bool_)
-        w.create("/knots/mean", (n, 6, ns), np.float64)
-        w.create("/knots/cov", (n, 6, ns, ns), np.float64)
-        w.create("/knots/cross", (n, 6, ns, ns), np.float64)
+        states = {"states": "OU, then (q, q'/w) of every mode (pipeline.smoother.stored_states)"}
+        w.create("/knots/mean", (n, 6, m), np.float64, states)
+        w.create("/knots/cov", (n, 6, m * (m + 1) // 2), np.float64, {**states, "packed": "upper triangle, by rows"})
+        w.create("/knots/cross", (n, 6, m, m), np.float64, {**states, "with": "the next knot"})
         a = 0
         for kn in smooth_windows(data, model, dt, used_f, used_l, info):
-            for f in ("t_s", "is_frame", "mean", "cov", "cross"):
-                w.write(f"/knots/{f}", a, getattr(kn, f))
+            w.write("/knots/t_s", a, kn.t_s)
+            w.write("/knots/is_frame", a, kn.is_frame)
+            for f, x_ in zip(("mean", "cov", "cross"), pack_knots(kn.mean, kn.cov, kn.cross)):
+                w.write(f"/knots/{f}", a, x_)
             a += len(kn)
         if a != n:
             raise RuntimeError(f"{path}: {a} knots smoothed, {n} expected")
@@ -1516,13 +1563,24 @@ def write_motion(path, cal, frames: dict, ranges: dict, log_name: str = "") -> d
     return info
 
 
+class _StoredKnotArray:
+    """A knot dataset of ``motion.h5`` read by rows in the layout of :class:`Knots` (:func:`unpack_knots`)."""
+
+    def __init__(self, ds, kind: str, n_state: int):
+        self.ds, self.kind, self.n_state = ds, kind, n_state
+
+    def __getitem__(self, rows):
+        return unpack_knots(self.kind, self.ds[rows], self.n_state)
+
+
 class _LazyKnots:
     """:class:`Knots` whose arrays are the datasets of an open ``motion.h5`` (read by slices)."""
 
-    def __init__(self, f):
+    def __init__(self, f, n_state: int):
         g = f["knots"]
         self.t_s = g["t_s"][()]
-        self.mean, self.cov, self.cross, self.is_frame = g["mean"], g["cov"], g["cross"], g["is_frame"]
+        self.is_frame = g["is_frame"]
+        self.mean, self.cov, self.cross = (_StoredKnotArray(g[k], k, n_state) for k in ("mean", "cov", "cross"))
 
     def __len__(self):
         return int(self.t_s.size)
@@ -1536,6 +1594,14 @@ def open_motion(path, cal):
     import h5py
 
     f = h5py.File(path, "r")
+    version = int(f.attrs.get("version", 0))
+    if version != MOTION_VERSION:
+        from pipeline.errors import InputError
+
+        f.close()
+        raise InputError(
+            path, "version", version, f"motion.h5 layout {MOTION_VERSION} expected", "run smooth_motion again"
+        )
     reason = f.attrs.get("fallback", "")
     reason = reason.decode() if isinstance(reason, bytes) else str(reason)
     if reason:
@@ -1551,7 +1617,7 @@ def open_motion(path, cal):
     info = json.loads(f["info"][()].decode())
     side = SmoothedSide(
         model,
-        _LazyKnots(f),
+        _LazyKnots(f, model.n_state),
         f["t_frames_s"][()],
         f["t_laser_s"][()],
         (cal.R_body_cam, np.asarray(cal.t_body_cam, float), cal.R_tgt_ant, np.asarray(cal.t_tgt_ant, float)),

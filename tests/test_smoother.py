@@ -381,3 +381,16 @@ def test_the_samplers_chain_is_chain_to_body():
     np.testing.assert_allclose(q[ins], R0.as_quat(), rtol=0, atol=1e-14)  # the same sign too
     np.testing.assert_allclose(pos_cov[ins], c0[:, :3, :3], rtol=1e-10, atol=1e-24)
     np.testing.assert_allclose(att_var[ins], np.diagonal(c0[:, 3:, 3:], axis1=1, axis2=2), rtol=1e-10)
+
+
+def test_knots_pack_and_unpack_exactly():
+    """motion.h5's knot layout (the constant state dropped, covariances packed) round-trips the
+    smoother's knots exactly."""
+    fl = st.simulate(scenario(duration_s=1.0))
+    kn = sm.smooth_side(fl.cal["ant1"], fl.frames["ant1"], fl.ranges["ant1"]).knots
+    n = kn.mean.shape[-1]
+    packed = sm.pack_knots(kn.mean, kn.cov, kn.cross)
+    assert sum(a.size for a in packed) < 0.65 * (kn.mean.size + kn.cov.size + kn.cross.size)
+    for kind, a, full in zip(("mean", "cov", "cross"), packed, (kn.mean, kn.cov, kn.cross[:-1])):
+        back = sm.unpack_knots(kind, a, n)
+        np.testing.assert_array_equal(back[: len(full)], full)
