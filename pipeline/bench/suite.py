@@ -28,6 +28,10 @@ Rows (ours vs baseline, ratio = ours / baseline throughput unless said otherwise
   cache): real-time factor = flight duration / wall time. The target is judged on the 30 s
   flight (11.5 GB, as long as this machine's page cache holds it whole); the 10 s one is
   dominated by fixed costs (Snakemake's start, about 1 s to start each job, the report);
+* the continuous-time estimator's share of the whole DAG (issue 11): the 30 s flight run with
+  ``processing.estimator: smoother`` (the default, as in the rows above) and ``per_frame``,
+  alternately, the faster run of each kept: wall time ratio, and the smoother's own jobs
+  (``smooth_motion`` of each side, in parallel) and ``write_products`` (which samples it);
 * peak memory and cost growth: 10 s and 60 s flights with cameras at 25 Hz (the 60 s one at
   100 Hz would be 23 GB, more than this machine's memory: it would measure the disk, 0.45 GB/s
   here): peak RSS = max of the jobs' ``max_rss``; cost = sum of the per-rule benchmark seconds
@@ -64,6 +68,7 @@ TARGETS = {
     "dag_rtf": 3.0,
     "rss_growth": 0.10,
     "cost_growth": 0.10,
+    "smoother_share": 0.10,
 }
 
 
@@ -545,6 +550,42 @@ def run_dag(cfg: Path, cores=2) -> dict:
     }
 
 
+def with_estimator(cfg: Path, estimator: str) -> Path:
+    """A copy of the flight config ``cfg`` (next to it, so its relative paths hold) with
+    ``processing.estimator`` set and its own ``output_dir``."""
+    import yaml
+
+    from pipeline.io.config import read_yaml
+
+    d = read_yaml(cfg, "flight config")
+    d["processing"] = {**(d.get("processing") or {}), "estimator": estimator}
+    d["output_dir"] = f"{d['output_dir']}-{estimator}"
+    out = cfg.with_name(f"{cfg.stem}-{estimator}.yaml")
+    out.write_text(yaml.safe_dump(d, sort_keys=False))
+    return out
+
+
+def bench_estimator(cfg: Path, reps: int, log=print) -> dict:
+    """The smoother's share of the whole DAG: the flight with ``processing.estimator: smoother``
+    and ``per_frame``, alternately ``reps`` times each (the faster run of each kept), and the
+    seconds of the jobs that differ."""
+    runs = {"smoother": [], "per_frame": []}
+    cfgs = {e: with_estimator(cfg, e) for e in runs}
+    for _ in range(reps):
+        for e in runs:
+            runs[e].append(run_dag(cfgs[e]))
+            log(f"  estimator {e}: {runs[e][-1]['wall_s']:.1f} s wall")
+    best = {e: min(rr, key=lambda d: d["wall_s"]) for e, rr in runs.items()}
+    rs = best["smoother"]["rules"]
+    return {
+        "wall_s": {e: d["wall_s"] for e, d in best.items()},
+        "wall_s_all": {e: [d["wall_s"] for d in rr] for e, rr in runs.items()},
+        "smooth_motion_s": [rs.get(f"smooth_motion_{s}", {}).get("s", float("nan")) for s in ("ant1", "ant2")],
+        "write_products_s": {e: d["rules"].get("write_products", {}).get("s", float("nan")) for e, d in best.items()},
+        "share": best["smoother"]["wall_s"] / best["per_frame"]["wall_s"] - 1.0,
+    }
+
+
 def rule_groups(d: dict) -> dict:
     """Seconds per rule name (summed over sides and chunks)."""
     g: dict = {}
@@ -615,6 +656,7 @@ def table(r: dict) -> list[dict]:
     rtf = r["flight_s_100hz"] / d["wall_s"]
     rtf_long = r["rtf_s"] / dl["wall_s"]
     e1, e2 = po["errors_ours"], po["errors_cv2"]
+    es = r["estimator"]
     acc_ok = (
         e1["t_rms_mm"] <= 1.0001 * e2["t_rms_mm"]
         and e1["rot_rms_arcsec"] <= 1.0001 * e2["rot_rms_arcsec"]
@@ -677,6 +719,17 @@ def table(r: dict) -> list[dict]:
             ratio=f"{rtf_long:.2f}x real time; {rtf:.2f}x",
             target=">= 3x (on the longer flight)",
             met=rtf_long >= T["dag_rtf"],
+        ),
+        dict(
+            stage=f"estimator smoother vs per_frame, whole DAG ({r['rtf_s']:g} s flight)",
+            ours=f"{es['wall_s']['smoother']:.1f} s wall (smooth_motion "
+            + "/".join(f"{x:.1f}" for x in es["smooth_motion_s"])
+            + f" s, write_products {es['write_products_s']['smoother']:.1f} s)",
+            baseline=f"{es['wall_s']['per_frame']:.1f} s wall "
+            + f"(write_products {es['write_products_s']['per_frame']:.1f} s)",
+            ratio=f"{es['share']:+.1%}",
+            target="<= +10%",
+            met=es["share"] <= T["smoother_share"],
         ),
         dict(
             stage="peak memory (max job RSS)",
@@ -785,6 +838,8 @@ def main(argv=None) -> None:
     for key, rr in runs.items():
         r[key] = min(rr, key=lambda d: d["wall_s"])
         r[key]["wall_s_all"] = [d["wall_s"] for d in rr]
+    log("estimator smoother vs per_frame ...")
+    r["estimator"] = bench_estimator(raw_long, a.dag_reps, log)
     r["job_startup_s"] = job_startup_s()
     r["rule_groups_10"], r["rule_groups_60"] = rule_groups(r["dag_25hz_10s"]), rule_groups(r["dag_25hz_60s"])
     log("micro-benchmarks ...")
