@@ -45,7 +45,7 @@ evaluates it at any time inside the measured span (never outside).
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from scipy.interpolate import CubicSpline
@@ -697,11 +697,47 @@ def chunk_entries(d, o, Q, z, r, gain, x0, P0):
 
 
 def rts_smooth(ev: Events, model: MotionModel, knot_mask, n_chunks: int | None = None):
-    """Kalman filter + Rauch-Tung-Striebel smoother of all channels over the events, in time
-    chunks batched together.
+    """Kalman filter + Rauch-Tung-Striebel smoother of all channels over the events.
 
     Returns Knots at the events of ``knot_mask`` and the smoothed residuals (E, C) with their
-    variances (for the outlier gates). The same estimator as the sequential filter and smoother,
+    variances (for the outlier gates; NaN where a channel is not measured). The channels are
+    independent, so each is smoothed on the events that measure it and the knots only: the laser
+    measures channel 0 alone, and for channels 1-5 a reading between two frames is a prediction
+    step that the exact transition over the whole interval replaces (``Phi(a + b) = Phi(b)
+    Phi(a)``, ``Q(a + b) = Phi(b) Q(a) Phi(b)^T + Q(b)``; the process is stationary, so starting
+    a line later at the same prior changes nothing). The channels sharing one event line are
+    batched (:func:`smooth_line`): with lasers at 5x the frame rate, 3.3x less work."""
+    E, C = ev.z.shape
+    knot_mask = np.asarray(knot_mask, bool)
+    need = np.isfinite(ev.z) | knot_mask[:, None]
+    lines: dict = {}
+    for c in range(C):
+        lines.setdefault(need[:, c].tobytes(), []).append(c)
+    if len(lines) == 1:
+        return smooth_line(ev, model, knot_mask, n_chunks)
+    kn = np.flatnonzero(knot_mask)
+    n = model.n_state
+    mean, cov, cross = np.empty((kn.size, C, n)), np.empty((kn.size, C, n, n)), np.empty((kn.size, C, n, n))
+    res, res_var = np.full((E, C), np.nan), np.full((E, C), np.nan)
+    for ch in lines.values():
+        sel = np.flatnonzero(need[:, ch[0]])
+        sub = Events(ev.t_s[sel], ev.z[sel][:, ch], ev.r[sel], ev.is_frame[sel], ev.index[sel])
+        part = replace(
+            model, zeta=model.zeta[ch], var=model.var[ch], ou_var=model.ou_var[ch], ou_tau_s=model.ou_tau_s[ch]
+        )
+        k, r_, v_ = smooth_line(sub, part, knot_mask[sel], n_chunks)
+        mean[:, ch], cov[:, ch], cross[:, ch] = k.mean, k.cov, k.cross
+        res[np.ix_(sel, ch)] = np.where(np.isfinite(sub.z), r_, np.nan)
+        res_var[np.ix_(sel, ch)] = np.where(np.isfinite(sub.z), v_, np.nan)
+    return Knots(ev.t_s[kn], mean, cov, cross, ev.is_frame[kn]), res, res_var
+
+
+def smooth_line(ev: Events, model: MotionModel, knot_mask, n_chunks: int | None = None):
+    """Kalman filter + Rauch-Tung-Striebel smoother of the channels of ``ev`` (the parameters of
+    ``model`` one per channel) over one event line, in time chunks batched together
+    (:func:`rts_smooth`'s results, residuals at every event).
+
+    The same estimator as the sequential filter and smoother,
     to rounding (``tests/test_smoother.py`` holds it against a textbook sequential
     implementation), organised so that numpy's per-call overhead on the small per-event arrays
     is paid once per chunk step instead of once per event (the associative filtering and

@@ -281,14 +281,17 @@ def test_the_chunked_smoother_is_the_sequential_one(seed):
     s = np.sqrt(np.einsum("kcii->kci", c0))
     ss = s[..., :, None] * s[..., None, :]
     ss_next = s[..., :, None] * np.roll(s, -1, axis=0)[..., None, :]
+    m = np.isfinite(ev.z)  # the residuals where measured (NaN elsewhere)
     for n_chunks in (None, 1, 3, 11, 40):
-        kn, res, rv = sm.rts_smooth(ev, model, knot, n_chunks=n_chunks)
-        np.testing.assert_allclose(kn.mean / s, m0 / s, rtol=0, atol=1e-9)
-        np.testing.assert_allclose(kn.cov / ss, c0 / ss, rtol=0, atol=1e-9)
-        np.testing.assert_allclose(kn.cross / ss_next, x0 / ss_next, rtol=0, atol=1e-9)
-        np.testing.assert_allclose(res / np.sqrt(np.abs(v0)), r0 / np.sqrt(np.abs(v0)), rtol=0, atol=1e-9)
-        np.testing.assert_allclose(rv, v0, rtol=1e-9)
-        assert kn.cross[-1].max() == 0.0
+        for smooth in (sm.rts_smooth, sm.smooth_line):  # channels on their own event lines, or all on one
+            kn, res, rv = smooth(ev, model, knot, n_chunks=n_chunks)
+            np.testing.assert_allclose(kn.mean / s, m0 / s, rtol=0, atol=1e-9)
+            np.testing.assert_allclose(kn.cov / ss, c0 / ss, rtol=0, atol=1e-9)
+            np.testing.assert_allclose(kn.cross / ss_next, x0 / ss_next, rtol=0, atol=1e-9)
+            np.testing.assert_allclose(res[m] / np.sqrt(v0[m]), r0[m] / np.sqrt(v0[m]), rtol=0, atol=1e-9)
+            np.testing.assert_allclose(rv[m], v0[m], rtol=1e-9)
+            assert kn.cross[-1].max() == 0.0
+    assert np.isnan(sm.rts_smooth(ev, model, knot)[2][~m]).all()
 
 
 def test_the_chunked_likelihood_is_the_sequential_one():
