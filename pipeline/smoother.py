@@ -607,9 +607,9 @@ def chunk_starts(knot_mask, n_chunks: int) -> np.ndarray:
 def _filter_elements(d, o, Q, z, r, gain, P_shape):
     """Each chunk's element of the associative filtering operator (Sarkka & Garcia-Fernandez,
     "Temporal parallelization of Bayesian smoothers", IEEE TAC 66, 2021) from the chunk's events
-    in order: the Kalman filter of the chunk's
-    states *given* the state ``x0`` before it, ``x | x0 ~ N(A x0 + b, C)``, and the
-    likelihood of its measurements as a function of ``x0``, ``exp(-x0^T J x0 / 2 + eta^T x0)``.
+    in order: the Kalman filter of the chunk's states *given* the state ``x0`` before it,
+    ``x | x0 ~ N(A x0 + b, C)``, and the likelihood of its measurements as a function of ``x0``,
+    ``exp(-x0^T J x0 / 2 + eta^T x0)``.
 
     Per event: predict ``A <- F A``, ``b <- F b``, ``C <- F C F^T + Q``; update with the
     innovation ``e = z - h b`` of variance ``S = h C h^T + r`` and the gain ``k = C h^T / S``:
@@ -808,7 +808,8 @@ def smooth_line(ev: Events, model: MotionModel, knot_mask, n_chunks: int | None 
         FP_b = np.moveaxis(FP.reshape(n, n, B), -1, 0)
         Gt = np.linalg.solve(np.moveaxis(Pp.reshape(n, n, B), -1, 0), FP_b)  # G^T = P_p^-1 F P_f
         G[s] = np.swapaxes(Gt, 1, 2)
-        Lm[s] = np.moveaxis(P.reshape(n, n, B), -1, 0) - G[s] @ FP_b
+        L_s = np.moveaxis(P.reshape(n, n, B), -1, 0) - G[s] @ FP_b
+        Lm[s] = 0.5 * (L_s + np.swapaxes(L_s, 1, 2))
         g[s] = np.moveaxis(x.reshape(n, B), -1, 0) - (G[s] @ np.moveaxis(xp.reshape(n, B), -1, 0)[..., None])[..., 0]
         # the update with the event's measurement (:func:`_update`)
         PH = Pp[:, :, :, 0].sum(2)
@@ -819,7 +820,6 @@ def smooth_line(ev: Events, model: MotionModel, knot_mask, n_chunks: int | None 
         P = 0.5 * (Pp + Pp.transpose(2, 3, 0, 1, 4))
     padB = np.repeat(pad, C, axis=1)
     G[padB], Lm[padB], g[padB] = eye, 0.0, 0.0
-    Lm = 0.5 * (Lm + np.swapaxes(Lm, -1, -2))
     # 4: the smoothed state at every chunk's end (the last: the filtered one), then every chunk
     x_end = np.empty((Bc, C, n))
     P_end = np.empty((Bc, C, n, n))
