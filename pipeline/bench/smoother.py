@@ -15,15 +15,19 @@ seconds, no images). Per side, timed (median of ``--reps``):
   :data:`pipeline.products.BLOCK_PULSES`, as ``write_products`` calls it) and at the POS epochs;
 * ``write``: the knots written to and read back from ``motion.h5``.
 
-``--save`` keeps the knots and the samples of the run; ``--compare`` gives the largest relative
-differences of another run's (the equivalence check of a faster implementation: means relative
-to the sigmas, sigmas relative to themselves).
+Each part in wall and CPU seconds (the process's own: steadier on a shared machine). ``--save``
+keeps the knots and the samples of the run; ``--compare`` gives the largest relative differences
+of another run's (the equivalence check of a faster implementation: means relative to the
+sigmas, sigmas relative to themselves). The file uses only the smoother's public functions, so
+a copy of it runs against another checkout too (``PYTHONPATH=<checkout> python smoother.py``):
+runs of the two alternated give the before/after of docs/performance.md.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import statistics
 import tempfile
 import time
@@ -51,33 +55,42 @@ def pos_times(fl) -> np.ndarray:
     return t0 + np.arange(int((t1 - t0) * 200.0) + 1) / 200.0
 
 
+class _Timer:
+    """Wall and CPU seconds of a block (CPU: this process only, steadier on a shared machine)."""
+
+    def __init__(self, sec: dict, key: str):
+        self.sec, self.key = sec, key
+
+    def __enter__(self):
+        self.t, self.c = time.perf_counter(), time.process_time()
+
+    def __exit__(self, *exc):
+        self.sec[self.key] = time.perf_counter() - self.t
+        self.sec[self.key + "_cpu"] = time.process_time() - self.c
+
+
 def run_side(fl, side: str, tmp: Path) -> tuple[dict, dict]:
-    """One side once: seconds per part and the results (knots, samples)."""
+    """One side once: seconds per part (wall and CPU) and the results (knots, samples)."""
     from pipeline import smoother as sm
     from pipeline.products import BLOCK_PULSES
     from pipeline.studies.smoother import MAX_GAP_S, track_of
 
     cal, frames, ranges = fl.cal[side], fl.frames[side], fl.ranges[side]
     sec = {}
-    t0 = time.perf_counter()
-    data, model, info = sm.prepare(cal, frames, ranges)
-    sec["fit"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    knots, used_f, used_l = sm.smooth(data, model, info["frame_interval_s"], info)
-    sec["smooth"] = time.perf_counter() - t0
+    with _Timer(sec, "fit"):
+        data, model, info = sm.prepare(cal, frames, ranges)
+    with _Timer(sec, "smooth"):
+        knots, used_f, used_l = sm.smooth(data, model, info["frame_interval_s"], info)
     path = tmp / f"motion-{side}.h5"
-    t0 = time.perf_counter()
-    sm.write_motion(path, cal, frames, ranges, log_name=side)
-    sec["write_motion"] = time.perf_counter() - t0
+    with _Timer(sec, "write_motion"):
+        sm.write_motion(path, cal, frames, ranges, log_name=side)
     side_file, _ = sm.open_motion(path, cal)
     samp = sm.SmoothedSampler(track_of(frames), side_file, MAX_GAP_S)
     t_pos = pos_times(fl)
-    t0 = time.perf_counter()
-    out = [samp(fl.t_pulse[a : a + BLOCK_PULSES]) for a in range(0, fl.t_pulse.size, BLOCK_PULSES)]
-    sec["sample_pulses"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    pos = samp(t_pos)
-    sec["sample_pos"] = time.perf_counter() - t0
+    with _Timer(sec, "sample_pulses"):
+        out = [samp(fl.t_pulse[a : a + BLOCK_PULSES]) for a in range(0, fl.t_pulse.size, BLOCK_PULSES)]
+    with _Timer(sec, "sample_pos"):
+        pos = samp(t_pos)
     side_file.file.close()
     res = {
         "knot_t": np.asarray(knots.t_s),
@@ -135,6 +148,7 @@ def main(argv=None) -> None:
     ap.add_argument("--sides", nargs="+", default=list(SIDES))
     ap.add_argument("--save", type=Path)
     ap.add_argument("--compare", type=Path)
+    ap.add_argument("--json", type=Path, help="write the timings here")
     a = ap.parse_args(argv)
     import pipeline
 
@@ -153,7 +167,15 @@ def main(argv=None) -> None:
         table[s]["sample_us_per_query"] = (
             1e6 * (table[s]["sample_pulses"] + table[s]["sample_pos"]) / (fl.t_pulse.size + pos_times(fl).size)
         )
-    print(json.dumps({"pulses": int(fl.t_pulse.size), "pos_epochs": int(pos_times(fl).size), **table}, indent=1))
+    out = {
+        "pulses": int(fl.t_pulse.size),
+        "pos_epochs": int(pos_times(fl).size),
+        "loadavg": os.getloadavg()[0],
+        **table,
+    }
+    print(json.dumps(out, indent=1))
+    if a.json:
+        a.json.write_text(json.dumps(out, indent=1))
     if a.save:
         np.savez(a.save, **{f"{s}/{k}": v for s in a.sides for k, v in res[s].items() if v is not None})
     if a.compare:
