@@ -45,7 +45,7 @@ evaluates it at any time inside the measured span (never outside).
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from scipy.interpolate import CubicSpline
@@ -128,6 +128,12 @@ def h_vector(n_modes: int) -> np.ndarray:
     return h
 
 
+def _distinct(a, b):
+    """The distinct pairs (U, 2) of two (B,) parameter arrays and the index (B,) of each member's."""
+    u, i = np.unique(np.stack([np.asarray(a, float), np.asarray(b, float)], 1), axis=0, return_inverse=True)
+    return u, i.ravel()
+
+
 def transition_blocks(dt, ou_var, ou_tau, freqs, zeta, var, batch_first: bool = False):
     """Transition and process noise over ``dt`` as 2 x 2 blocks, batch last.
 
@@ -150,28 +156,33 @@ def transition_blocks(dt, ou_var, ou_tau, freqs, zeta, var, batch_first: bool = 
         F = Fv = np.zeros((E, K + 1, 2, 2, B))
         Q = Qv = np.zeros((E, K + 1, 2, 2, B))
     F, Q, F_out, Q_out = Fv, Qv, F, Q
-    F[:, 0, 0, 0] = np.exp(-dt / ou_tau[None, :])
+    # each block from the distinct parameters of the batch only (a fit's candidates share most
+    # of them; exp, cos, sin cost ~20 ns a value here), the same numbers as for every member
+    ou_u, ou_i = _distinct(ou_var, ou_tau)
+    ou_var_u, ou_tau_u = ou_u[None, :, 0], ou_u[None, :, 1]
+    F[:, 0, 0, 0] = np.exp(-dt / ou_tau_u)[:, ou_i]
     F[:, 0, 1, 1] = 1.0
-    Q[:, 0, 0, 0] = ou_var[None, :] * -np.expm1(-2.0 * dt / ou_tau[None, :])
+    Q[:, 0, 0, 0] = (ou_var_u * -np.expm1(-2.0 * dt / ou_tau_u))[:, ou_i]
     for k, f in enumerate(freqs):
         w = 2 * np.pi * f
-        z = zeta[:, k][None, :]
+        mode_u, mode_i = _distinct(zeta[:, k], var[:, k])
+        z = mode_u[None, :, 0]
         a = z * w
         wd = w * np.sqrt(1.0 - z * z)
         e = np.exp(-a * dt)
         c, s = np.cos(wd * dt), np.sin(wd * dt)
         r = a / wd
-        F[:, k + 1, 0, 0] = e * (c + r * s)
-        F[:, k + 1, 0, 1] = e * (w / wd) * s
-        F[:, k + 1, 1, 0] = -e * (w / wd) * s
-        F[:, k + 1, 1, 1] = e * (c - r * s)
+        F[:, k + 1, 0, 0] = (e * (c + r * s))[:, mode_i]
+        F[:, k + 1, 0, 1] = (e * (w / wd) * s)[:, mode_i]
+        F[:, k + 1, 1, 0] = (-e * (w / wd) * s)[:, mode_i]
+        F[:, k + 1, 1, 1] = (e * (c - r * s))[:, mode_i]
         # F F^T = e^2 [[1 + 2rcs + 2r^2 s^2, -2 (w/wd) r s^2], [., 1 - 2rcs + 2r^2 s^2]]
-        v = var[:, k][None, :]
+        v = mode_u[None, :, 1]
         one_m_e2 = -np.expm1(-2 * a * dt)
         e2 = e * e
-        Q[:, k + 1, 0, 0] = v * (one_m_e2 - e2 * (2 * r * c * s + 2 * r * r * s * s))
-        Q[:, k + 1, 1, 1] = v * (one_m_e2 - e2 * (-2 * r * c * s + 2 * r * r * s * s))
-        Q[:, k + 1, 0, 1] = Q[:, k + 1, 1, 0] = v * 2 * e2 * (w / wd) * r * s * s
+        Q[:, k + 1, 0, 0] = (v * (one_m_e2 - e2 * (2 * r * c * s + 2 * r * r * s * s)))[:, mode_i]
+        Q[:, k + 1, 1, 1] = (v * (one_m_e2 - e2 * (-2 * r * c * s + 2 * r * r * s * s)))[:, mode_i]
+        Q[:, k + 1, 0, 1] = Q[:, k + 1, 1, 0] = (v * 2 * e2 * (w / wd) * r * s * s)[:, mode_i]
     return F_out, Q_out
 
 
@@ -478,13 +489,21 @@ def _update(x, P, z, r, gain):
     return x, S, inn
 
 
-def kalman_loglik(ev: Events, ou_var, ou_tau, freqs, zeta, var, channels, innovations: bool = False):
+#: parameter sets at most for which :func:`kalman_loglik` runs in time chunks (larger batches
+#: already fill numpy's arrays: the chunks' extra work would cost more than the calls they save)
+LOGLIK_CHUNK_MAX_BATCH = 12
+
+
+def kalman_loglik(ev: Events, ou_var, ou_tau, freqs, zeta, var, channels, innovations: bool = False, n_chunks=None):
     """Log-likelihood (B,) of the events under B parameter sets; set b models channel
     ``channels[b]`` (its values ``ev.z[:, channels[b]]``; NaN: not measured). Arrays are
     batch-last ("structure of arrays") and the block-diagonal transitions are applied blockwise:
     stacked small matmuls were 10x slower; the per-event cost is mostly numpy's call overhead,
-    so every parameter set and channel goes through one pass. ``innovations``: also return the
-    innovations and their variances (E, B) (NaN where not measured)."""
+    so every parameter set and channel goes through one pass, and a small batch (at most
+    :data:`LOGLIK_CHUNK_MAX_BATCH` sets) runs in time chunks batched together as in
+    :func:`rts_smooth` (the filter from each chunk's entry state, :func:`chunk_entries`).
+    ``innovations``: also return the innovations and their variances (E, B) (NaN where not
+    measured)."""
     B = len(channels)
     K = len(freqs)
     z = ev.z[:, channels]
@@ -500,13 +519,36 @@ def kalman_loglik(ev: Events, ou_var, ou_tau, freqs, zeta, var, channels, innova
     S_all = np.ones((E, B))
     inn_all = np.zeros((E, B))
     dts = np.diff(ev.t_s, prepend=ev.t_s[0])
-    for a in range(0, E, _BLOCK):
-        d, o, Q = band(*transition_blocks(dts[a : a + _BLOCK], ou_var, ou_tau, freqs, zeta, var))
-        for e in range(d.shape[0]):
-            i = a + e
-            x = _predict(x, P, d[e], o[e], Q[e], P_diag)
-            if any_meas[i]:
-                x, S_all[i], inn_all[i] = _update(x, P, z[i], r[i], gain[i])
+    if n_chunks is None:
+        n_chunks = default_chunks(E) if B <= LOGLIK_CHUNK_MAX_BATCH else 1
+    if n_chunks > 1 and E:
+        grid = chunk_grid(np.zeros(E, bool), n_chunks)
+        L, Bc = grid.shape
+        d, o, Q = band(*transition_blocks(dts, ou_var, ou_tau, freqs, zeta, var))
+        d, o, Q, z, gain, r = (
+            on_grid(a_, grid, v_)
+            for a_, v_ in ((d, 1.0), (o, 0.0), (Q, 0.0), (z, 0.0), (gain, 0.0), (np.repeat(r[:, None], B, 1), 1.0))
+        )
+        n = 2 * (K + 1)
+        x_in, P_in = chunk_entries(d, o, Q, z, r, gain, np.zeros((B, n)), np.moveaxis(P.reshape(n, n, B), -1, 0))
+        x = np.ascontiguousarray(np.moveaxis(x_in, (0, 1), (-2, -1))).reshape(K + 1, 2, Bc * B)
+        P = np.ascontiguousarray(np.moveaxis(P_in, (0, 1), (-2, -1))).reshape(K + 1, 2, K + 1, 2, Bc * B)
+        P_diag = _block_diagonal(P)
+        S_g, inn_g = np.empty((L, Bc * B)), np.empty((L, Bc * B))
+        for s in range(L):
+            x = _predict(x, P, d[s], o[s], Q[s], P_diag)
+            x, S_g[s], inn_g[s] = _update(x, P, z[s], r[s], gain[s])
+        real = grid < E
+        S_all[grid[real]] = S_g.reshape(L, Bc, B)[real]
+        inn_all[grid[real]] = inn_g.reshape(L, Bc, B)[real]
+    else:
+        for a in range(0, E, _BLOCK):
+            d, o, Q = band(*transition_blocks(dts[a : a + _BLOCK], ou_var, ou_tau, freqs, zeta, var))
+            for e in range(d.shape[0]):
+                i = a + e
+                x = _predict(x, P, d[e], o[e], Q[e], P_diag)
+                if any_meas[i]:
+                    x, S_all[i], inn_all[i] = _update(x, P, z[i], r[i], gain[i])
     ll = -0.5 * np.sum(np.where(meas, np.log(2 * np.pi * S_all) + inn_all**2 / S_all, 0.0), axis=0)
     if innovations:
         return ll, np.where(meas, inn_all, np.nan), np.where(meas, S_all, np.nan)
@@ -537,87 +579,300 @@ class Knots:
         return int(self.t_s.size)
 
 
-def rts_smooth(ev: Events, model: MotionModel, knot_mask):
-    """Kalman filter + RTS smoother of all channels over the events.
+#: time chunks of :func:`rts_smooth`: about sqrt(events / CHUNK_EVENTS_PER_ROOT) of them, none
+#: shorter than CHUNK_MIN_EVENTS (a step's numpy call overhead against the work of its batched
+#: arrays, measured: docs/performance.md)
+CHUNK_MIN_EVENTS = 64
+CHUNK_EVENTS_PER_ROOT = 4.0
+
+
+def chunk_starts(knot_mask, n_chunks: int) -> np.ndarray:
+    """Starts (B,) of about ``n_chunks`` near-equal chunks of the event line for :func:`rts_smooth`.
+
+    A chunk starts right after a knot (or before the first knot, or after the last), so that it
+    ends at a knot: the backward pass's running cross covariance with the next knot then starts
+    every chunk as the chunk's last smoothed covariance, which the chunk combination gives."""
+    knot_mask = np.asarray(knot_mask, bool)
+    E = knot_mask.size
+    kn = np.flatnonzero(knot_mask)
+    allowed = np.ones(E, bool)
+    if kn.size:
+        allowed[kn[0] + 1 : kn[-1] + 1] = False
+        allowed[kn[:-1] + 1] = True
+    cand = np.flatnonzero(allowed)
+    targets = np.floor(np.arange(max(int(n_chunks), 1)) * E / max(int(n_chunks), 1)).astype(np.int64)
+    return np.unique(cand[np.clip(np.searchsorted(cand, targets), 0, cand.size - 1)])
+
+
+def _filter_elements(d, o, Q, z, r, gain, P_shape):
+    """Each chunk's element of the associative filtering operator (Sarkka & Garcia-Fernandez,
+    "Temporal parallelization of Bayesian smoothers", IEEE TAC 66, 2021) from the chunk's events
+    in order: the Kalman filter of the chunk's states *given* the state ``x0`` before it,
+    ``x | x0 ~ N(A x0 + b, C)``, and the likelihood of its measurements as a function of ``x0``,
+    ``exp(-x0^T J x0 / 2 + eta^T x0)``.
+
+    Per event: predict ``A <- F A``, ``b <- F b``, ``C <- F C F^T + Q``; update with the
+    innovation ``e = z - h b`` of variance ``S = h C h^T + r`` and the gain ``k = C h^T / S``:
+    ``A <- A - k (h A)``, ``b <- b + k e``, ``C <- C - k h C``, ``J <- J + (h A)^T (h A) / S``,
+    ``eta <- eta + (h A)^T e / S`` (with ``h A`` before the update). Arrays batch last
+    (:func:`_predict`'s band form); ``d, o`` (L, K1, 2, B), ``Q`` (L, K1, 2, 2, B), ``z, r,
+    gain`` (L, B). Returns A, b, C, J, eta ((K1, 2, K1, 2, B) or (K1, 2, B))."""
+    K1, B = P_shape[0], P_shape[-1]
+    A = np.zeros(P_shape)
+    _block_diagonal(A)[...] = np.eye(2)[None, :, :, None]
+    b = np.zeros((K1, 2, B))
+    C = np.zeros(P_shape)
+    C_diag = _block_diagonal(C)
+    J = np.zeros(P_shape)
+    eta = np.zeros((K1, 2, B))
+    for s in range(d.shape[0]):
+        ds, os_ = d[s][:, :, None, None], o[s][:, :, None, None]
+        A = ds * A + os_ * A[:, ::-1]
+        b = _predict(b, C, d[s], o[s], Q[s], C_diag)
+        PH = C[:, :, :, 0].sum(2)
+        S = PH[:, 0].sum(0) + r[s]
+        g = gain[s] / S
+        v = A[:, 0].sum(0)  # h A, (K1, 2, B)
+        e = z[s] - b[:, 0].sum(0)
+        k = PH * g
+        A -= k[:, :, None, None] * v[None, None]
+        b = b + k * e
+        C -= k[:, :, None, None] * PH[None, None]
+        J += (g * v)[:, :, None, None] * v[None, None]
+        eta += v * (g * e)
+    return A, b, C, J, eta
+
+
+def default_chunks(E: int) -> int:
+    """The number of time chunks for ``E`` events (:data:`CHUNK_EVENTS_PER_ROOT`, :data:`CHUNK_MIN_EVENTS`)."""
+    return int(np.clip(np.rint(np.sqrt(E / CHUNK_EVENTS_PER_ROOT)), 1, max(E // CHUNK_MIN_EVENTS, 1)))
+
+
+def chunk_grid(knot_mask, n_chunks: int) -> np.ndarray:
+    """The event index (L, B) of every step of every chunk (:func:`chunk_starts`), ``E`` (an
+    identity event) where a chunk shorter than the longest is padded at its end."""
+    E = np.asarray(knot_mask).size
+    starts = chunk_starts(knot_mask, n_chunks)
+    lens = np.diff(np.append(starts, E))
+    step = np.arange(int(lens.max()))[:, None]
+    return np.where(step < lens[None, :], starts[None, :] + step, E)
+
+
+def on_grid(a, grid, pad_value: float) -> np.ndarray:
+    """Per-event arrays (E, ..., N) on the chunk grid (L, B) as (L, ..., B * N), batch (chunk,
+    member) last; the padding events get ``pad_value``."""
+    a = np.concatenate([a, np.full((1,) + a.shape[1:], pad_value)])
+    g = np.moveaxis(a[grid], 1, -2)
+    return np.ascontiguousarray(g).reshape(g.shape[:-2] + (-1,))
+
+
+def chunk_entries(d, o, Q, z, r, gain, x0, P0):
+    """The filtered state before every chunk: ``x0`` (N, n), ``P0`` (N, n, n) before the first;
+    before each later one the combination of the state before the previous chunk with that
+    chunk's element (:func:`_filter_elements`; Sarkka & Garcia-Fernandez 2021): with ``N(m, P)``
+    before it, ``N(A (I + P J)^-1 (m + P eta) + b, A (I + P J)^-1 P A^T + C)`` after it.
+    Arguments on the chunk grid (:func:`on_grid`, band form). Returns x_in (B, N, n), P_in
+    (B, N, n, n)."""
+    N, n = x0.shape
+    K1 = n // 2
+    Bc = d.shape[-1] // N
+    x_in = np.zeros((Bc, N, n))
+    P_in = np.empty((Bc, N, n, n))
+    x_in[0], P_in[0] = x0, P0
+    if Bc == 1:
+        return x_in, P_in
+    A, b, Cc, J, eta = (
+        np.moveaxis(a.reshape((n,) * ((a.ndim - 1) // 2) + (Bc, N)), (-2, -1), (0, 1))
+        for a in _filter_elements(d, o, Q, z, r, gain, (K1, 2, K1, 2, Bc * N))
+    )
+    eye = np.eye(n)
+    for c in range(1, Bc):
+        m, P = x_in[c - 1], P_in[c - 1]
+        rhs = np.concatenate([(m + (P @ eta[c - 1][..., None])[..., 0])[..., None], P], -1)
+        X = np.linalg.solve(eye + P @ J[c - 1], rhs)  # (I + P J)^-1 (m + P eta), (I + P J)^-1 P
+        x_in[c] = (A[c - 1] @ X[..., :1])[..., 0] + b[c - 1]
+        Pn = A[c - 1] @ X[..., 1:] @ np.swapaxes(A[c - 1], 1, 2) + Cc[c - 1]
+        P_in[c] = 0.5 * (Pn + np.swapaxes(Pn, 1, 2))
+    return x_in, P_in
+
+
+def rts_smooth(ev: Events, model: MotionModel, knot_mask, n_chunks: int | None = None):
+    """Kalman filter + Rauch-Tung-Striebel smoother of all channels over the events.
 
     Returns Knots at the events of ``knot_mask`` and the smoothed residuals (E, C) with their
-    variances (for the outlier gates)."""
-    C = 6
-    K = len(model.freqs_hz)
-    n = 2 * (K + 1)
-    hi = np.flatnonzero(h_vector(K))
-    E = len(ev.t_s)
-    xf = np.empty((E, n, C))
-    Pf = np.empty((E, n, n, C))
-    xp = np.empty((E, n, C))
-    Pp = np.empty((E, n, n, C))
-    Fs = np.empty((E, K + 1, 2, 2, C))
-    x = np.zeros((K + 1, 2, C))
-    P = stationary_cov(model.ou_var, model.var)
-    P_diag = _block_diagonal(P)
-    meas = np.isfinite(ev.z)
-    gain = meas.astype(float)
-    z0 = np.where(meas, ev.z, 0.0)
-    any_meas = meas.any(axis=1)
-    dts = np.diff(ev.t_s, prepend=ev.t_s[0] if E else 0.0)
-    for a in range(0, E, _BLOCK):
-        F, Q = transition_blocks(
-            dts[a : a + _BLOCK], model.ou_var, model.ou_tau_s, model.freqs_hz, model.zeta, model.var
+    variances (for the outlier gates; NaN where a channel is not measured). The channels are
+    independent, so each is smoothed on the events that measure it and the knots only: the laser
+    measures channel 0 alone, and for channels 1-5 a reading between two frames is a prediction
+    step that the exact transition over the whole interval replaces (``Phi(a + b) = Phi(b)
+    Phi(a)``, ``Q(a + b) = Phi(b) Q(a) Phi(b)^T + Q(b)``; the process is stationary, so starting
+    a line later at the same prior changes nothing). The channels sharing one event line are
+    batched (:func:`smooth_line`): with lasers at 5x the frame rate, 3.3x less work."""
+    E, C = ev.z.shape
+    knot_mask = np.asarray(knot_mask, bool)
+    need = np.isfinite(ev.z) | knot_mask[:, None]
+    lines: dict = {}
+    for c in range(C):
+        lines.setdefault(need[:, c].tobytes(), []).append(c)
+    if len(lines) == 1:
+        return smooth_line(ev, model, knot_mask, n_chunks)
+    kn = np.flatnonzero(knot_mask)
+    n = model.n_state
+    mean, cov, cross = np.empty((kn.size, C, n)), np.empty((kn.size, C, n, n)), np.empty((kn.size, C, n, n))
+    res, res_var = np.full((E, C), np.nan), np.full((E, C), np.nan)
+    for ch in lines.values():
+        sel = np.flatnonzero(need[:, ch[0]])
+        sub = Events(ev.t_s[sel], ev.z[sel][:, ch], ev.r[sel], ev.is_frame[sel], ev.index[sel])
+        part = replace(
+            model, zeta=model.zeta[ch], var=model.var[ch], ou_var=model.ou_var[ch], ou_tau_s=model.ou_tau_s[ch]
         )
-        Fs[a : a + F.shape[0]] = F
-        d, o, Q = band(F, Q)
-        for e in range(F.shape[0]):
-            i = a + e
-            x = _predict(x, P, d[e], o[e], Q[e], P_diag)
-            xp[i], Pp[i] = x.reshape(n, C), P.reshape(n, n, C)
-            if any_meas[i]:
-                x, _, _ = _update(x, P, z0[i], ev.r[i], gain[i])
-                P[...] = 0.5 * (P + P.transpose(2, 3, 0, 1, 4))
-            xf[i], Pf[i] = x.reshape(n, C), P.reshape(n, n, C)
-    pa = np.arange(n)
-    pa[0::2] += 1
-    pa[1::2] -= 1
-    # backward pass (channels first for the solves); knots keep mean, cov and the cross
-    # covariance with the next knot: Cov(x_k, x_j) = G_k ... G_{j-1} P_j for k < j (RTS)
-    xf, Pf = np.moveaxis(xf, -1, 1), np.moveaxis(Pf, -1, 1)
-    xp, Pp = np.moveaxis(xp, -1, 1), np.moveaxis(Pp, -1, 1)
+        k, r_, v_ = smooth_line(sub, part, knot_mask[sel], n_chunks)
+        mean[:, ch], cov[:, ch], cross[:, ch] = k.mean, k.cov, k.cross
+        res[np.ix_(sel, ch)] = np.where(np.isfinite(sub.z), r_, np.nan)
+        res_var[np.ix_(sel, ch)] = np.where(np.isfinite(sub.z), v_, np.nan)
+    return Knots(ev.t_s[kn], mean, cov, cross, ev.is_frame[kn]), res, res_var
+
+
+def smooth_line(ev: Events, model: MotionModel, knot_mask, n_chunks: int | None = None):
+    """Kalman filter + Rauch-Tung-Striebel smoother of the channels of ``ev`` (the parameters of
+    ``model`` one per channel) over one event line, in time chunks batched together
+    (:func:`rts_smooth`'s results, residuals at every event).
+
+    The same estimator as the sequential filter and smoother,
+    to rounding (``tests/test_smoother.py`` holds it against a textbook sequential
+    implementation), organised so that numpy's per-call overhead on the small per-event arrays
+    is paid once per chunk step instead of once per event (the associative filtering and
+    smoothing elements of Sarkka & Garcia-Fernandez 2021, :func:`_filter_elements`, with
+    sequential chunks as the leaves of the scan):
+
+    1. the event line is cut into about ``n_chunks`` chunks (:func:`chunk_starts`, each padded
+       to one length with identity events); every chunk's filtering element
+       (:func:`_filter_elements`) is computed at once, batched over the chunks;
+    2. the elements are combined in order (one small step per chunk): with the filtered
+       ``N(m, P)`` before a chunk, the one after it is ``N(A (I + P J)^-1 (m + P eta) + b,
+       A (I + P J)^-1 P A^T + C)``;
+    3. the Kalman filter is run in every chunk from that state, batched over the chunks; per
+       event it keeps the smoother gain into it ``G = P_f F^T P_p^-1`` (of the previous event),
+       ``g = x_f - G x_p`` and ``L = P_f - G F P_f``, so that the RTS step is the affine map
+       ``x_s <- G x_s + g``, ``P_s <- G P_s G^T + L``;
+    4. the backward pass on the same two levels: each chunk's composed map (``E = G_a ... G_b``
+       and the accumulated ``g``, ``L``: their smoothing elements) batched, combined from the last chunk (the
+       smoothed state at every chunk's end), then every chunk from its end, keeping the knots
+       and, with the running ``Cov(x_k, x_m) = G_k+1 ... G_m P_s,m`` back to the previous knot,
+       each knot's cross covariance with the next.
+
+    ``n_chunks``: default about sqrt(E / :data:`CHUNK_EVENTS_PER_ROOT`), one chunk below
+    2 :data:`CHUNK_MIN_EVENTS` events.
+    """
+    C = ev.z.shape[1]
+    K = len(model.freqs_hz)
+    K1, n = K + 1, 2 * (K + 1)
+    E = len(ev.t_s)
     kn = np.flatnonzero(knot_mask)
     Kn = kn.size
+    k_cross = np.zeros((Kn, C, n, n))
+    if E == 0:
+        empty = np.full((0, C), np.nan)
+        return Knots(ev.t_s[kn], np.empty((0, C, n)), np.empty((0, C, n, n)), k_cross, ev.is_frame[kn]), empty, empty
+    grid = chunk_grid(knot_mask, default_chunks(E) if n_chunks is None else n_chunks)
+    L, Bc = grid.shape
+    B = Bc * C
+    pad = grid == E
+    d, o, Q = band(*transition_blocks(np.diff(ev.t_s, prepend=ev.t_s[0]), *model.params()))
+    meas = np.isfinite(ev.z)
+    d, o, Q, z, gain, r = (
+        on_grid(a_, grid, v_)
+        for a_, v_ in (
+            (d, 1.0),
+            (o, 0.0),
+            (Q, 0.0),
+            (np.where(meas, ev.z, 0.0), 0.0),
+            (meas.astype(float), 0.0),
+            (np.repeat(ev.r[:, None], C, 1), 1.0),
+        )
+    )
+    eye = np.eye(n)
+    # 1-2: the filtered state before each chunk (chunk 0: the prior)
+    P0 = np.moveaxis(stationary_cov(model.ou_var, model.var).reshape(n, n, C), -1, 0)
+    x_in, P_in = chunk_entries(d, o, Q, z, r, gain, np.zeros((C, n)), P0)
+    # 3: the filter in every chunk (batch last: the band form of F); the RTS maps (batch first)
+    x = np.ascontiguousarray(np.moveaxis(x_in, (0, 1), (-2, -1))).reshape(K1, 2, B)
+    P = np.ascontiguousarray(np.moveaxis(P_in, (0, 1), (-2, -1))).reshape(K1, 2, K1, 2, B)
+    G = np.empty((L, B, n, n))
+    Lm = np.empty((L, B, n, n))
+    g = np.empty((L, B, n))
+    for s in range(L):
+        FP = d[s][:, :, None, None] * P + o[s][:, :, None, None] * P[:, ::-1]  # F P_f (previous event)
+        Pp = FP * d[s][None, None] + FP[:, :, :, ::-1] * o[s][None, None]
+        _block_diagonal(Pp)[...] += Q[s]
+        xp = d[s] * x + o[s] * x[:, ::-1]
+        FP_b = np.moveaxis(FP.reshape(n, n, B), -1, 0)
+        Gt = np.linalg.solve(np.moveaxis(Pp.reshape(n, n, B), -1, 0), FP_b)  # G^T = P_p^-1 F P_f
+        G[s] = np.swapaxes(Gt, 1, 2)
+        L_s = np.moveaxis(P.reshape(n, n, B), -1, 0) - G[s] @ FP_b
+        Lm[s] = 0.5 * (L_s + np.swapaxes(L_s, 1, 2))
+        g[s] = np.moveaxis(x.reshape(n, B), -1, 0) - (G[s] @ np.moveaxis(xp.reshape(n, B), -1, 0)[..., None])[..., 0]
+        # the update with the event's measurement (:func:`_update`)
+        PH = Pp[:, :, :, 0].sum(2)
+        S = PH[:, 0].sum(0) + r[s]
+        k = PH * (gain[s] / S)
+        x = xp + k * (z[s] - xp[:, 0].sum(0))
+        Pp -= k[:, :, None, None] * PH[None, None]
+        P = 0.5 * (Pp + Pp.transpose(2, 3, 0, 1, 4))
+    padB = np.repeat(pad, C, axis=1)
+    G[padB], Lm[padB], g[padB] = eye, 0.0, 0.0
+    # 4: the smoothed state at every chunk's end (the last: the filtered one), then every chunk
+    x_end = np.empty((Bc, C, n))
+    P_end = np.empty((Bc, C, n, n))
+    x_end[-1] = np.moveaxis(x.reshape(n, Bc, C)[:, -1], 0, -1)
+    P_end[-1] = np.moveaxis(P.reshape(n, n, Bc, C)[:, :, -1], -1, 0)
+    if Bc > 1:
+        Em = np.broadcast_to(eye, (B, n, n)).copy()
+        La = np.zeros((B, n, n))
+        ga = np.zeros((B, n))
+        for s in range(L - 1, -1, -1):
+            Em = G[s] @ Em
+            La = G[s] @ La @ np.swapaxes(G[s], 1, 2) + Lm[s]
+            ga = (G[s] @ ga[..., None])[..., 0] + g[s]
+        Em, La, ga = (a_.reshape((Bc, C) + a_.shape[1:]) for a_ in (Em, La, ga))
+        for c in range(Bc - 2, -1, -1):
+            x_end[c] = (Em[c + 1] @ x_end[c + 1][..., None])[..., 0] + ga[c + 1]
+            Pn = Em[c + 1] @ P_end[c + 1] @ np.swapaxes(Em[c + 1], 1, 2) + La[c + 1]
+            P_end[c] = 0.5 * (Pn + np.swapaxes(Pn, 1, 2))
+    knot_e = np.append(np.asarray(knot_mask, bool), False)
+    kpos_e = np.append(np.cumsum(knot_mask) - 1, -1)
+    is_knot, kpos = knot_e[grid], kpos_e[grid]
+    prev = np.where(pad | (grid == 0), E, grid - 1)
+    prev_knot, prev_kpos = knot_e[prev], kpos_e[prev]
     k_mean = np.empty((Kn, C, n))
     k_cov = np.empty((Kn, C, n, n))
-    k_cross = np.zeros((Kn, C, n, n))
-    res = np.full((E, C), np.nan)
-    res_var = np.full((E, C), np.nan)
-    if E == 0:
-        return Knots(ev.t_s[kn], k_mean, k_cov, k_cross, ev.is_frame[kn]), res, res_var
-    xs, Ps = xf[E - 1], Pf[E - 1]
-    eye = np.broadcast_to(np.eye(n), (C, n, n))
-    prod = eye.copy()
-    kpos = Kn - 1
-    next_Ps = None
-    for i in range(E - 1, -1, -1):
-        if i < E - 1:
-            Fb = Fs[i + 1]  # (K1, 2, 2, C)
-            d = np.stack([Fb[:, 0, 0], Fb[:, 1, 1]], 1).reshape(n, C).T  # (C, n): F[i, i]
-            o = np.stack([Fb[:, 0, 1], Fb[:, 1, 0]], 1).reshape(n, C).T  # F[i, partner(i)]
-            FPf = d[:, :, None] * Pf[i] + o[:, :, None] * Pf[i][:, pa]  # F Pf
-            Gt = np.linalg.solve(Pp[i + 1], FPf)  # G^T = Pp^-1 F Pf
-            G = np.swapaxes(Gt, 1, 2)
-            xs = xf[i] + np.einsum("bij,bj->bi", G, xs - xp[i + 1])
-            Ps = Pf[i] + G @ (Ps - Pp[i + 1]) @ Gt
-            Ps = 0.5 * (Ps + np.swapaxes(Ps, 1, 2))
-            prod = G @ prod
-        ze = ev.z[i]
-        res[i] = ze - xs[:, hi].sum(-1)
-        res_var[i] = ev.r[i] - Ps[:, hi][:, :, hi].sum((-1, -2))
-        if kpos >= 0 and kn[kpos] == i:
-            k_mean[kpos], k_cov[kpos] = xs, Ps
-            if next_Ps is not None:
-                k_cross[kpos] = prod @ next_Ps
-            next_Ps = Ps
-            prod = eye.copy()
-            kpos -= 1
-    return Knots(ev.t_s[kn], k_mean, k_cov, k_cross, ev.is_frame[kn]), res, res_var
+    hxs = np.empty((L, Bc, C))
+    hPsh = np.empty((L, Bc, C))
+    xs = x_end.reshape(B, n)
+    Ps = P_end.reshape(B, n, n)
+    Cr = Ps.copy()  # Cov(x_k, x_m | all), m the next knot (a chunk ends at a knot, or no knot follows)
+    for s in range(L - 1, -1, -1):
+        hxs[s] = xs[:, 0::2].sum(-1).reshape(Bc, C)
+        hPsh[s] = Ps[:, 0::2, 0::2].sum((-1, -2)).reshape(Bc, C)
+        ks = np.flatnonzero(is_knot[s])
+        if ks.size:
+            k_mean[kpos[s, ks]] = xs.reshape(Bc, C, n)[ks]
+            k_cov[kpos[s, ks]] = Ps.reshape(Bc, C, n, n)[ks]
+        xs = (G[s] @ xs[..., None])[..., 0] + g[s]
+        Ps = G[s] @ Ps @ np.swapaxes(G[s], 1, 2) + Lm[s]
+        Ps = 0.5 * (Ps + np.swapaxes(Ps, 1, 2))
+        Cr = G[s] @ Cr
+        ks = np.flatnonzero(prev_knot[s])
+        if ks.size:
+            Cv, Pv = Cr.reshape(Bc, C, n, n), Ps.reshape(Bc, C, n, n)
+            k_cross[prev_kpos[s, ks]] = Cv[ks]
+            Cv[ks] = Pv[ks]
+    # the per-event residuals for the gates
+    real = ~pad
+    hxs_e = np.empty((E, C))
+    hPsh_e = np.empty((E, C))
+    hxs_e[grid[real]] = hxs[real]
+    hPsh_e[grid[real]] = hPsh[real]
+    return Knots(ev.t_s[kn], k_mean, k_cov, k_cross, ev.is_frame[kn]), ev.z - hxs_e, ev.r[:, None] - hPsh_e
 
 
 # --------------------------------------------------------------------------- fitting
@@ -924,19 +1179,97 @@ def smooth(data: SideData, model: MotionModel, dt_frame_s: float, info=None) -> 
 
 # --------------------------------------------------------------------------- between knots
 
-#: queries evaluated at once between knots (the (Q, 6, n, n) temporaries stay a few MB)
-QUERY_BLOCK = 1024
+#: queries evaluated at once between knots (the (Q, 6, 2n) temporaries stay a few MB)
+QUERY_BLOCK = 4096
+#: queries of one knot interval evaluated in one small product (a long gap is split)
+GROUP_QUERIES = 32
+
+
+def _exp_difference(e_d, e_t, x):
+    """``exp(x)`` for ``x = -a (d - tau)`` as ``e_d / e_t`` (``e^(-a d)``, ``e^(-a tau)``), or
+    directly where ``e_t`` may have underflowed (a damped mode across a long gap of knots)."""
+    if np.min(e_t) > 1e-250:
+        return e_d / e_t
+    return np.exp(x)
+
+
+def conditional_rows(tau_s, d_s, model: MotionModel, interval=None):
+    """The position rows of the conditional between two knots, per query and channel.
+
+    For knots a, b (``tau = t - t_a``, ``d = t_b - t_a``) the model's conditional (Barfoot et
+    al. 2014) is ``x(t) = A x_a + P x_b + w``, ``P = Q(tau) Phi(d - tau)^T Q(d)^-1``,
+    ``A = Phi(tau) - P Phi(d)``, ``Cov w = Q(tau) - P Phi(d - tau) Q(tau)``, all block diagonal
+    (the OU block and one 2 x 2 block per mode). The position ``h x`` needs only the first row
+    of every block of ``A`` and ``P`` and the first diagonal entry of every block of ``Cov w``:
+    written out here block by block from the closed forms of :func:`transition_blocks`, with
+    ``u = Q(tau)[0, :] Phi(d - tau)^T`` serving both ``P`` and ``Cov w`` (``Q(tau)`` is
+    symmetric), the terms of ``d`` once per interval and ``Phi(d - tau)`` from those of ``d``
+    and ``tau`` (``e^(-a (d - tau)) = e^(-a d) / e^(-a tau)`` and the angle difference).
+
+    tau_s : (M,) s; d_s : (M,) s, or (U,) with ``interval`` (M,) the interval of each query.
+    Returns hA, hP (M, 6, n) and the position's own variance ``h Cov(w) h^T`` (M, 6).
+    """
+    tau = np.asarray(tau_s, float)[:, None]
+    d = np.asarray(d_s, float)[:, None]
+    at = slice(None) if interval is None else np.asarray(interval)
+    ou_var, ou_tau, freqs, zeta, var = model.params()
+    M, C, K = tau.shape[0], ou_var.size, len(freqs)
+    hA = np.zeros((M, C, K + 1, 2))
+    hP = np.zeros((M, C, K + 1, 2))
+    # the OU block (its second state, the constant, is neither moved nor driven)
+    e_t = np.exp(-tau / ou_tau)
+    e_d = np.exp(-d / ou_tau)[at]
+    q_t = ou_var * -np.expm1(-2.0 * tau / ou_tau)
+    u0 = q_t * _exp_difference(e_d, e_t, -(d[at] - tau) / ou_tau)
+    p0 = u0 / (ou_var * -np.expm1(-2.0 * d / ou_tau))[at]
+    hP[:, :, 0, 0] = p0
+    hA[:, :, 0, 0] = e_t - p0 * e_d
+    q_w = q_t - p0 * u0
+    for k, f in enumerate(freqs):
+        w = 2 * np.pi * f
+        z = zeta[:, k]
+        a = z * w
+        wd = w * np.sqrt(1.0 - z * z)
+        r, m, v = a / wd, w / wd, var[:, k]
+        # the interval: Phi(d) and Q(d)^-1
+        e, c, s = np.exp(-a * d), np.cos(wd * d), np.sin(wd * d)
+        e2 = e * e
+        om = -np.expm1(-2 * a * d)
+        q00 = v * (om - e2 * (2 * r * c * s + 2 * r * r * s * s))
+        q11 = v * (om - e2 * (-2 * r * c * s + 2 * r * r * s * s))
+        q01 = v * 2 * e2 * m * r * s * s
+        det = q00 * q11 - q01 * q01
+        i00, i01, i11 = (x_[at] for x_ in (q11 / det, -q01 / det, q00 / det))
+        e_d, c_d, s_d = e[at], c[at], s[at]
+        fd00, fd01, fd11 = e_d * (c_d + r * s_d), e_d * m * s_d, e_d * (c_d - r * s_d)
+        # the query: Phi(tau) and Q(tau), row 0
+        e, c, s = np.exp(-a * tau), np.cos(wd * tau), np.sin(wd * tau)
+        e2 = e * e
+        qt00 = v * (-np.expm1(-2 * a * tau) - e2 * (2 * r * c * s + 2 * r * r * s * s))
+        qt01 = v * 2 * e2 * m * r * s * s
+        # Phi(d - tau)
+        e_r, c_r, s_r = _exp_difference(e_d, e, -a * (d[at] - tau)), c_d * c + s_d * s, s_d * c - c_d * s
+        fr01 = e_r * m * s_r
+        u0 = qt00 * e_r * (c_r + r * s_r) + qt01 * fr01
+        u1 = -qt00 * fr01 + qt01 * e_r * (c_r - r * s_r)
+        p0 = u0 * i00 + u1 * i01
+        p1 = u0 * i01 + u1 * i11
+        hP[:, :, k + 1, 0], hP[:, :, k + 1, 1] = p0, p1
+        hA[:, :, k + 1, 0] = e * (c + r * s) - (p0 * fd00 - p1 * fd01)
+        hA[:, :, k + 1, 1] = e * m * s - (p0 * fd01 + p1 * fd11)
+        q_w = q_w + qt00 - (p0 * u0 + p1 * u1)
+    return hA.reshape(M, C, -1), hP.reshape(M, C, -1), q_w
 
 
 def channel_positions(knots: Knots, model: MotionModel, t_query):
     """Mean (M, 6) and variance (M, 6) of every channel's position at query times, and the
-    inside mask (M,): the model's conditional given the two bracketing knots (exact for a
-    linear Gauss-Markov model), with their smoothed joint distribution. Outside the knots'
-    span the values are NaN (never extrapolated).
-
-    For knots a, b (tau = t - t_a, d = t_b - t_a): P = Q(tau) Phi(d - tau)^T Q(d)^-1,
-    x(t) = (Phi(tau) - P Phi(d)) x_a + P x_b + w, Cov w = Q(tau) - P Phi(d - tau) Q(tau).
-    ``knots`` arrays may be h5py datasets: only the rows around the queries are read.
+    inside mask (M,): the model's conditional given the two bracketing knots
+    (:func:`conditional_rows`; exact for a linear Gauss-Markov model), with their smoothed joint
+    distribution: with ``v = (hA, hP)`` and ``Sigma`` the joint covariance of the two knots,
+    ``mean = v (x_a, x_b)``, ``var = h Cov(w) h^T + v Sigma v^T``. The queries of one interval
+    share its ``Sigma`` in one small matrix product (at most :data:`GROUP_QUERIES` rows). Outside
+    the knots' span the values are NaN (never extrapolated). ``knots`` arrays may be h5py
+    datasets: only the rows around the queries are read.
     """
     tq = np.asarray(t_query, float)
     tk = np.asarray(knots.t_s)
@@ -946,77 +1279,80 @@ def channel_positions(knots: Knots, model: MotionModel, t_query):
     if tk.size == 0:
         return mean, var, np.zeros(M, bool)
     inside = (tq >= tk[0]) & (tq <= tk[-1])
-    K = len(model.freqs_hz)
-    h = h_vector(K)
-    par = (model.ou_var, model.ou_tau_s, model.freqs_hz, model.zeta, model.var)
+    h = h_vector(len(model.freqs_hz))
     idx = np.flatnonzero(inside)
     if tk.size == 1:
-        sel = idx
-        mean[sel] = np.asarray(knots.mean[0]) @ h
-        var[sel] = np.einsum("i,cij,j->c", h, np.asarray(knots.cov[0]), h)
+        mean[idx] = np.asarray(knots.mean[0]) @ h
+        var[idx] = np.einsum("i,cij,j->c", h, np.asarray(knots.cov[0]), h)
         return mean, var, inside
+    n = h.size
     for s in range(0, idx.size, QUERY_BLOCK):
         q = idx[s : s + QUERY_BLOCK]
         t = tq[q]
         j = np.clip(np.searchsorted(tk, t, side="right") - 1, 0, tk.size - 2)
         j0, j1 = int(j.min()), int(j.max()) + 2
-        jj = j - j0
         km = np.asarray(knots.mean[j0:j1])
         kc = np.asarray(knots.cov[j0:j1])
         kx = np.asarray(knots.cross[j0:j1])
-        tau = t - tk[j]
-        # the interval's terms once per knot interval, the query's per query; only row 0 of each
-        # block of P and A (h picks the first state of every block) and Qc[0, 0] are needed:
-        # P0 = (Q(tau)[0, :] Phi(d - tau)^T) Q(d)^-1, A0 = Phi(tau)[0, :] - P0 Phi(d),
-        # Qc00 = Q(tau)[0, 0] - P0 (Phi(d - tau) Q(tau)[:, 0])  (all 2 x 2 blocks, (Q, C, K1, 2))
         ju, inv = np.unique(j, return_inverse=True)
-        Pd, Qd = (x_[inv] for x_ in transition_blocks(tk[ju + 1] - tk[ju], *par, batch_first=True))
-        Pt, Qt = transition_blocks(tau, *par, batch_first=True)
-        Pr, _ = transition_blocks(tk[j + 1] - t, *par, batch_first=True)
-        Qd[..., 0, 1, 1] = 1.0  # the unobserved constant: no process noise, A = 1
-        det = Qd[..., 0, 0] * Qd[..., 1, 1] - Qd[..., 0, 1] * Qd[..., 1, 0]
-        q0 = Qt[..., 0, :]  # Q(tau)[0, :]
-        u = np.stack([(q0 * Pr[..., 0, :]).sum(-1), (q0 * Pr[..., 1, :]).sum(-1)], -1)  # q0 Pr^T
-        P0 = (
-            np.stack(
-                [
-                    u[..., 0] * Qd[..., 1, 1] - u[..., 1] * Qd[..., 1, 0],
-                    -u[..., 0] * Qd[..., 0, 1] + u[..., 1] * Qd[..., 0, 0],
-                ],
-                -1,
-            )
-            / det[..., None]
-        )
-        A0 = Pt[..., 0, :] - (P0[..., :, None] * Pd).sum(-2)
-        w_ = (Pr * Qt[..., None, :, 0]).sum(-1)  # Phi(d - tau) Q(tau)[:, 0]
-        Qc00 = Qt[..., 0, 0] - (P0 * w_).sum(-1)
-        nq = t.size
-        hA = A0.reshape(nq, 6, -1)
-        hB = P0.reshape(nq, 6, -1)
-        ma, mb = km[jj], km[jj + 1]
-        mean[q] = (hA * ma).sum(-1) + (hB * mb).sum(-1)
-        # h Cov h^T of x(t): the conditional's own part and the knots' joint covariance
-        v = Qc00.sum(-1)
-        a_, b_ = hA[..., None, :], hB[..., :, None]
-        v += (a_ @ kc[jj] @ hA[..., :, None])[..., 0, 0]
-        v += 2 * (a_ @ kx[jj] @ b_)[..., 0, 0]
-        v += (hB[..., None, :] @ kc[jj + 1] @ b_)[..., 0, 0]
-        var[q] = v
+        hA, hP, q_w = conditional_rows(t - tk[j], tk[ju + 1] - tk[ju], model, inv)
+        v = np.concatenate([hA, hP], -1)  # (Q, 6, 2n)
+        u = ju - j0
+        mean[q] = (v * np.concatenate([km[u], km[u + 1]], -1)[inv]).sum(-1)
+        # groups of the queries of one interval (a long one split), each one product with its Sigma
+        order = np.argsort(inv, kind="stable")
+        first = np.r_[0, np.flatnonzero(np.diff(inv[order])) + 1]
+        rank = np.arange(q.size) - np.repeat(first, np.diff(np.r_[first, q.size]))
+        grp = np.empty(q.size, np.int64)
+        row = np.empty(q.size, np.int64)
+        key = inv[order] * (q.size // GROUP_QUERIES + 1) + rank // GROUP_QUERIES
+        gk, g_of = np.unique(key, return_inverse=True)
+        grp[order], row[order] = g_of, rank % GROUP_QUERIES
+        gu = u[gk // (q.size // GROUP_QUERIES + 1)]  # knot a of each group
+        Sig = np.empty((gk.size, 6, 2 * n, 2 * n))
+        Sig[..., :n, :n] = kc[gu]
+        Sig[..., :n, n:] = kx[gu]
+        Sig[..., n:, :n] = np.swapaxes(kx[gu], -1, -2)
+        Sig[..., n:, n:] = kc[gu + 1]
+        V = np.zeros((gk.size, 6, min(GROUP_QUERIES, int(row.max()) + 1), 2 * n))
+        V[grp, :, row] = v
+        var[q] = q_w + ((V @ Sig) * V).sum(-1)[grp, :, row]
     return mean, var, inside
 
 
-def pose_at(knots: Knots, model: MotionModel, t_query):
-    """Target pose in ``cam`` and its 6 x 6 covariance at query times.
+def antenna_at(side: SmoothedSide, t_query):
+    """The antenna in ``body`` at query times: :func:`pipeline.chain.chain_to_body` (eqs 1, 3)
+    of the pose :func:`channel_positions` gives, written for this one use so that it costs
+    ~1 us a query: the pose ``y = M^-1 w``, ``R_cam_tgt = exp(y_theta) R_nom``; quaternions
+    composed with numpy (:func:`pipeline.frames.quat_mul`: scipy's ``Rotation.__mul__`` costs
+    0.7 us a rotation) as ``q_body_ant = q_body_cam exp(y_theta) (q_nom q_tgt_ant)``; and, the
+    channels being independent, the covariance ``T diag(var) T^T`` with ``T = J M^-1``
+    (``J`` the chain's Jacobian, :func:`pipeline.chain.chain_to_body`), only its position block
+    and attitude diagonal.
 
-    Returns R_cam_tgt (Rotation of M, identity outside), t_cam_tgt (M, 3) m, cov (M, 6, 6) in
-    (t m, theta_cam rad), inside (M,)."""
-    mean, var, inside = channel_positions(knots, model, t_query)
+    Returns p_body (M, 3) m, q_body_xyzw (M, 4), pos_cov (M, 3, 3) m^2, att_var (M, 3) rad^2
+    (NaN outside) and inside (M,)."""
+    from pipeline.frames import quat_mul
+
+    model = side.model
+    R_body_cam, t_body_cam, R_tgt_ant, t_tgt_ant = side.chain
+    mean, var, inside = channel_positions(side.knots, model, t_query)
     y = np.where(inside[:, None], mean, 0.0) @ model.M_inv.T
-    cov = np.einsum("ic,mc,jc->mij", model.M_inv, np.where(inside[:, None], var, 0.0), model.M_inv)
-    R, t = y_to_pose(y, model.R_nom, model.t_nom)
-    t[~inside] = np.nan
-    cov[~inside] = np.nan
-    return R, t, cov, inside
+    var = np.where(inside[:, None], var, 0.0)
+    R_theta = Rotation.from_rotvec(y[:, 3:])
+    M_bc = R_body_cam.as_matrix()
+    r_cam = R_theta.apply(model.R_nom.apply(np.asarray(t_tgt_ant, float)))  # R_cam_tgt t_tgt_ant
+    p = np.asarray(t_body_cam, float) + (model.t_nom + y[:, :3] + r_cam) @ M_bc.T  # eq (1)
+    q_nt = (model.R_nom * R_tgt_ant).as_quat()
+    q = quat_mul(quat_mul(R_body_cam.as_quat(), R_theta.as_quat()), q_nt)  # eq (3)
+    # T = J M^-1: position rows M_bc (M^-1[:3] - [r_cam]x M^-1[3:]), attitude rows M_bc M^-1[3:]
+    Mt, Mr = model.M_inv[:3], model.M_inv[3:]
+    T_p = (M_bc @ Mt)[None] - np.einsum("ij,mjc->mic", M_bc, np.cross(r_cam[:, None, :], Mr.T[None]).transpose(0, 2, 1))
+    pos_cov = np.einsum("mic,mc,mjc->mij", T_p, var, T_p)
+    att_var = var @ ((M_bc @ Mr) ** 2).T
+    out = ~inside
+    p[out], q[out], pos_cov[out], att_var[out] = np.nan, np.nan, np.nan, np.nan
+    return p, q, pos_cov, att_var, inside
 
 
 # --------------------------------------------------------------------------- one side, end to end
@@ -1106,17 +1442,10 @@ class SmoothedSampler:
         self.max_gap_s = float(max_gap_s)
 
     def __call__(self, t_query):
-        from pipeline.chain import chain_to_body
         from pipeline.products import Sampled, frame_flags
 
         tq = np.asarray(t_query, float)
-        R, t, cov, inside = pose_at(self.side.knots, self.side.model, tq)
-        R_body_cam, t_body_cam, R_tgt_ant, t_tgt_ant = self.side.chain
-        p, R_ba, c = chain_to_body(
-            R_body_cam, t_body_cam, R, np.nan_to_num(t), R_tgt_ant, t_tgt_ant, np.nan_to_num(cov)
-        )
-        q = R_ba.as_quat() if len(tq) else np.zeros((0, 4))
-        p[~inside], q[~inside], c[~inside] = np.nan, np.nan, np.nan
+        p, q, pos_cov, att_var, inside = antenna_at(self.side, tq)
         flags = frame_flags(self.track, tq, inside)
         tf, tl = self.side.t_frames_s, self.side.t_laser_s
         k = np.searchsorted(tf, tq)
@@ -1128,9 +1457,7 @@ class SmoothedSampler:
             flags["near_range_not_used"] = inside & (d > 0.5 * self.max_gap_s)
         else:
             flags["near_range_not_used"] = inside.copy()
-        return Sampled(
-            p, q, c[:, :3, :3], np.diagonal(c[:, 3:, 3:], axis1=1, axis2=2).copy(), inside, **flags, bridged=bridged
-        )
+        return Sampled(p, q, pos_cov, att_var, inside, **flags, bridged=bridged)
 
 
 class FallbackSampler:
@@ -1167,9 +1494,52 @@ def open_samplers(tracks, motion_paths, cal: dict, max_gap_s: float) -> list:
 
 # --------------------------------------------------------------------------- motion.h5
 
-#: layout version of ``motion.h5``
-MOTION_VERSION = 1
+#: layout version of ``motion.h5`` (2: the knots without the constant state, covariances packed)
+MOTION_VERSION = 2
 _MODEL_FIELDS = ("t_nom", "M", "M_inv", "freqs_hz", "zeta", "var", "ou_var", "ou_tau_s")
+
+
+def stored_states(n_state: int) -> np.ndarray:
+    """The states ``motion.h5`` keeps of a knot: all but the unobserved constant (state 1, the
+    second of the OU block). It has mean 0, variance 1 and no correlation with any other state
+    or time, and the position rows of the conditional between knots are 0 there
+    (:func:`conditional_rows`), so it changes no sample; dropping it keeps 2K + 1 of 2K + 2."""
+    return np.r_[0, 2:n_state]
+
+
+def pack_knots(mean, cov, cross):
+    """The knot arrays as ``motion.h5`` stores them: the :func:`stored_states` (m of them) of the
+    mean (K, 6, m) and the cross covariance with the next knot (K, 6, m, m), the covariance as
+    its upper triangle, row by row (K, 6, m (m + 1) / 2): 4.0 kB a knot with 3 modes instead of
+    6.5 kB. The covariances are exactly symmetric (:func:`rts_smooth`), so the round trip
+    :func:`unpack_knots` is exact."""
+    keep = stored_states(mean.shape[-1])
+    iu = np.triu_indices(keep.size)
+    c = cov[..., keep[:, None], keep]
+    return mean[..., keep], c[..., iu[0], iu[1]], cross[..., keep[:, None], keep]
+
+
+def unpack_knots(kind: str, a, n_state: int) -> np.ndarray:
+    """One array of :func:`pack_knots` (``kind``: mean, cov or cross) back in the layout of
+    :class:`Knots`, the constant state restored (mean 0, variance 1, cross covariance 1)."""
+    keep = stored_states(n_state)
+    m = keep.size
+    a = np.asarray(a)
+    lead = a.shape[: a.ndim - (1 if kind in ("mean", "cov") else 2)]
+    if kind == "mean":
+        out = np.zeros(lead + (n_state,))
+        out[..., keep] = a
+        return out
+    out = np.zeros(lead + (n_state, n_state))
+    if kind == "cov":
+        iu = np.triu_indices(m)
+        full = np.empty(lead + (m, m))
+        full[..., iu[0], iu[1]] = a
+        full[..., iu[1], iu[0]] = a
+        a = full
+    out[..., keep[:, None], keep] = a
+    out[..., 1, 1] = 1.0
+    return out
 
 
 def write_motion(path, cal, frames: dict, ranges: dict, log_name: str = "") -> dict:
@@ -1200,7 +1570,8 @@ def write_motion(path, cal, frames: dict, ranges: dict, log_name: str = "") -> d
     K, ns = len(model.freqs_hz), model.n_state
     used_f = np.ones(data.t_frame_s.size, bool)
     used_l = np.ones(data.t_laser_s.size, bool)
-    need = n * 6 * (ns + 2 * ns * ns) * 8
+    m = stored_states(ns).size
+    need = n * 6 * (m + m * (m + 1) // 2 + m * m) * 8
     with H5Writer(path, {"version": MOTION_VERSION, "fallback": ""}, need) as w:
         w.create("/model/q_nom_xyzw", None, None, data=model.R_nom.as_quat())
         for f in _MODEL_FIELDS:
@@ -1208,13 +1579,16 @@ def write_motion(path, cal, frames: dict, ranges: dict, log_name: str = "") -> d
         w.create("/model/laser_gain", None, None, data=np.float64(model.laser_gain))
         w.create("/knots/t_s", (n,), np.float64)
         w.create("/knots/is_frame", (n,), np.bool_)
-        w.create("/knots/mean", (n, 6, ns), np.float64)
-        w.create("/knots/cov", (n, 6, ns, ns), np.float64)
-        w.create("/knots/cross", (n, 6, ns, ns), np.float64)
+        states = {"states": "OU, then (q, q'/w) of every mode (pipeline.smoother.stored_states)"}
+        w.create("/knots/mean", (n, 6, m), np.float64, states)
+        w.create("/knots/cov", (n, 6, m * (m + 1) // 2), np.float64, {**states, "packed": "upper triangle, by rows"})
+        w.create("/knots/cross", (n, 6, m, m), np.float64, {**states, "with": "the next knot"})
         a = 0
         for kn in smooth_windows(data, model, dt, used_f, used_l, info):
-            for f in ("t_s", "is_frame", "mean", "cov", "cross"):
-                w.write(f"/knots/{f}", a, getattr(kn, f))
+            w.write("/knots/t_s", a, kn.t_s)
+            w.write("/knots/is_frame", a, kn.is_frame)
+            for f, x_ in zip(("mean", "cov", "cross"), pack_knots(kn.mean, kn.cov, kn.cross)):
+                w.write(f"/knots/{f}", a, x_)
             a += len(kn)
         if a != n:
             raise RuntimeError(f"{path}: {a} knots smoothed, {n} expected")
@@ -1225,13 +1599,24 @@ def write_motion(path, cal, frames: dict, ranges: dict, log_name: str = "") -> d
     return info
 
 
+class _StoredKnotArray:
+    """A knot dataset of ``motion.h5`` read by rows in the layout of :class:`Knots` (:func:`unpack_knots`)."""
+
+    def __init__(self, ds, kind: str, n_state: int):
+        self.ds, self.kind, self.n_state = ds, kind, n_state
+
+    def __getitem__(self, rows):
+        return unpack_knots(self.kind, self.ds[rows], self.n_state)
+
+
 class _LazyKnots:
     """:class:`Knots` whose arrays are the datasets of an open ``motion.h5`` (read by slices)."""
 
-    def __init__(self, f):
+    def __init__(self, f, n_state: int):
         g = f["knots"]
         self.t_s = g["t_s"][()]
-        self.mean, self.cov, self.cross, self.is_frame = g["mean"], g["cov"], g["cross"], g["is_frame"]
+        self.is_frame = g["is_frame"]
+        self.mean, self.cov, self.cross = (_StoredKnotArray(g[k], k, n_state) for k in ("mean", "cov", "cross"))
 
     def __len__(self):
         return int(self.t_s.size)
@@ -1245,6 +1630,14 @@ def open_motion(path, cal):
     import h5py
 
     f = h5py.File(path, "r")
+    version = int(f.attrs.get("version", 0))
+    if version != MOTION_VERSION:
+        from pipeline.errors import InputError
+
+        f.close()
+        raise InputError(
+            path, "version", version, f"motion.h5 layout {MOTION_VERSION} expected", "run smooth_motion again"
+        )
     reason = f.attrs.get("fallback", "")
     reason = reason.decode() if isinstance(reason, bytes) else str(reason)
     if reason:
@@ -1260,7 +1653,7 @@ def open_motion(path, cal):
     info = json.loads(f["info"][()].decode())
     side = SmoothedSide(
         model,
-        _LazyKnots(f),
+        _LazyKnots(f, model.n_state),
         f["t_frames_s"][()],
         f["t_laser_s"][()],
         (cal.R_body_cam, np.asarray(cal.t_body_cam, float), cal.R_tgt_ant, np.asarray(cal.t_tgt_ant, float)),
