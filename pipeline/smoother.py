@@ -23,8 +23,9 @@ channels are then independent scalar problems with one shared time line, solved 
 batched over channels). The laser Jacobian's change along the flight times the reference's error
 (< 1e-6 m) is neglected.
 
-Motion model, per channel: an Ornstein-Uhlenbeck term (slow motion, offset) plus one damped
-resonator driven by white noise per wing mode found in the data,
+Motion model, per channel: a random constant (the offset from the nominal pose, no process
+noise), an Ornstein-Uhlenbeck term (slow motion) and one damped resonator driven by white noise
+per wing mode found in the data,
 
     q'' + 2 zeta w q' + w^2 q = noise,      stationary variance var (so that the process noise
                                              gives the honest growth of the sigma between
@@ -33,7 +34,11 @@ resonator driven by white noise per wing mode found in the data,
 The mode frequencies come from the frames (iterative prewhitening: the strongest periodogram peak
 of all channels, its frequency refined by least squares, fitted and removed, until no peak is
 significant); each channel's mode variances from the least-squares amplitudes; the dampings and
-the OU term by maximum likelihood (the Kalman filter's innovations) on a stretch of the flight.
+the OU term by maximum likelihood (the Kalman filter's innovations) on a stretch of the flight,
+where both may reach zero process noise: the process noise of a component is proportional to its
+variance (``2 var / tau``, ``4 zeta w var``), so for the offset and a mode of hundreds of sigmas
+any floor on it would be a random walk comparable with what the measurements leave, and the
+sigmas too large.
 
 Output: the smoothed state, its covariance and the covariance with the next knot at the *knots*
 (the frame times, and laser readings where no frame is near). Between two knots the state is the
@@ -76,8 +81,9 @@ KNOT_GAP_FRAMES = 1.0
 #: outlier gates on the smoothed residuals: laser (sigmas), frames (chi2 with 6 dof)
 RANGE_GATE_SIGMA = 4.0
 FRAME_GATE_CHI2 = 40.0
-#: damping bounds of the resonators
-ZETA_MIN, ZETA_MAX = 1e-9, 0.5
+#: damping bounds of the resonators: zero is a mode the data show to be coherent (no process
+#: noise; any floor is ``4 zeta w var`` of it, a random walk for a mode of hundreds of sigmas)
+ZETA_MIN, ZETA_MAX = 0.0, 0.5
 
 
 class FitError(RuntimeError):
@@ -94,7 +100,8 @@ class MotionModel:
     R_nom, t_nom : nominal pose (the chart's origin); M (6, 6): ``w = M y``; M_inv = M^-1;
     laser_gain : ``a`` in ``j y = a w_0``; freqs_hz (K,) mode frequencies (shared by the channels);
     zeta (6, K), var (6, K): damping and stationary variance of each mode in each channel (w units^2);
-    ou_var (6,), ou_tau_s (6,): the OU term of each channel.
+    ou_var (6,), ou_tau_s (6,): the OU term of each channel; offset_var (6,): prior variance of
+    each channel's offset (a random constant, :func:`offset_prior_var`).
     """
 
     R_nom: Rotation
@@ -107,6 +114,7 @@ class MotionModel:
     var: np.ndarray
     ou_var: np.ndarray
     ou_tau_s: np.ndarray
+    offset_var: np.ndarray
     info: dict = field(default_factory=dict)
 
     @property
@@ -121,8 +129,8 @@ class MotionModel:
 def h_vector(n_modes: int) -> np.ndarray:
     """The channel's position from its state: the first entry of every 2 x 2 block.
 
-    State of a channel: block 0 = (OU term, an unobserved constant of unit variance that keeps
-    every block 2 x 2), block k = resonator k as (q, q'/w)."""
+    State of a channel: block 0 = (offset + OU term, offset), the offset a random constant, so
+    that the position stays the first entry of every block; block k = resonator k as (q, q'/w)."""
     h = np.zeros(2 * (1 + n_modes))
     h[0::2] = 1.0
     return h
@@ -133,7 +141,8 @@ def transition_blocks(dt, ou_var, ou_tau, freqs, zeta, var, batch_first: bool = 
 
     dt : (E,) s; ou_var, ou_tau : (B,); freqs : (K,); zeta, var : (B, K)
     Returns F, Q : (E, K + 1, 2, 2, B) (``batch_first``: (E, B, K + 1, 2, 2), contiguous).
-    Resonator states are (q, q'/w), so that the stationary
+    Block 0 is (p, c) = (offset + OU term, offset): ``p' = e p + (1 - e) c``, the process noise on
+    p alone. Resonator states are (q, q'/w), so that the stationary
     covariance of each resonator is ``var I`` and ``Q = var (I - F F^T)``, written out so that it
     keeps its digits for tiny damping.
     """
@@ -151,6 +160,7 @@ def transition_blocks(dt, ou_var, ou_tau, freqs, zeta, var, batch_first: bool = 
         Q = Qv = np.zeros((E, K + 1, 2, 2, B))
     F, Q, F_out, Q_out = Fv, Qv, F, Q
     F[:, 0, 0, 0] = np.exp(-dt / ou_tau[None, :])
+    F[:, 0, 0, 1] = -np.expm1(-dt / ou_tau[None, :])
     F[:, 0, 1, 1] = 1.0
     Q[:, 0, 0, 0] = ou_var[None, :] * -np.expm1(-2.0 * dt / ou_tau[None, :])
     for k, f in enumerate(freqs):
@@ -206,16 +216,33 @@ def transition(dt, ou_var, ou_tau, freqs, zeta, var):
     return dense(np.moveaxis(F, -1, 1)), dense(np.moveaxis(Q, -1, 1))
 
 
-def stationary_cov(ou_var, var) -> np.ndarray:
-    """P_inf as (K + 1, 2, K + 1, 2, B): diag(ou_var, 1, var_1, var_1, ...)."""
+def stationary_cov(ou_var, var, offset_var) -> np.ndarray:
+    """The prior P_0 as (K + 1, 2, K + 1, 2, B): block 0 ``[[ou_var + offset_var, offset_var],
+    [offset_var, offset_var]]`` (p = offset + OU, c = offset), then diag(var_1, var_1, ...)."""
     ou_var = np.asarray(ou_var, float)
     var = np.asarray(var, float).reshape(ou_var.size, -1)
+    offset_var = np.broadcast_to(np.asarray(offset_var, float), ou_var.shape)
     B, K = var.shape
-    d = np.concatenate([ou_var[:, None], np.ones((B, 1)), np.repeat(var, 2, axis=1)], axis=1)  # (B, n)
+    d = np.concatenate([(ou_var + offset_var)[:, None], offset_var[:, None], np.repeat(var, 2, axis=1)], axis=1)
     n = d.shape[1]
     P = np.zeros((n, n, B))
     P[np.arange(n), np.arange(n)] = d.T
+    P[0, 1] = P[1, 0] = offset_var
     return P.reshape(K + 1, 2, K + 1, 2, B)
+
+
+#: the offset's prior variance in multiples of the frames' mean square about the nominal pose
+#: (+ 1 for a channel that hardly moves): diffuse, so that the offset is the data's alone
+OFFSET_PRIOR_FACTOR = 10.0
+
+
+def offset_prior_var(w_frame) -> np.ndarray:
+    """(6,) prior variance of each channel's offset from the nominal pose (w = 0): the nominal
+    pose is the mean of the per-frame poses, so no window of the flight sits further from it
+    than the frames themselves do; :data:`OFFSET_PRIOR_FACTOR` times their mean square about it
+    (w units^2)."""
+    w = np.asarray(w_frame, float)
+    return OFFSET_PRIOR_FACTOR * (np.mean(w * w, axis=0) + 1.0)
 
 
 # --------------------------------------------------------------------------- measurements
@@ -478,13 +505,14 @@ def _update(x, P, z, r, gain):
     return x, S, inn
 
 
-def kalman_loglik(ev: Events, ou_var, ou_tau, freqs, zeta, var, channels, innovations: bool = False):
+def kalman_loglik(ev: Events, ou_var, ou_tau, freqs, zeta, var, offset_var, channels, innovations: bool = False):
     """Log-likelihood (B,) of the events under B parameter sets; set b models channel
     ``channels[b]`` (its values ``ev.z[:, channels[b]]``; NaN: not measured). Arrays are
     batch-last ("structure of arrays") and the block-diagonal transitions are applied blockwise:
     stacked small matmuls were 10x slower; the per-event cost is mostly numpy's call overhead,
-    so every parameter set and channel goes through one pass. ``innovations``: also return the
-    innovations and their variances (E, B) (NaN where not measured)."""
+    so every parameter set and channel goes through one pass. ou_var, ou_tau, offset_var (B,),
+    zeta, var (B, K). ``innovations``: also return the innovations and their variances (E, B)
+    (NaN where not measured)."""
     B = len(channels)
     K = len(freqs)
     z = ev.z[:, channels]
@@ -494,7 +522,7 @@ def kalman_loglik(ev: Events, ou_var, ou_tau, freqs, zeta, var, channels, innova
     any_meas = meas.any(axis=1)
     r = ev.r
     x = np.zeros((K + 1, 2, B))
-    P = stationary_cov(ou_var, var)
+    P = stationary_cov(ou_var, var, offset_var)
     P_diag = _block_diagonal(P)
     E = len(ev.t_s)
     S_all = np.ones((E, B))
@@ -553,7 +581,7 @@ def rts_smooth(ev: Events, model: MotionModel, knot_mask):
     Pp = np.empty((E, n, n, C))
     Fs = np.empty((E, K + 1, 2, 2, C))
     x = np.zeros((K + 1, 2, C))
-    P = stationary_cov(model.ou_var, model.var)
+    P = stationary_cov(model.ou_var, model.var, model.offset_var)
     P_diag = _block_diagonal(P)
     meas = np.isfinite(ev.z)
     gain = meas.astype(float)
@@ -623,22 +651,28 @@ def rts_smooth(ev: Events, model: MotionModel, knot_mask):
 # --------------------------------------------------------------------------- fitting
 
 #: first grid of the maximum-likelihood fit: a damping shared by the modes of a channel, and
-#: the OU term's time constant and variance (as multiples of the least-squares residual's);
-#: the longest time constant makes the OU term a random constant (an offset)
-_ZETA_GRID = (1e-7, 1e-5, 1e-3, 0.03)
+#: the OU term's time constant and variance (as multiples of the least-squares residual's excess
+#: over the noise, + 0.01); the offset is its own random constant, so the OU term is only slow
+#: motion, and _OU_OFF times that variance at the longest time constant is none (a state's
+#: variance stays positive; its random walk, 2e-8 per second at most, is nothing)
+_ZETA_GRID = (0.0, 1e-7, 1e-5, 1e-3, 0.03)
 _TAU_GRID_S = (0.1, 3.0, 1000.0)
 _OU_SCALE_GRID = (1.0, 10.0)
-#: then each parameter on its own, twice: these factors
-_ZETA_STEPS = (0.1, 10.0)
+_OU_OFF = 1e-3
+#: then each parameter on its own, twice: these factors (0.0: the mode coherent; a damping of 0
+#: stays 0)
+_ZETA_STEPS = (0.0, 0.1, 10.0)
 _VAR_STEPS = (0.5, 2.0)
 _OU_STEPS = (0.3, 3.0)
 #: events of the fitting stretch at most (the likelihood is a Kalman pass per candidate batch)
 FIT_MAX_EVENTS = 1500
+#: false-alarm probability of a process-noise term (a damping, the OU term) kept in the model
+NOISE_FALSE_ALARM = 1e-3
 
 
-def _loglik_channels(ev: Events, ou_var, ou_tau, freqs, zeta, var, innovations: bool = False):
+def _loglik_channels(ev: Events, ou_var, ou_tau, freqs, zeta, var, offset_var, innovations: bool = False):
     """Log-likelihoods (S, 6) of S parameter sets of every channel, all in one Kalman pass.
-    Arguments are (S, 6) and (S, 6, K)."""
+    Arguments are (S, 6) and (S, 6, K); ``offset_var`` (6,) is shared by the sets."""
     S = ou_var.shape[0]
     K = len(freqs)
     out = kalman_loglik(
@@ -648,6 +682,7 @@ def _loglik_channels(ev: Events, ou_var, ou_tau, freqs, zeta, var, innovations: 
         freqs,
         zeta.reshape(-1, K),
         var.reshape(-1, K),
+        np.tile(np.asarray(offset_var, float), S),
         np.tile(np.arange(6), S),
         innovations,
     )
@@ -656,7 +691,7 @@ def _loglik_channels(ev: Events, ou_var, ou_tau, freqs, zeta, var, innovations: 
     return out.reshape(S, 6)
 
 
-def _one_at_a_time(ev, freqs, zeta, var, ou_var, ou_tau):
+def _one_at_a_time(ev, freqs, zeta, var, ou_var, ou_tau, offset_var):
     """One round of coordinate search: every parameter of every channel scaled by each step
     with the others held; each (channel, parameter) takes its best step; the combination is
     kept where it does not lower the channel's likelihood."""
@@ -679,7 +714,7 @@ def _one_at_a_time(ev, freqs, zeta, var, ou_var, ou_tau):
             OT[i] *= f
         elif kind == "ou":
             OV[i] *= f
-    ll = _loglik_channels(ev, OV, OT, freqs, Z, V)
+    ll = _loglik_channels(ev, OV, OT, freqs, Z, V, offset_var)
     ch = np.arange(6)
     new = [zeta.copy(), var.copy(), ou_var.copy(), ou_tau.copy()]
     groups = {}
@@ -699,13 +734,56 @@ def _one_at_a_time(ev, freqs, zeta, var, ou_var, ou_tau):
             new[3] = np.where(better, OT[best, ch], ou_tau)
         else:
             new[2] = np.where(better, OV[best, ch], ou_var)
-    ll_new = _loglik_channels(ev, new[2][None], new[3][None], freqs, new[0][None], new[1][None])[0]
+    ll_new = _loglik_channels(ev, new[2][None], new[3][None], freqs, new[0][None], new[1][None], offset_var)[0]
     keep = ll_new >= ll[0]
     zeta = np.where(keep[:, None], new[0], zeta)
     var = np.where(keep[:, None], new[1], var)
     ou_var = np.where(keep, new[2], ou_var)
     ou_tau = np.where(keep, new[3], ou_tau)
     return zeta, var, ou_var, ou_tau, np.where(keep, ll_new, ll[0])
+
+
+def _significant_noise(ev, freqs, zeta, var, ou_var, ou_tau, offset_var, off, ll):
+    """Backward elimination of the process-noise terms the data do not ask for.
+
+    A damping and the OU term are variances of process noise whose absence (zeta = 0; the OU
+    term ``off`` = (variance, time constant) of the grid's "none") is on the boundary of the
+    fit: on noise alone the maximum likelihood puts them above it about half of the time (a
+    likelihood gain of order 1, measured 0.1-3.6 on the study's flights), and every such term
+    only makes the sigmas larger than the errors (an OU term of 0.03 frame variances at 0.1 s
+    doubles the variance of a channel measured by frames alone). So each channel's term with the
+    smallest loss of likelihood on removal goes while that loss is below the likelihood ratio of
+    false-alarm probability :data:`NOISE_FALSE_ALARM` (half chi2 of 1 degree of freedom for a
+    damping, 2 for the OU term), as the modes themselves are kept only when significant
+    (:func:`find_modes`). Returns zeta, ou_var, ou_tau, ll."""
+    from scipy.special import gammainccinv
+
+    K = len(freqs)
+    # half the chi2 quantile of dof degrees of freedom at 2 * alpha (the boundary's half of it)
+    thr = np.array([float(gammainccinv(dof / 2, 2 * NOISE_FALSE_ALARM)) for dof in [2] + [1] * K])
+    ch = np.arange(6)
+    zeta, ou_var, ou_tau = zeta.copy(), ou_var.copy(), ou_tau.copy()
+    for _ in range(K + 1):
+        S = K + 2  # the model, without its OU term, without each mode's damping
+        Z = np.repeat(zeta[None], S, 0)
+        OV = np.repeat(ou_var[None], S, 0)
+        OT = np.repeat(ou_tau[None], S, 0)
+        OV[1], OT[1] = off
+        for m in range(K):
+            Z[2 + m, :, m] = 0.0
+        lls = _loglik_channels(ev, OV, OT, freqs, Z, np.repeat(var[None], S, 0), offset_var)
+        present = np.concatenate([(ou_var != off[0])[None], (zeta > 0).T], 0)  # (K + 1, 6)
+        loss = np.where(present, lls[0][None] - lls[1:], np.inf)
+        j = np.argmin(loss, axis=0)
+        drop = loss[j, ch] < thr[j]
+        if not drop.any():
+            return zeta, ou_var, ou_tau, lls[0]
+        ll = np.where(drop, lls[1 + j, ch], lls[0])
+        ou_var = np.where(drop & (j == 0), off[0], ou_var)
+        ou_tau = np.where(drop & (j == 0), off[1], ou_tau)
+        for m in range(K):
+            zeta[:, m] = np.where(drop & (j == 1 + m), 0.0, zeta[:, m])
+    return zeta, ou_var, ou_tau, ll
 
 
 def fit_model(data: SideData, basis, *, freqs_hz=None, use_frame=None, use_laser=None) -> MotionModel:
@@ -743,9 +821,11 @@ def fit_model(data: SideData, basis, *, freqs_hz=None, use_frame=None, use_laser
     var = np.maximum(0.5 * (coef[:, 1::2] ** 2 + coef[:, 2::2] ** 2), 1e-8) if K else np.zeros((6, 0))
     _, model = _ls_fit(t - t[0], W, 1.0 / s2, freqs)
     excess = np.maximum(np.mean((W - model) ** 2 / s2[:, None], axis=0) - 1.0, 0.0)
-    ou0 = excess + coef[:, 0] ** 2 + 1e-2
-    # grid: shared damping x OU time constant x OU variance
+    ou0 = excess + 1e-2
+    offset_var = offset_prior_var(data.w_frame[fm])
+    # grid: shared damping x OU time constant x OU variance, and no OU term
     cands = [(z, tau, sc) for z in _ZETA_GRID for tau in _TAU_GRID_S for sc in _OU_SCALE_GRID]
+    cands += [(z, _TAU_GRID_S[-1], _OU_OFF) for z in _ZETA_GRID]
     S = len(cands)
     zz, tt, ss = (np.array([c[i] for c in cands]) for i in range(3))
     ll = _loglik_channels(
@@ -755,19 +835,24 @@ def fit_model(data: SideData, basis, *, freqs_hz=None, use_frame=None, use_laser
         freqs,
         np.broadcast_to(zz[:, None, None], (S, 6, K)).copy(),
         np.repeat(var[None], S, 0),
+        offset_var,
     )
     b = np.argmax(ll, axis=0)
     zeta = np.repeat(zz[b][:, None], K, axis=1)
     ou_tau, ou_var = tt[b], ss[b] * ou0
     for _ in range(2):
-        zeta, var, ou_var, ou_tau, llc = _one_at_a_time(ev, freqs, zeta, var, ou_var, ou_tau)
+        zeta, var, ou_var, ou_tau, llc = _one_at_a_time(ev, freqs, zeta, var, ou_var, ou_tau, offset_var)
+    off = (_OU_OFF * ou0, np.full(6, _TAU_GRID_S[-1]))
+    zeta, ou_var, ou_tau, llc = _significant_noise(ev, freqs, zeta, var, ou_var, ou_tau, offset_var, off, llc)
     info = {
         "modes_hz": [round(float(f), 4) for f in freqs],
         "fit_span_s": [float(lo), float(hi)],
         "fit_events": int(len(ev.t_s)),
         "loglik": float(llc.sum()),
+        "damped_modes": int(np.count_nonzero(zeta)),
+        "slow_channels": int(np.count_nonzero(ou_var != off[0])),
     }
-    return MotionModel(R_nom, t_nom, M, M_inv, gain, freqs, zeta, var, ou_var, ou_tau, info)
+    return MotionModel(R_nom, t_nom, M, M_inv, gain, freqs, zeta, var, ou_var, ou_tau, offset_var, info)
 
 
 # --------------------------------------------------------------------------- one side
@@ -973,8 +1058,12 @@ def channel_positions(knots: Knots, model: MotionModel, t_query):
         Pd, Qd = (x_[inv] for x_ in transition_blocks(tk[ju + 1] - tk[ju], *par, batch_first=True))
         Pt, Qt = transition_blocks(tau, *par, batch_first=True)
         Pr, _ = transition_blocks(tk[j + 1] - t, *par, batch_first=True)
-        Qd[..., 0, 1, 1] = 1.0  # the unobserved constant: no process noise, A = 1
+        # states without process noise (the offset c of block 0; a coherent mode, zeta = 0) are
+        # their own conditional, x(t) = Phi(tau) x_a: Q(tau) is 0 in their rows, so P is 0 there
+        # with any finite stand-in for the inverse of their zero Q(d)
+        Qd[..., 0, 1, 1] = 1.0
         det = Qd[..., 0, 0] * Qd[..., 1, 1] - Qd[..., 0, 1] * Qd[..., 1, 0]
+        det = np.where(det > 0, det, 1.0)
         q0 = Qt[..., 0, :]  # Q(tau)[0, :]
         u = np.stack([(q0 * Pr[..., 0, :]).sum(-1), (q0 * Pr[..., 1, :]).sum(-1)], -1)  # q0 Pr^T
         P0 = (
@@ -1043,6 +1132,7 @@ def noise_scales(data: SideData, model: MotionModel, info: dict) -> tuple[float,
         model.freqs_hz,
         model.zeta[None],
         model.var[None],
+        model.offset_var,
         innovations=True,
     )
     late = (np.arange(len(ev.t_s)) >= len(ev.t_s) // 4)[:, None]
@@ -1168,8 +1258,8 @@ def open_samplers(tracks, motion_paths, cal: dict, max_gap_s: float) -> list:
 # --------------------------------------------------------------------------- motion.h5
 
 #: layout version of ``motion.h5``
-MOTION_VERSION = 1
-_MODEL_FIELDS = ("t_nom", "M", "M_inv", "freqs_hz", "zeta", "var", "ou_var", "ou_tau_s")
+MOTION_VERSION = 2
+_MODEL_FIELDS = ("t_nom", "M", "M_inv", "freqs_hz", "zeta", "var", "ou_var", "ou_tau_s", "offset_var")
 
 
 def write_motion(path, cal, frames: dict, ranges: dict, log_name: str = "") -> dict:
@@ -1244,7 +1334,19 @@ def open_motion(path, cal):
 
     import h5py
 
+    from pipeline.errors import InputError
+
     f = h5py.File(path, "r")
+    version = int(f.attrs.get("version", 0))
+    if version != MOTION_VERSION:
+        f.close()
+        raise InputError(
+            path,
+            "version",
+            version,
+            f"motion.h5 layout {version}; this code reads layout {MOTION_VERSION}",
+            "rerun smooth_motion (snakemake reruns it when pipeline/smoother.py changes)",
+        )
     reason = f.attrs.get("fallback", "")
     reason = reason.decode() if isinstance(reason, bytes) else str(reason)
     if reason:

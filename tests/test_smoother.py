@@ -16,6 +16,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from scipy.linalg import expm
+from scipy.spatial.transform import Rotation
 
 from pipeline import smoother as sm
 from pipeline.flags import Flag
@@ -194,3 +195,77 @@ def test_windows_bound_the_memory_and_keep_the_sigmas_honest(monkeypatch, occlud
     m2, v2, _ = sm.channel_positions(many.knots, one.model, t)
     assert np.all(v2 >= 0.99 * v1)
     assert np.max(np.abs(m1 - m2) / np.sqrt(v2)) < 3.0
+
+
+def test_sigmas_of_coherent_motion_are_the_data_s_own_and_hold_across_a_gap():
+    """Coherent modes (pure sinusoids, as the simulator's) of up to 220 frame sigmas and offsets
+    of ~100 (the least-squares offset the demo's 1.3 Hz mode leaves is ~30): any process noise the
+    data do not ask for (a random walk of the offset, a floor on the dampings, an OU term fitted
+    to noise) makes the sigmas too large, most of all across a gap. Before the offset was its own
+    random constant and each process-noise term had to be significant: sigmas 1.38-2.02x the
+    least-squares posterior's in every flight, RMS error/sigma 0.94 outside and 0.83 inside a
+    0.4 s gap. Channel-level flights (no geometry: the channel basis is the identity), the mode
+    frequencies given (their estimation is tested elsewhere); six flights, each smoothed with its
+    fitted model for 25 draws of the noise: ~6000 degrees of freedom (150 draws x 6 channels x 7
+    parameters) per figure, so its RMS error/sigma is known to ~1-2 %; the band is +-10 %."""
+    freqs = np.array([1.3, 4.1, 8.7])
+    amp = 0.25 * np.array(
+        [[5.3, 1.35, 0.34], [88, 19, 4.2], [890, 177, 44], [166, 34, 8.2], [620, 127, 32], [127, 24, 6.0]]
+    )  # the demo's ant1 in w units (channel x mode), a quarter
+    rate, dur, gap, s2_laser = 50.0, 2.0, (0.9, 0.4), 0.054
+    tf = np.arange(0.0, dur, 1 / rate)
+    tl = tf[:-1] + 0.3 / rate
+    tf = tf[(tf < gap[0]) | (tf >= gap[0] + gap[1])]
+    tq = np.linspace(tf[0], tf[-1], 300)
+    in_gap = (tq >= gap[0]) & (tq < gap[0] + gap[1])
+    basis = (Rotation.identity(), np.zeros(3), np.eye(6), np.eye(6), 1.0)
+    rng = np.random.default_rng(3)
+    z2, ratio = [], []
+    for _ in range(6):
+        phase = rng.uniform(0, 2 * np.pi, amp.shape)
+        offset = rng.normal(0.0, 100.0, 6)
+
+        def truth(t):
+            return offset + np.sum(amp * np.sin(2 * np.pi * freqs * t[:, None, None] + phase), axis=2)
+
+        wf, wl, wq = truth(tf), truth(tl)[:, 0], truth(tq)
+
+        def draw():
+            return sm.SideData(
+                tf,
+                wf + rng.normal(size=wf.shape),
+                np.ones(tf.size),
+                tl,
+                wl + rng.normal(0.0, np.sqrt(s2_laser), tl.size),
+                np.full(tl.size, s2_laser),
+            )
+
+        data = draw()
+        model = sm.fit_model(data, basis, freqs_hz=freqs)
+        si, sl = sm.noise_scales(data, model, model.info)
+        for r in range(25):
+            d = data if r == 0 else draw()
+            d.s2_frame, d.s2_laser = d.s2_frame * si * si, d.s2_laser * sl * sl
+            kn, _, _ = sm.smooth(d, model, 1 / rate)
+            mean, var, _ = sm.channel_positions(kn, model, tq)
+            z2.append((wq - mean) ** 2 / var)
+            if r == 0:  # the posterior of offset (free) + sinusoids (the model's priors) by least squares
+                H = [
+                    np.column_stack([np.ones_like(t)] + [g(2 * np.pi * f * t) for f in freqs for g in (np.cos, np.sin)])
+                    for t in (d.t_frame_s, d.t_laser_s, tq)
+                ]
+                v_ls = np.empty_like(var)
+                for c in range(6):
+                    info = np.diag(np.concatenate([[0.0], np.repeat(1 / model.var[c], 2)]))
+                    info += H[0].T @ (H[0] / d.s2_frame[:, None])
+                    if c == 0:
+                        info += H[1].T @ (H[1] / d.s2_laser[:, None])
+                    v_ls[:, c] = np.einsum("ti,ij,tj->t", H[2], np.linalg.inv(info), H[2])
+                ratio.append(np.mean(var / v_ls))
+    z2 = np.array(z2)
+    for sel in (~in_gap, in_gap):  # before: 0.94 and 0.83
+        rms = float(np.sqrt(z2[:, sel].mean()))
+        assert 0.9 < rms < 1.1, (rms, np.sqrt(z2[:, sel].mean(axis=(0, 1))))
+    # no process noise the data do not ask for (one of the six flights keeps a fast OU term in
+    # channel 0 at 2x the variance, a false alarm of likelihood gain 6.4); before: 1.38-2.02
+    assert 0.99 < np.median(ratio) < 1.01, ratio

@@ -242,10 +242,12 @@ def track_of(frames: dict) -> AntennaTrack:
     )
 
 
-def true_model(fl: Flight, side: str, basis) -> sm.MotionModel:
+def true_model(fl: Flight, side: str, basis, w_frame) -> sm.MotionModel:
     """The motion model of a side from the simulator's truth: its modes' frequencies, each
-    channel's variance of each mode (from the mode's motion in ``cam``), no damping, a tiny
-    slow term (the offset of the mean pose)."""
+    channel's variance of each mode (from the mode's motion in ``cam``), the flight's damping
+    (0: pure sinusoids), no slow term (an OU term of negligible variance: it is a state, its
+    variance must be positive); the offset of the mean pose is unknown, its prior the smoother's
+    (:func:`pipeline.smoother.offset_prior_var` of the frames ``w_frame``)."""
     R_nom, t_nom, M, M_inv, gain = basis
     s = fl.sides[side]
     R_cam_body = s.calib.R_body_cam.inv()
@@ -270,8 +272,9 @@ def true_model(fl: Flight, side: str, basis) -> sm.MotionModel:
         np.array(freqs)[order],
         zeta,
         var,
-        np.full(6, 100.0),
-        np.full(6, 1e5),
+        np.full(6, 1e-6),
+        np.full(6, 1e3),
+        sm.offset_prior_var(w_frame),
         {"bound": True},
     )
 
@@ -286,8 +289,8 @@ def samplers(fl: Flight, estimator: str):
             continue
         model = None
         if estimator == "bound":
-            _, basis, _ = sm.side_data(fl.cal[side], fl.frames[side], fl.ranges[side])
-            model = true_model(fl, side, basis)
+            data, basis, _ = sm.side_data(fl.cal[side], fl.frames[side], fl.ranges[side])
+            model = true_model(fl, side, basis, data.w_frame)
         try:
             s = sm.smooth_side(
                 fl.cal[side], fl.frames[side], fl.ranges[side], model=model, estimate_noise=estimator != "bound"
