@@ -21,8 +21,11 @@ three estimators of each side's motion:
   each channel's mode amplitudes, no damping, no slow term): what knowing the motion model
   exactly would give.
 
-and compared with the truth: RMS length and roll errors, their RMS error/sigma, the share of
-valid pulses, and the same inside the gap of the gap flights.
+and compared with the truth: RMS length and roll errors, their RMS error/sigma with its 95 %
+interval from a bootstrap over the seeds, the share of valid pulses, and the same inside the gap
+of the gap flights. After smoothing a flight's error is a handful of independent samples (the
+modes' amplitudes and phases, the offset: ~10-15 over a 4 s flight, 3-5 inside a 0.2-0.3 s gap),
+so the demo and gap cases run over more seeds (:data:`CALIBRATION_SEEDS`).
 """
 
 from __future__ import annotations
@@ -368,7 +371,9 @@ def with_modes(sc: dict, extra: dict) -> dict:
 
 
 def cases(duration_s: float, quick: bool = False):
-    """(sweep, x, scenario(seed), simulate kwargs) of the study."""
+    """(sweep, x, scenario(seed), simulate kwargs, calibration) of the study; ``calibration``:
+    the demo and gap cases, whose error/sigma are issue 11's calibration targets (run over more
+    seeds: inside a gap a flight's error is only 3-5 independent samples)."""
 
     def base(seed):
         return base_scenario(seed, duration_s)
@@ -380,6 +385,7 @@ def cases(duration_s: float, quick: bool = False):
             r,
             lambda seed, r=r: with_modes(merge(base(seed), {"camera": {"rate_hz": r}}), FAST_MODES),
             {},
+            False,
         )
     freqs = (5.0, 13.0) if quick else (2.0, 5.0, 8.0, 11.0, 13.0, 14.0)
     for f in freqs:
@@ -391,35 +397,57 @@ def cases(duration_s: float, quick: bool = False):
             f,
             lambda seed, extra=extra: with_modes(merge(base(seed), {"camera": {"rate_hz": 30.0}}), extra),
             {},
+            False,
         )
-    for g in (0.2,) if quick else (0.05, 0.1, 0.2, 0.4):
-        yield "ant1 LEDs occluded (s), demo", g, base, {"occlusion": ("ant1", 0.45 * duration_s, g)}
+    yield "demo, no gap (flight length, s)", duration_s, base, {}, True
+    for g in (0.2,) if quick else (0.05, 0.2, 0.4):
+        yield "ant1 LEDs occluded (s), demo", g, base, {"occlusion": ("ant1", 0.45 * duration_s, g)}, True
     for g in (0.3,) if quick else (0.1, 0.3, 0.6):
-        yield "ant2 laser silent (s), demo", g, base, {"laser_silent": ("ant2", 0.45 * duration_s, g)}
+        yield "ant2 laser silent (s), demo", g, base, {"laser_silent": ("ant2", 0.45 * duration_s, g)}, True
     for z in (0.01,) if quick else (0.003, 0.01, 0.03):
-        yield "narrow-band random modes (damping), demo", z, base, {"zeta": z}
+        yield "narrow-band random modes (damping), demo", z, base, {"zeta": z}, False
 
 
 #: figures pooled over the seeds of a case as RMS (errors, error/sigma) or mean (the others)
 _RMS_KEYS = ("rms_mm", "rms_arcsec", "err_over_sigma")
+#: bootstrap resamples of the seeds for the 95 % intervals of the RMS error/sigma
+BOOTSTRAP = 4000
 
 
 def pool(rs: list) -> dict:
+    """The per-seed figures ``rs`` of one case and estimator pooled over the seeds; each RMS
+    error/sigma also gets ``<key>_ci``, its 95 % interval from a bootstrap over the seeds (a
+    flight's error after smoothing is a handful of independent samples, inside a 0.2-0.3 s gap
+    about 3-5: over 40 seeds the whole flight's figure is known to about +-6 %, a gap's to about
+    +-11 %)."""
     out = {k: v for k, v in rs[0].items() if not isinstance(v, float)}
+    rng = np.random.default_rng(0)
     for k in rs[0]:
         vals = [r[k] for r in rs if isinstance(r.get(k), float)]
         if vals and isinstance(rs[0][k], float):
             out[k] = float(np.sqrt(np.mean(np.square(vals)))) if k.endswith(_RMS_KEYS) else float(np.mean(vals))
+            if k.endswith("err_over_sigma"):
+                v2 = np.square(vals)
+                boot = np.sqrt(v2[rng.integers(0, v2.size, (BOOTSTRAP, v2.size))].mean(axis=1))
+                out[k + "_ci"] = [float(x) for x in np.percentile(boot, [2.5, 97.5])]
     out["seeds"] = len(rs)
     return out
 
 
-def run(seeds=(11, 12, 13, 14, 15), duration_s: float = 4.0, quick: bool = False, log=print) -> list:
+#: the default seeds: of every case, and of the calibration cases (:func:`cases`); with these
+#: the study takes ~15 min on one core
+SEEDS = tuple(range(11, 21))
+CALIBRATION_SEEDS = tuple(range(11, 41))
+
+
+def run(
+    seeds=SEEDS, calibration_seeds=CALIBRATION_SEEDS, duration_s: float = 4.0, quick: bool = False, log=print
+) -> list:
     rows = []
-    for sweep, x, make, kw in cases(duration_s, quick):
+    for sweep, x, make, kw, calibration in cases(duration_s, quick):
         t0 = time.monotonic()
         per = {est: [] for est in ESTIMATORS}
-        for seed in seeds:
+        for seed in calibration_seeds if calibration else seeds:
             fl = simulate(make(seed), **kw)
             for est in ESTIMATORS:
                 per[est].append(evaluate(fl, est))
@@ -432,9 +460,11 @@ def run(seeds=(11, 12, 13, 14, 15), duration_s: float = 4.0, quick: bool = False
             f"{sweep} = {x:g}: "
             + "; ".join(
                 f'{r["estimator"]} roll {r.get(gap + "roll_rms_arcsec", np.nan):.3f}" '
-                f"(e/s {r.get(gap + 'roll_err_over_sigma', np.nan):.2f}) length "
+                f"(e/s {r.get(gap + 'roll_err_over_sigma', np.nan):.2f} "
+                f"{np.round(r.get(gap + 'roll_err_over_sigma_ci', [np.nan] * 2), 2).tolist()}) length "
                 f"{r.get(gap + 'length_rms_mm', np.nan):.4f} mm "
-                f"(e/s {r.get(gap + 'length_err_over_sigma', np.nan):.2f}) "
+                f"(e/s {r.get(gap + 'length_err_over_sigma', np.nan):.2f} "
+                f"{np.round(r.get(gap + 'length_err_over_sigma_ci', [np.nan] * 2), 2).tolist()}) "
                 f"valid {r.get(gap + 'valid_pct', r['valid_pct']):.1f} %"
                 for r in rows[-3:]
             )
@@ -451,7 +481,8 @@ STYLE = {
 
 
 def plot(rows, path: Path) -> None:
-    """Roll and length RMS error and RMS error/sigma against each sweep's variable."""
+    """Roll and length RMS error and RMS error/sigma (with its 95 % interval over the seeds)
+    against each sweep's variable."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -468,14 +499,15 @@ def plot(rows, path: Path) -> None:
             st_, label = STYLE[est]
             axes[0, c].semilogy(x, [r.get(pre + "roll_rms_arcsec", np.nan) for r in rr], st_, label=label)
             axes[1, c].semilogy(x, [r.get(pre + "length_rms_mm", np.nan) for r in rr], st_, label=label)
-            axes[2, c].plot(x, [r.get(pre + "roll_err_over_sigma", np.nan) for r in rr], st_, label=f"{label}: roll")
-            axes[2, c].plot(
-                x,
-                [r.get(pre + "length_err_over_sigma", np.nan) for r in rr],
-                st_[0] + ":",
-                color=axes[2, c].lines[-1].get_color(),
-                label=f"{label}: length",
-            )
+            color = None  # length in the colour of roll, dotted
+            for q, ls in (("roll", st_), ("length", st_[0] + ":")):
+                k = f"{pre}{q}_err_over_sigma"
+                y = np.array([r.get(k, np.nan) for r in rr], float)
+                ci = np.array([r.get(k + "_ci", (np.nan, np.nan)) for r in rr], float).reshape(-1, 2)
+                eb = axes[2, c].errorbar(
+                    x, y, yerr=np.abs(ci.T - y), fmt=ls, capsize=2, color=color, label=f"{label}: {q}"
+                )
+                color = eb[0].get_color()
         where = " (in the gap)" if gap[c] else ""
         axes[0, c].set_title(sw, fontsize=9)
         axes[0, c].set_ylabel(f"roll RMS error{where} (arcsec)")
@@ -493,19 +525,29 @@ def plot(rows, path: Path) -> None:
     plt.close(fig)
 
 
+def seed_text(seeds) -> str:
+    """``11-50`` for a run of consecutive seeds, else the list."""
+    seeds = list(seeds)
+    if len(seeds) > 2 and seeds == list(range(seeds[0], seeds[0] + len(seeds))):
+        return f"{seeds[0]}-{seeds[-1]}"
+    return " ".join(map(str, seeds))
+
+
 def markdown(rows, args) -> str:
     lines = [
         "# The continuous-time estimator against per-frame interpolation (issue 11)",
         "",
-        f"Command: `python -m pipeline.studies.smoother --out docs/figures` (seeds "
-        f"{' '.join(map(str, args.seeds))}, each figure pooled over them as RMS; {args.duration:g} s flights "
+        f"Command: `python -m pipeline.studies.smoother --out docs/figures` ({len(args.seeds)} seeds per "
+        f"case, {seed_text(args.seeds)}; {len(args.calibration_seeds)} for the demo and gap cases, "
+        f"{seed_text(args.calibration_seeds)}; each figure pooled over them as RMS, the error/sigma with "
+        f"its 95 % interval from a bootstrap over the seeds in brackets; {args.duration:g} s flights "
         "at the measurement level, 1 kHz pulses; "
         "`pipeline/studies/smoother.py` says how they are simulated). Gap rows: the figures inside "
         "the gap (pulses valid and errors there); the others: the whole flight.",
         "",
-        '| sweep | x | estimator | valid % | roll RMS (") | roll err/sigma | length RMS (mm) | '
+        '| sweep | x | estimator | seeds | valid % | roll RMS (") | roll err/sigma | length RMS (mm) | '
         'length err/sigma | median roll sigma (") | median length sigma (mm) |',
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         pre = "gap_" if "gap_valid_pct" in r else ""
@@ -513,10 +555,14 @@ def markdown(rows, args) -> str:
 
         def g(k, fmt):
             v = r.get(pre + k)
-            return format(v, fmt) if v is not None else "-"
+            if v is None:
+                return "-"
+            ci = r.get(pre + k + "_ci")
+            return format(v, fmt) + (f" [{ci[0]:{fmt}}, {ci[1]:{fmt}}]" if ci else "")
 
         lines.append(
-            f"| {r['sweep']} | {r['x']:g} | {r['estimator']} | {val:.1f} | {g('roll_rms_arcsec', '.3f')} | "
+            f"| {r['sweep']} | {r['x']:g} | {r['estimator']} | {r['seeds']} | {val:.1f} | "
+            f"{g('roll_rms_arcsec', '.3f')} | "
             f"{g('roll_err_over_sigma', '.2f')} | {g('length_rms_mm', '.4f')} | "
             f"{g('length_err_over_sigma', '.2f')} | {g('roll_sigma_arcsec', '.3f')} | "
             f"{g('length_sigma_mm', '.4f')} |"
@@ -527,7 +573,14 @@ def markdown(rows, args) -> str:
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", default="docs/figures")
-    ap.add_argument("--seeds", type=int, nargs="+", default=[11, 12, 13, 14, 15])
+    ap.add_argument("--seeds", type=int, nargs="+", default=list(SEEDS), help="seeds of every case")
+    ap.add_argument(
+        "--calibration-seeds",
+        type=int,
+        nargs="+",
+        default=list(CALIBRATION_SEEDS),
+        help="seeds of the demo and gap cases (issue 11's sigma-calibration targets)",
+    )
     ap.add_argument("--duration", type=float, default=4.0, help="flight length, s")
     ap.add_argument("--quick", action="store_true", help="a few cases only (a minute)")
     ap.add_argument("--replot", action="store_true", help="only redraw the figure from smoother.json")
@@ -537,7 +590,13 @@ def main(argv=None) -> None:
     if args.replot:
         rows = json.loads((out / "smoother.json").read_text())
     else:
-        rows = run(tuple(args.seeds), args.duration, args.quick, log=lambda m: print(m, flush=True))
+        rows = run(
+            tuple(args.seeds),
+            tuple(args.calibration_seeds),
+            args.duration,
+            args.quick,
+            log=lambda m: print(m, flush=True),
+        )
         (out / "smoother.json").write_text(json.dumps(rows, indent=1, sort_keys=True, default=str) + "\n")
     (out / "smoother.md").write_text(markdown(rows, args))
     plot(rows, out / "smoother.png")
