@@ -25,7 +25,7 @@ and compared with the truth: RMS length and roll errors, their RMS error/sigma w
 interval from a bootstrap over the seeds, the share of valid pulses, and the same inside the gap
 of the gap flights. After smoothing a flight's error is a handful of independent samples (the
 modes' amplitudes and phases, the offset: ~10-15 over a 4 s flight, 3-5 inside a 0.2-0.3 s gap),
-so the demo and gap cases run over more seeds (:data:`CALIBRATION_SEEDS`).
+so the cases of issue 11's calibration targets run over more seeds (:data:`CALIBRATION_SEEDS`).
 """
 
 from __future__ import annotations
@@ -372,8 +372,9 @@ def with_modes(sc: dict, extra: dict) -> dict:
 
 def cases(duration_s: float, quick: bool = False):
     """(sweep, x, scenario(seed), simulate kwargs, calibration) of the study; ``calibration``:
-    the demo and gap cases, whose error/sigma are issue 11's calibration targets (run over more
-    seeds: inside a gap a flight's error is only 3-5 independent samples)."""
+    the cases whose error/sigma are issue 11's calibration targets (the demo, a 0.2 s occlusion, a
+    0.3 s silent laser), run over more seeds: inside a gap a flight's error is only 3-5
+    independent samples."""
 
     def base(seed):
         return base_scenario(seed, duration_s)
@@ -401,9 +402,9 @@ def cases(duration_s: float, quick: bool = False):
         )
     yield "demo, no gap (flight length, s)", duration_s, base, {}, True
     for g in (0.2,) if quick else (0.05, 0.2, 0.4):
-        yield "ant1 LEDs occluded (s), demo", g, base, {"occlusion": ("ant1", 0.45 * duration_s, g)}, True
+        yield "ant1 LEDs occluded (s), demo", g, base, {"occlusion": ("ant1", 0.45 * duration_s, g)}, g == 0.2
     for g in (0.3,) if quick else (0.1, 0.3, 0.6):
-        yield "ant2 laser silent (s), demo", g, base, {"laser_silent": ("ant2", 0.45 * duration_s, g)}, True
+        yield "ant2 laser silent (s), demo", g, base, {"laser_silent": ("ant2", 0.45 * duration_s, g)}, g == 0.3
     for z in (0.01,) if quick else (0.003, 0.01, 0.03):
         yield "narrow-band random modes (damping), demo", z, base, {"zeta": z}, False
 
@@ -418,8 +419,8 @@ def pool(rs: list) -> dict:
     """The per-seed figures ``rs`` of one case and estimator pooled over the seeds; each RMS
     error/sigma also gets ``<key>_ci``, its 95 % interval from a bootstrap over the seeds (a
     flight's error after smoothing is a handful of independent samples, inside a 0.2-0.3 s gap
-    about 3-5: over 40 seeds the whole flight's figure is known to about +-6 %, a gap's to about
-    +-11 %)."""
+    about 3-5: over 30 seeds the whole flight's figure is known to about +-10 %, a gap's to
+    +-10-20 %)."""
     out = {k: v for k, v in rs[0].items() if not isinstance(v, float)}
     rng = np.random.default_rng(0)
     for k in rs[0]:
@@ -518,6 +519,8 @@ def plot(rows, path: Path) -> None:
         axes[2, c].set_xlabel(sw.split(" (")[0] + " (" + sw.split(" (")[1].split(")")[0] + ")")
         for a in axes[:, c]:
             a.grid(True, which="both", alpha=0.3)
+            if len({r["x"] for r in rows if r["sweep"] == sw}) == 1:
+                a.set_xticks([rows[[r["sweep"] for r in rows].index(sw)]["x"]])
     axes[0, 0].legend(fontsize=7)
     axes[2, 0].legend(fontsize=6, ncol=1)
     fig.tight_layout()
@@ -538,7 +541,8 @@ def markdown(rows, args) -> str:
         "# The continuous-time estimator against per-frame interpolation (issue 11)",
         "",
         f"Command: `python -m pipeline.studies.smoother --out docs/figures` ({len(args.seeds)} seeds per "
-        f"case, {seed_text(args.seeds)}; {len(args.calibration_seeds)} for the demo and gap cases, "
+        f"case, {seed_text(args.seeds)}; {len(args.calibration_seeds)} for issue 11's calibration cases "
+        f"(the demo, the 0.2 s occlusion, the 0.3 s silent laser), "
         f"{seed_text(args.calibration_seeds)}; each figure pooled over them as RMS, the error/sigma with "
         f"its 95 % interval from a bootstrap over the seeds in brackets; {args.duration:g} s flights "
         "at the measurement level, 1 kHz pulses; "
@@ -579,7 +583,7 @@ def main(argv=None) -> None:
         type=int,
         nargs="+",
         default=list(CALIBRATION_SEEDS),
-        help="seeds of the demo and gap cases (issue 11's sigma-calibration targets)",
+        help="seeds of the demo, 0.2 s occlusion and 0.3 s silent-laser cases (issue 11's sigma calibration)",
     )
     ap.add_argument("--duration", type=float, default=4.0, help="flight length, s")
     ap.add_argument("--quick", action="store_true", help="a few cases only (a minute)")
