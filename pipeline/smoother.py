@@ -23,8 +23,9 @@ channels are then independent scalar problems with one shared time line, solved 
 batched over channels). The laser Jacobian's change along the flight times the reference's error
 (< 1e-6 m) is neglected.
 
-Motion model, per channel: an Ornstein-Uhlenbeck term (slow motion, offset) plus one damped
-resonator driven by white noise per wing mode found in the data,
+Motion model, per channel: a random constant (the offset from the nominal pose, no process
+noise), an Ornstein-Uhlenbeck term (slow motion) and one damped resonator driven by white noise
+per wing mode found in the data,
 
     q'' + 2 zeta w q' + w^2 q = noise,      stationary variance var (so that the process noise
                                              gives the honest growth of the sigma between
@@ -33,7 +34,11 @@ resonator driven by white noise per wing mode found in the data,
 The mode frequencies come from the frames (iterative prewhitening: the strongest periodogram peak
 of all channels, its frequency refined by least squares, fitted and removed, until no peak is
 significant); each channel's mode variances from the least-squares amplitudes; the dampings and
-the OU term by maximum likelihood (the Kalman filter's innovations) on a stretch of the flight.
+the OU term by maximum likelihood (the Kalman filter's innovations) on a stretch of the flight,
+where both may reach zero process noise: the process noise of a component is proportional to its
+variance (``2 var / tau``, ``4 zeta w var``), so for the offset and a mode of hundreds of sigmas
+any floor on it would be a random walk comparable with what the measurements leave, and the
+sigmas too large.
 
 Output: the smoothed state, its covariance and the covariance with the next knot at the *knots*
 (the frame times, and laser readings where no frame is near). Between two knots the state is the
@@ -76,8 +81,9 @@ KNOT_GAP_FRAMES = 1.0
 #: outlier gates on the smoothed residuals: laser (sigmas), frames (chi2 with 6 dof)
 RANGE_GATE_SIGMA = 4.0
 FRAME_GATE_CHI2 = 40.0
-#: damping bounds of the resonators
-ZETA_MIN, ZETA_MAX = 1e-9, 0.5
+#: damping bounds of the resonators: zero is a mode the data show to be coherent (no process
+#: noise; any floor is ``4 zeta w var`` of it, a random walk for a mode of hundreds of sigmas)
+ZETA_MIN, ZETA_MAX = 0.0, 0.5
 
 
 class FitError(RuntimeError):
@@ -94,7 +100,8 @@ class MotionModel:
     R_nom, t_nom : nominal pose (the chart's origin); M (6, 6): ``w = M y``; M_inv = M^-1;
     laser_gain : ``a`` in ``j y = a w_0``; freqs_hz (K,) mode frequencies (shared by the channels);
     zeta (6, K), var (6, K): damping and stationary variance of each mode in each channel (w units^2);
-    ou_var (6,), ou_tau_s (6,): the OU term of each channel.
+    ou_var (6,), ou_tau_s (6,): the OU term of each channel; offset_var (6,): prior variance of
+    each channel's offset (a random constant, :func:`offset_prior_var`).
     """
 
     R_nom: Rotation
@@ -107,6 +114,7 @@ class MotionModel:
     var: np.ndarray
     ou_var: np.ndarray
     ou_tau_s: np.ndarray
+    offset_var: np.ndarray
     info: dict = field(default_factory=dict)
 
     @property
@@ -121,8 +129,8 @@ class MotionModel:
 def h_vector(n_modes: int) -> np.ndarray:
     """The channel's position from its state: the first entry of every 2 x 2 block.
 
-    State of a channel: block 0 = (OU term, an unobserved constant of unit variance that keeps
-    every block 2 x 2), block k = resonator k as (q, q'/w)."""
+    State of a channel: block 0 = (offset + OU term, offset), the offset a random constant, so
+    that the position stays the first entry of every block; block k = resonator k as (q, q'/w)."""
     h = np.zeros(2 * (1 + n_modes))
     h[0::2] = 1.0
     return h
@@ -139,7 +147,8 @@ def transition_blocks(dt, ou_var, ou_tau, freqs, zeta, var, batch_first: bool = 
 
     dt : (E,) s; ou_var, ou_tau : (B,); freqs : (K,); zeta, var : (B, K)
     Returns F, Q : (E, K + 1, 2, 2, B) (``batch_first``: (E, B, K + 1, 2, 2), contiguous).
-    Resonator states are (q, q'/w), so that the stationary
+    Block 0 is (p, c) = (offset + OU term, offset): ``p' = e p + (1 - e) c``, the process noise on
+    p alone. Resonator states are (q, q'/w), so that the stationary
     covariance of each resonator is ``var I`` and ``Q = var (I - F F^T)``, written out so that it
     keeps its digits for tiny damping.
     """
@@ -161,6 +170,7 @@ def transition_blocks(dt, ou_var, ou_tau, freqs, zeta, var, batch_first: bool = 
     ou_u, ou_i = _distinct(ou_var, ou_tau)
     ou_var_u, ou_tau_u = ou_u[None, :, 0], ou_u[None, :, 1]
     F[:, 0, 0, 0] = np.exp(-dt / ou_tau_u)[:, ou_i]
+    F[:, 0, 0, 1] = -np.expm1(-dt / ou_tau_u)[:, ou_i]
     F[:, 0, 1, 1] = 1.0
     Q[:, 0, 0, 0] = (ou_var_u * -np.expm1(-2.0 * dt / ou_tau_u))[:, ou_i]
     for k, f in enumerate(freqs):
@@ -217,16 +227,33 @@ def transition(dt, ou_var, ou_tau, freqs, zeta, var):
     return dense(np.moveaxis(F, -1, 1)), dense(np.moveaxis(Q, -1, 1))
 
 
-def stationary_cov(ou_var, var) -> np.ndarray:
-    """P_inf as (K + 1, 2, K + 1, 2, B): diag(ou_var, 1, var_1, var_1, ...)."""
+def stationary_cov(ou_var, var, offset_var) -> np.ndarray:
+    """The prior P_0 as (K + 1, 2, K + 1, 2, B): block 0 ``[[ou_var + offset_var, offset_var],
+    [offset_var, offset_var]]`` (p = offset + OU, c = offset), then diag(var_1, var_1, ...)."""
     ou_var = np.asarray(ou_var, float)
     var = np.asarray(var, float).reshape(ou_var.size, -1)
+    offset_var = np.broadcast_to(np.asarray(offset_var, float), ou_var.shape)
     B, K = var.shape
-    d = np.concatenate([ou_var[:, None], np.ones((B, 1)), np.repeat(var, 2, axis=1)], axis=1)  # (B, n)
+    d = np.concatenate([(ou_var + offset_var)[:, None], offset_var[:, None], np.repeat(var, 2, axis=1)], axis=1)
     n = d.shape[1]
     P = np.zeros((n, n, B))
     P[np.arange(n), np.arange(n)] = d.T
+    P[0, 1] = P[1, 0] = offset_var
     return P.reshape(K + 1, 2, K + 1, 2, B)
+
+
+#: the offset's prior variance in multiples of the frames' mean square about the nominal pose
+#: (+ 1 for a channel that hardly moves): diffuse, so that the offset is the data's alone
+OFFSET_PRIOR_FACTOR = 10.0
+
+
+def offset_prior_var(w_frame) -> np.ndarray:
+    """(6,) prior variance of each channel's offset from the nominal pose (w = 0): the nominal
+    pose is the mean of the per-frame poses, so no window of the flight sits further from it
+    than the frames themselves do; :data:`OFFSET_PRIOR_FACTOR` times their mean square about it
+    (w units^2)."""
+    w = np.asarray(w_frame, float)
+    return OFFSET_PRIOR_FACTOR * (np.mean(w * w, axis=0) + 1.0)
 
 
 # --------------------------------------------------------------------------- measurements
@@ -494,7 +521,9 @@ def _update(x, P, z, r, gain):
 LOGLIK_CHUNK_MAX_BATCH = 12
 
 
-def kalman_loglik(ev: Events, ou_var, ou_tau, freqs, zeta, var, channels, innovations: bool = False, n_chunks=None):
+def kalman_loglik(
+    ev: Events, ou_var, ou_tau, freqs, zeta, var, offset_var, channels, innovations: bool = False, n_chunks=None
+):
     """Log-likelihood (B,) of the events under B parameter sets; set b models channel
     ``channels[b]`` (its values ``ev.z[:, channels[b]]``; NaN: not measured). Arrays are
     batch-last ("structure of arrays") and the block-diagonal transitions are applied blockwise:
@@ -502,8 +531,8 @@ def kalman_loglik(ev: Events, ou_var, ou_tau, freqs, zeta, var, channels, innova
     so every parameter set and channel goes through one pass, and a small batch (at most
     :data:`LOGLIK_CHUNK_MAX_BATCH` sets) runs in time chunks batched together as in
     :func:`rts_smooth` (the filter from each chunk's entry state, :func:`chunk_entries`).
-    ``innovations``: also return the innovations and their variances (E, B) (NaN where not
-    measured)."""
+    ou_var, ou_tau, offset_var (B,), zeta, var (B, K). ``innovations``: also return the
+    innovations and their variances (E, B) (NaN where not measured)."""
     B = len(channels)
     K = len(freqs)
     z = ev.z[:, channels]
@@ -513,7 +542,7 @@ def kalman_loglik(ev: Events, ou_var, ou_tau, freqs, zeta, var, channels, innova
     any_meas = meas.any(axis=1)
     r = ev.r
     x = np.zeros((K + 1, 2, B))
-    P = stationary_cov(ou_var, var)
+    P = stationary_cov(ou_var, var, offset_var)
     P_diag = _block_diagonal(P)
     E = len(ev.t_s)
     S_all = np.ones((E, B))
@@ -723,7 +752,12 @@ def rts_smooth(ev: Events, model: MotionModel, knot_mask, n_chunks: int | None =
         sel = np.flatnonzero(need[:, ch[0]])
         sub = Events(ev.t_s[sel], ev.z[sel][:, ch], ev.r[sel], ev.is_frame[sel], ev.index[sel])
         part = replace(
-            model, zeta=model.zeta[ch], var=model.var[ch], ou_var=model.ou_var[ch], ou_tau_s=model.ou_tau_s[ch]
+            model,
+            zeta=model.zeta[ch],
+            var=model.var[ch],
+            ou_var=model.ou_var[ch],
+            ou_tau_s=model.ou_tau_s[ch],
+            offset_var=model.offset_var[ch],
         )
         k, r_, v_ = smooth_line(sub, part, knot_mask[sel], n_chunks)
         mean[:, ch], cov[:, ch], cross[:, ch] = k.mean, k.cov, k.cross
@@ -792,7 +826,7 @@ def smooth_line(ev: Events, model: MotionModel, knot_mask, n_chunks: int | None 
     )
     eye = np.eye(n)
     # 1-2: the filtered state before each chunk (chunk 0: the prior)
-    P0 = np.moveaxis(stationary_cov(model.ou_var, model.var).reshape(n, n, C), -1, 0)
+    P0 = np.moveaxis(stationary_cov(model.ou_var, model.var, model.offset_var).reshape(n, n, C), -1, 0)
     x_in, P_in = chunk_entries(d, o, Q, z, r, gain, np.zeros((C, n)), P0)
     # 3: the filter in every chunk (batch last: the band form of F); the RTS maps (batch first)
     x = np.ascontiguousarray(np.moveaxis(x_in, (0, 1), (-2, -1))).reshape(K1, 2, B)
@@ -878,22 +912,28 @@ def smooth_line(ev: Events, model: MotionModel, knot_mask, n_chunks: int | None 
 # --------------------------------------------------------------------------- fitting
 
 #: first grid of the maximum-likelihood fit: a damping shared by the modes of a channel, and
-#: the OU term's time constant and variance (as multiples of the least-squares residual's);
-#: the longest time constant makes the OU term a random constant (an offset)
-_ZETA_GRID = (1e-7, 1e-5, 1e-3, 0.03)
+#: the OU term's time constant and variance (as multiples of the least-squares residual's excess
+#: over the noise, + 0.01); the offset is its own random constant, so the OU term is only slow
+#: motion, and _OU_OFF times that variance at the longest time constant is none (a state's
+#: variance stays positive; its random walk, 2e-8 per second at most, is nothing)
+_ZETA_GRID = (0.0, 1e-7, 1e-5, 1e-3, 0.03)
 _TAU_GRID_S = (0.1, 3.0, 1000.0)
 _OU_SCALE_GRID = (1.0, 10.0)
-#: then each parameter on its own, twice: these factors
-_ZETA_STEPS = (0.1, 10.0)
+_OU_OFF = 1e-3
+#: then each parameter on its own, twice: these factors (0.0: the mode coherent; a damping of 0
+#: stays 0)
+_ZETA_STEPS = (0.0, 0.1, 10.0)
 _VAR_STEPS = (0.5, 2.0)
 _OU_STEPS = (0.3, 3.0)
 #: events of the fitting stretch at most (the likelihood is a Kalman pass per candidate batch)
 FIT_MAX_EVENTS = 1500
+#: false-alarm probability of a process-noise term (a damping, the OU term) kept in the model
+NOISE_FALSE_ALARM = 1e-3
 
 
-def _loglik_channels(ev: Events, ou_var, ou_tau, freqs, zeta, var, innovations: bool = False):
+def _loglik_channels(ev: Events, ou_var, ou_tau, freqs, zeta, var, offset_var, innovations: bool = False):
     """Log-likelihoods (S, 6) of S parameter sets of every channel, all in one Kalman pass.
-    Arguments are (S, 6) and (S, 6, K)."""
+    Arguments are (S, 6) and (S, 6, K); ``offset_var`` (6,) is shared by the sets."""
     S = ou_var.shape[0]
     K = len(freqs)
     out = kalman_loglik(
@@ -903,6 +943,7 @@ def _loglik_channels(ev: Events, ou_var, ou_tau, freqs, zeta, var, innovations: 
         freqs,
         zeta.reshape(-1, K),
         var.reshape(-1, K),
+        np.tile(np.asarray(offset_var, float), S),
         np.tile(np.arange(6), S),
         innovations,
     )
@@ -911,7 +952,7 @@ def _loglik_channels(ev: Events, ou_var, ou_tau, freqs, zeta, var, innovations: 
     return out.reshape(S, 6)
 
 
-def _one_at_a_time(ev, freqs, zeta, var, ou_var, ou_tau):
+def _one_at_a_time(ev, freqs, zeta, var, ou_var, ou_tau, offset_var):
     """One round of coordinate search: every parameter of every channel scaled by each step
     with the others held; each (channel, parameter) takes its best step; the combination is
     kept where it does not lower the channel's likelihood."""
@@ -934,7 +975,7 @@ def _one_at_a_time(ev, freqs, zeta, var, ou_var, ou_tau):
             OT[i] *= f
         elif kind == "ou":
             OV[i] *= f
-    ll = _loglik_channels(ev, OV, OT, freqs, Z, V)
+    ll = _loglik_channels(ev, OV, OT, freqs, Z, V, offset_var)
     ch = np.arange(6)
     new = [zeta.copy(), var.copy(), ou_var.copy(), ou_tau.copy()]
     groups = {}
@@ -954,13 +995,56 @@ def _one_at_a_time(ev, freqs, zeta, var, ou_var, ou_tau):
             new[3] = np.where(better, OT[best, ch], ou_tau)
         else:
             new[2] = np.where(better, OV[best, ch], ou_var)
-    ll_new = _loglik_channels(ev, new[2][None], new[3][None], freqs, new[0][None], new[1][None])[0]
+    ll_new = _loglik_channels(ev, new[2][None], new[3][None], freqs, new[0][None], new[1][None], offset_var)[0]
     keep = ll_new >= ll[0]
     zeta = np.where(keep[:, None], new[0], zeta)
     var = np.where(keep[:, None], new[1], var)
     ou_var = np.where(keep, new[2], ou_var)
     ou_tau = np.where(keep, new[3], ou_tau)
     return zeta, var, ou_var, ou_tau, np.where(keep, ll_new, ll[0])
+
+
+def _significant_noise(ev, freqs, zeta, var, ou_var, ou_tau, offset_var, off, ll):
+    """Backward elimination of the process-noise terms the data do not ask for.
+
+    A damping and the OU term are variances of process noise whose absence (zeta = 0; the OU
+    term ``off`` = (variance, time constant) of the grid's "none") is on the boundary of the
+    fit: on noise alone the maximum likelihood puts them above it about half of the time (a
+    likelihood gain of order 1, measured 0.1-3.6 on the study's flights), and every such term
+    only makes the sigmas larger than the errors (an OU term of 0.03 frame variances at 0.1 s
+    doubles the variance of a channel measured by frames alone). So each channel's term with the
+    smallest loss of likelihood on removal goes while that loss is below the likelihood ratio of
+    false-alarm probability :data:`NOISE_FALSE_ALARM` (half chi2 of 1 degree of freedom for a
+    damping, 2 for the OU term), as the modes themselves are kept only when significant
+    (:func:`find_modes`). Returns zeta, ou_var, ou_tau, ll."""
+    from scipy.special import gammainccinv
+
+    K = len(freqs)
+    # half the chi2 quantile of dof degrees of freedom at 2 * alpha (the boundary's half of it)
+    thr = np.array([float(gammainccinv(dof / 2, 2 * NOISE_FALSE_ALARM)) for dof in [2] + [1] * K])
+    ch = np.arange(6)
+    zeta, ou_var, ou_tau = zeta.copy(), ou_var.copy(), ou_tau.copy()
+    for _ in range(K + 1):
+        S = K + 2  # the model, without its OU term, without each mode's damping
+        Z = np.repeat(zeta[None], S, 0)
+        OV = np.repeat(ou_var[None], S, 0)
+        OT = np.repeat(ou_tau[None], S, 0)
+        OV[1], OT[1] = off
+        for m in range(K):
+            Z[2 + m, :, m] = 0.0
+        lls = _loglik_channels(ev, OV, OT, freqs, Z, np.repeat(var[None], S, 0), offset_var)
+        present = np.concatenate([(ou_var != off[0])[None], (zeta > 0).T], 0)  # (K + 1, 6)
+        loss = np.where(present, lls[0][None] - lls[1:], np.inf)
+        j = np.argmin(loss, axis=0)
+        drop = loss[j, ch] < thr[j]
+        if not drop.any():
+            return zeta, ou_var, ou_tau, lls[0]
+        ll = np.where(drop, lls[1 + j, ch], lls[0])
+        ou_var = np.where(drop & (j == 0), off[0], ou_var)
+        ou_tau = np.where(drop & (j == 0), off[1], ou_tau)
+        for m in range(K):
+            zeta[:, m] = np.where(drop & (j == 1 + m), 0.0, zeta[:, m])
+    return zeta, ou_var, ou_tau, ll
 
 
 def fit_model(data: SideData, basis, *, freqs_hz=None, use_frame=None, use_laser=None) -> MotionModel:
@@ -998,9 +1082,11 @@ def fit_model(data: SideData, basis, *, freqs_hz=None, use_frame=None, use_laser
     var = np.maximum(0.5 * (coef[:, 1::2] ** 2 + coef[:, 2::2] ** 2), 1e-8) if K else np.zeros((6, 0))
     _, model = _ls_fit(t - t[0], W, 1.0 / s2, freqs)
     excess = np.maximum(np.mean((W - model) ** 2 / s2[:, None], axis=0) - 1.0, 0.0)
-    ou0 = excess + coef[:, 0] ** 2 + 1e-2
-    # grid: shared damping x OU time constant x OU variance
+    ou0 = excess + 1e-2
+    offset_var = offset_prior_var(data.w_frame[fm])
+    # grid: shared damping x OU time constant x OU variance, and no OU term
     cands = [(z, tau, sc) for z in _ZETA_GRID for tau in _TAU_GRID_S for sc in _OU_SCALE_GRID]
+    cands += [(z, _TAU_GRID_S[-1], _OU_OFF) for z in _ZETA_GRID]
     S = len(cands)
     zz, tt, ss = (np.array([c[i] for c in cands]) for i in range(3))
     ll = _loglik_channels(
@@ -1010,19 +1096,24 @@ def fit_model(data: SideData, basis, *, freqs_hz=None, use_frame=None, use_laser
         freqs,
         np.broadcast_to(zz[:, None, None], (S, 6, K)).copy(),
         np.repeat(var[None], S, 0),
+        offset_var,
     )
     b = np.argmax(ll, axis=0)
     zeta = np.repeat(zz[b][:, None], K, axis=1)
     ou_tau, ou_var = tt[b], ss[b] * ou0
     for _ in range(2):
-        zeta, var, ou_var, ou_tau, llc = _one_at_a_time(ev, freqs, zeta, var, ou_var, ou_tau)
+        zeta, var, ou_var, ou_tau, llc = _one_at_a_time(ev, freqs, zeta, var, ou_var, ou_tau, offset_var)
+    off = (_OU_OFF * ou0, np.full(6, _TAU_GRID_S[-1]))
+    zeta, ou_var, ou_tau, llc = _significant_noise(ev, freqs, zeta, var, ou_var, ou_tau, offset_var, off, llc)
     info = {
         "modes_hz": [round(float(f), 4) for f in freqs],
         "fit_span_s": [float(lo), float(hi)],
         "fit_events": int(len(ev.t_s)),
         "loglik": float(llc.sum()),
+        "damped_modes": int(np.count_nonzero(zeta)),
+        "slow_channels": int(np.count_nonzero(ou_var != off[0])),
     }
-    return MotionModel(R_nom, t_nom, M, M_inv, gain, freqs, zeta, var, ou_var, ou_tau, info)
+    return MotionModel(R_nom, t_nom, M, M_inv, gain, freqs, zeta, var, ou_var, ou_tau, offset_var, info)
 
 
 # --------------------------------------------------------------------------- one side
@@ -1199,8 +1290,10 @@ def conditional_rows(tau_s, d_s, model: MotionModel, interval=None):
     For knots a, b (``tau = t - t_a``, ``d = t_b - t_a``) the model's conditional (Barfoot et
     al. 2014) is ``x(t) = A x_a + P x_b + w``, ``P = Q(tau) Phi(d - tau)^T Q(d)^-1``,
     ``A = Phi(tau) - P Phi(d)``, ``Cov w = Q(tau) - P Phi(d - tau) Q(tau)``, all block diagonal
-    (the OU block and one 2 x 2 block per mode). The position ``h x`` needs only the first row
-    of every block of ``A`` and ``P`` and the first diagonal entry of every block of ``Cov w``:
+    (the offset + OU block and one 2 x 2 block per mode; ``Q(d)^-1`` on the states with process
+    noise: the offset and a coherent mode are their own conditional, ``Phi(tau) x_a``). The
+    position ``h x`` needs only the first row of every block of ``A`` and ``P`` and the first
+    diagonal entry of every block of ``Cov w``:
     written out here block by block from the closed forms of :func:`transition_blocks`, with
     ``u = Q(tau)[0, :] Phi(d - tau)^T`` serving both ``P`` and ``Cov w`` (``Q(tau)`` is
     symmetric), the terms of ``d`` once per interval and ``Phi(d - tau)`` from those of ``d``
@@ -1216,7 +1309,10 @@ def conditional_rows(tau_s, d_s, model: MotionModel, interval=None):
     M, C, K = tau.shape[0], ou_var.size, len(freqs)
     hA = np.zeros((M, C, K + 1, 2))
     hP = np.zeros((M, C, K + 1, 2))
-    # the OU block (its second state, the constant, is neither moved nor driven)
+    # block 0, (p, c) = (offset + OU term, offset): Phi = [[e, 1 - e], [0, 1]], Q = diag(q, 0).
+    # The offset has no process noise: Q(tau)'s row 0 is (q_t, 0), so u = (q_t e_r, 0) and P's
+    # row 0 is (u0 / q_d, 0) with any finite stand-in for the inverse of Q(d)'s zero entry (c is
+    # its own conditional, c(t) = c_a); A's row 0 is Phi(tau)'s minus p0 Phi(d)'s
     e_t = np.exp(-tau / ou_tau)
     e_d = np.exp(-d / ou_tau)[at]
     q_t = ou_var * -np.expm1(-2.0 * tau / ou_tau)
@@ -1224,6 +1320,7 @@ def conditional_rows(tau_s, d_s, model: MotionModel, interval=None):
     p0 = u0 / (ou_var * -np.expm1(-2.0 * d / ou_tau))[at]
     hP[:, :, 0, 0] = p0
     hA[:, :, 0, 0] = e_t - p0 * e_d
+    hA[:, :, 0, 1] = -np.expm1(-tau / ou_tau) - p0 * -np.expm1(-d / ou_tau)[at]
     q_w = q_t - p0 * u0
     for k, f in enumerate(freqs):
         w = 2 * np.pi * f
@@ -1238,7 +1335,10 @@ def conditional_rows(tau_s, d_s, model: MotionModel, interval=None):
         q00 = v * (om - e2 * (2 * r * c * s + 2 * r * r * s * s))
         q11 = v * (om - e2 * (-2 * r * c * s + 2 * r * r * s * s))
         q01 = v * 2 * e2 * m * r * s * s
+        # a coherent mode (zeta = 0) has no process noise: Q(d) = Q(tau) = 0, so u = 0 and the
+        # mode is its own conditional, x(t) = Phi(tau) x_a, with any finite stand-in for Q(d)^-1
         det = q00 * q11 - q01 * q01
+        det = np.where(det > 0, det, 1.0)
         i00, i01, i11 = (x_[at] for x_ in (q11 / det, -q01 / det, q00 / det))
         e_d, c_d, s_d = e[at], c[at], s[at]
         fd00, fd01, fd11 = e_d * (c_d + r * s_d), e_d * m * s_d, e_d * (c_d - r * s_d)
@@ -1379,6 +1479,7 @@ def noise_scales(data: SideData, model: MotionModel, info: dict) -> tuple[float,
         model.freqs_hz,
         model.zeta[None],
         model.var[None],
+        model.offset_var,
         innovations=True,
     )
     late = (np.arange(len(ev.t_s)) >= len(ev.t_s) // 4)[:, None]
@@ -1494,51 +1595,35 @@ def open_samplers(tracks, motion_paths, cal: dict, max_gap_s: float) -> list:
 
 # --------------------------------------------------------------------------- motion.h5
 
-#: layout version of ``motion.h5`` (2: the knots without the constant state, covariances packed)
-MOTION_VERSION = 2
-_MODEL_FIELDS = ("t_nom", "M", "M_inv", "freqs_hz", "zeta", "var", "ou_var", "ou_tau_s")
-
-
-def stored_states(n_state: int) -> np.ndarray:
-    """The states ``motion.h5`` keeps of a knot: all but the unobserved constant (state 1, the
-    second of the OU block). It has mean 0, variance 1 and no correlation with any other state
-    or time, and the position rows of the conditional between knots are 0 there
-    (:func:`conditional_rows`), so it changes no sample; dropping it keeps 2K + 1 of 2K + 2."""
-    return np.r_[0, 2:n_state]
+#: layout version of ``motion.h5``: 3, the knots with every state (block 0's second, the offset,
+#: is coupled to the position) and the covariances packed, the model with ``offset_var``; 2 (cost:
+#: without block 0's second state, then a constant no sample depends on; calib: offset_var with
+#: the full knots) and 1 are older and read by no code any more
+MOTION_VERSION = 3
+_MODEL_FIELDS = ("t_nom", "M", "M_inv", "freqs_hz", "zeta", "var", "ou_var", "ou_tau_s", "offset_var")
 
 
 def pack_knots(mean, cov, cross):
-    """The knot arrays as ``motion.h5`` stores them: the :func:`stored_states` (m of them) of the
-    mean (K, 6, m) and the cross covariance with the next knot (K, 6, m, m), the covariance as
-    its upper triangle, row by row (K, 6, m (m + 1) / 2): 4.0 kB a knot with 3 modes instead of
-    6.5 kB. The covariances are exactly symmetric (:func:`rts_smooth`), so the round trip
-    :func:`unpack_knots` is exact."""
-    keep = stored_states(mean.shape[-1])
-    iu = np.triu_indices(keep.size)
-    c = cov[..., keep[:, None], keep]
-    return mean[..., keep], c[..., iu[0], iu[1]], cross[..., keep[:, None], keep]
+    """The knot arrays as ``motion.h5`` stores them: the mean (K, 6, n) and the cross covariance
+    with the next knot (K, 6, n, n) as they are, the covariance as its upper triangle, row by row
+    (K, 6, n (n + 1) / 2): 5.2 kB a knot with 3 modes instead of 6.5 kB. Every state is kept:
+    block 0's second state is the offset (a random constant), which the position depends on
+    (:func:`conditional_rows`), so no state is left out. The covariances are exactly symmetric
+    (:func:`rts_smooth`), so the round trip :func:`unpack_knots` is exact."""
+    iu = np.triu_indices(mean.shape[-1])
+    return mean, cov[..., iu[0], iu[1]], cross
 
 
 def unpack_knots(kind: str, a, n_state: int) -> np.ndarray:
     """One array of :func:`pack_knots` (``kind``: mean, cov or cross) back in the layout of
-    :class:`Knots`, the constant state restored (mean 0, variance 1, cross covariance 1)."""
-    keep = stored_states(n_state)
-    m = keep.size
+    :class:`Knots`."""
     a = np.asarray(a)
-    lead = a.shape[: a.ndim - (1 if kind in ("mean", "cov") else 2)]
-    if kind == "mean":
-        out = np.zeros(lead + (n_state,))
-        out[..., keep] = a
-        return out
-    out = np.zeros(lead + (n_state, n_state))
-    if kind == "cov":
-        iu = np.triu_indices(m)
-        full = np.empty(lead + (m, m))
-        full[..., iu[0], iu[1]] = a
-        full[..., iu[1], iu[0]] = a
-        a = full
-    out[..., keep[:, None], keep] = a
-    out[..., 1, 1] = 1.0
+    if kind != "cov":
+        return a
+    iu = np.triu_indices(n_state)
+    out = np.empty(a.shape[:-1] + (n_state, n_state))
+    out[..., iu[0], iu[1]] = a
+    out[..., iu[1], iu[0]] = a
     return out
 
 
@@ -1570,7 +1655,7 @@ def write_motion(path, cal, frames: dict, ranges: dict, log_name: str = "") -> d
     K, ns = len(model.freqs_hz), model.n_state
     used_f = np.ones(data.t_frame_s.size, bool)
     used_l = np.ones(data.t_laser_s.size, bool)
-    m = stored_states(ns).size
+    m = ns
     need = n * 6 * (m + m * (m + 1) // 2 + m * m) * 8
     with H5Writer(path, {"version": MOTION_VERSION, "fallback": ""}, need) as w:
         w.create("/model/q_nom_xyzw", None, None, data=model.R_nom.as_quat())
@@ -1579,7 +1664,7 @@ def write_motion(path, cal, frames: dict, ranges: dict, log_name: str = "") -> d
         w.create("/model/laser_gain", None, None, data=np.float64(model.laser_gain))
         w.create("/knots/t_s", (n,), np.float64)
         w.create("/knots/is_frame", (n,), np.bool_)
-        states = {"states": "OU, then (q, q'/w) of every mode (pipeline.smoother.stored_states)"}
+        states = {"states": "(offset + OU, offset), then (q, q'/w) of every mode (pipeline.smoother.h_vector)"}
         w.create("/knots/mean", (n, 6, m), np.float64, states)
         w.create("/knots/cov", (n, 6, m * (m + 1) // 2), np.float64, {**states, "packed": "upper triangle, by rows"})
         w.create("/knots/cross", (n, 6, m, m), np.float64, {**states, "with": "the next knot"})
@@ -1629,14 +1714,18 @@ def open_motion(path, cal):
 
     import h5py
 
+    from pipeline.errors import InputError
+
     f = h5py.File(path, "r")
     version = int(f.attrs.get("version", 0))
     if version != MOTION_VERSION:
-        from pipeline.errors import InputError
-
         f.close()
         raise InputError(
-            path, "version", version, f"motion.h5 layout {MOTION_VERSION} expected", "run smooth_motion again"
+            path,
+            "version",
+            version,
+            f"motion.h5 layout {version}; this code reads layout {MOTION_VERSION}",
+            "rerun smooth_motion (snakemake reruns it when pipeline/smoother.py changes)",
         )
     reason = f.attrs.get("fallback", "")
     reason = reason.decode() if isinstance(reason, bytes) else str(reason)

@@ -70,6 +70,13 @@ def test_transition_is_the_resonators_exact_discretisation():
     np.testing.assert_allclose(Phi[0, 0, 2:, 2:], Phi_ref, atol=1e-14)
     np.testing.assert_allclose(Q[0, 0, 2:, 2:], Phi_ref @ E[:2, 2:], rtol=1e-10)
     np.testing.assert_allclose(Q[0, 0, 0, 0], 1 - np.exp(-2 * dt / 0.5), rtol=1e-12)
+    # block 0, (p, c) = (offset + OU, offset): p' = (c - p) / tau + noise, c' = 0 (Van Loan)
+    tau, ou_var = 0.5, 1.0
+    F0 = np.array([[-1 / tau, 1 / tau], [0.0, 0.0]])
+    A = np.block([[-F0, np.diag([2 * ou_var / tau, 0.0])], [np.zeros((2, 2)), F0.T]]) * dt
+    E = expm(A)
+    np.testing.assert_allclose(Phi[0, 0, :2, :2], E[2:, 2:].T, rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(Q[0, 0, :2, :2], E[2:, 2:].T @ E[:2, 2:], rtol=1e-10, atol=1e-15)
     # a nearly undamped mode keeps its digits (no 1 - (1 - eps) cancellation)
     _, Q = sm.transition(
         np.array([1e-3]), np.array([1.0]), np.array([1.0]), np.array([5.0]), np.array([[1e-9]]), np.array([[1e6]])
@@ -197,22 +204,43 @@ def test_windows_bound_the_memory_and_keep_the_sigmas_honest(monkeypatch, occlud
     assert np.max(np.abs(m1 - m2) / np.sqrt(v2)) < 3.0
 
 
+def _inverse(A):
+    """The inverse of a small matrix by Gauss-Jordan elimination with partial pivoting in A's
+    dtype (np.linalg has no extended precision)."""
+    n = A.shape[0]
+    X = np.concatenate([A, np.eye(n, dtype=A.dtype)], 1)
+    for c in range(n):
+        p = c + int(np.argmax(np.abs(X[c:, c])))
+        X[[c, p]] = X[[p, c]]
+        X[c] /= X[c, c]
+        X -= np.outer(X[:, c], X[c]) * (np.arange(n) != c)[:, None]
+    return X[:, n:]
+
+
 def _textbook_smoother(ev, model, knot):
     """The sequential Kalman filter and Rauch-Tung-Striebel smoother with dense matrices, per
-    channel, as in the textbooks (the oracle of :func:`pipeline.smoother.rts_smooth`)."""
+    channel, as in the textbooks (the oracle of :func:`pipeline.smoother.rts_smooth`); the prior
+    of block 0, (offset + OU, offset), is ``[[ou_var + offset_var, offset_var], [offset_var,
+    offset_var]]``. In extended precision (np.longdouble, 18 digits): with the diffuse offset
+    prior (variances 1e4 against an OU term of 1e-3) the textbook form ``P_f + G (P_s - P_p)
+    G^T`` loses ~1e-8 of the sigmas in float64 (against a 40-digit reference, where the chunked
+    smoother is within 2e-11)."""
+    ld = np.longdouble
     C = ev.z.shape[1]
     K = len(model.freqs_hz)
     n = 2 * (K + 1)
     h = sm.h_vector(K)
     E = len(ev.t_s)
     dts = np.diff(ev.t_s, prepend=ev.t_s[0])
-    Phi, Q = sm.transition(dts, model.ou_var, model.ou_tau_s, model.freqs_hz, model.zeta, model.var)
+    Phi, Q = (a.astype(ld) for a in sm.transition(dts, *model.params()))
     kn = np.flatnonzero(knot)
     out_m, out_c, out_x = np.zeros((kn.size, C, n)), np.zeros((kn.size, C, n, n)), np.zeros((kn.size, C, n, n))
     res, rv = np.full((E, C), np.nan), np.full((E, C), np.nan)
     for c in range(C):
-        x = np.zeros(n)
-        P = np.diag(np.r_[model.ou_var[c], 1.0, np.repeat(model.var[c], 2)])
+        x = np.zeros(n, ld)
+        P = np.diag(np.r_[model.ou_var[c] + model.offset_var[c], model.offset_var[c], np.repeat(model.var[c], 2)])
+        P[0, 1] = P[1, 0] = model.offset_var[c]
+        P = P.astype(ld)
         xf, Pf, xp, Pp = [], [], [], []
         for i in range(E):
             x, P = Phi[i, c] @ x, Phi[i, c] @ P @ Phi[i, c].T + Q[i, c]
@@ -227,7 +255,7 @@ def _textbook_smoother(ev, model, knot):
         Gs = [None] * E
         xs[-1], Ps[-1] = xf[-1], Pf[-1]
         for i in range(E - 2, -1, -1):
-            Gs[i] = Pf[i] @ Phi[i + 1, c].T @ np.linalg.inv(Pp[i + 1])
+            Gs[i] = Pf[i] @ Phi[i + 1, c].T @ _inverse(Pp[i + 1])
             xs[i] = xf[i] + Gs[i] @ (xs[i + 1] - xp[i + 1])
             Ps[i] = Pf[i] + Gs[i] @ (Ps[i + 1] - Pp[i + 1]) @ Gs[i].T
         for j, (a, b) in enumerate(zip(kn, np.r_[kn[1:], -1])):
@@ -247,9 +275,16 @@ def test_the_chunked_smoother_is_the_sequential_one(seed):
     """rts_smooth (time chunks batched, Sarkka & Garcia-Fernandez's elements between them) gives
     the textbook sequential filter + RTS smoother's knots and residuals, for any number of chunks,
     on random models and time lines (frames, laser readings, unused events, gaps, two events at
-    the same time)."""
+    the same time). The models are the fit's: each channel's offset a random constant of a
+    diffuse prior coupled to the position (block 0's second state), coherent modes (zeta = 0)
+    and a channel without OU term (the fit's "none": a tiny variance at 1000 s)."""
     rng = np.random.default_rng(seed)
     K, C = 2, 6
+    zeta = 10.0 ** rng.uniform(-7, -1.5, (C, K))
+    zeta[rng.random((C, K)) < 0.3] = 0.0
+    zeta[0, 0] = 0.0
+    ou_var, ou_tau = 10.0 ** rng.uniform(-1, 3, C), 10.0 ** rng.uniform(-1, 3, C)
+    ou_var[5], ou_tau[5] = 1e-3, 1e3
     model = sm.MotionModel(
         Rotation.identity(),
         np.zeros(3),
@@ -257,10 +292,11 @@ def test_the_chunked_smoother_is_the_sequential_one(seed):
         np.eye(6),
         1.0,
         np.sort(rng.uniform(1.0, 12.0, K)),
-        10.0 ** rng.uniform(-7, -1.5, (C, K)),
+        zeta,
         10.0 ** rng.uniform(-1, 3, (C, K)),
-        10.0 ** rng.uniform(-1, 3, C),
-        10.0 ** rng.uniform(-1, 3, C),
+        ou_var,
+        ou_tau,
+        10.0 ** rng.uniform(1, 4, C),
     )
     tf = np.cumsum(rng.uniform(0.008, 0.012, 160))
     tf = np.delete(tf, np.arange(60, 75))  # a gap of the frames
@@ -268,7 +304,7 @@ def test_the_chunked_smoother_is_the_sequential_one(seed):
     tl[3] = tf[10]  # a reading at a frame's time
     data = sm.SideData(
         tf,
-        rng.standard_normal((tf.size, C)) * 3,
+        rng.standard_normal((tf.size, C)) * 3 + rng.normal(0.0, 30.0, C),
         rng.uniform(0.8, 1.2, tf.size),
         tl,
         rng.standard_normal(tl.size),
@@ -297,7 +333,8 @@ def test_the_chunked_smoother_is_the_sequential_one(seed):
 def test_the_chunked_likelihood_is_the_sequential_one():
     """kalman_loglik in time chunks (small batches) gives the sequential pass's log-likelihoods,
     innovations and their variances; transition_blocks gives every member the numbers of its own
-    parameters also where a batch repeats them (the fit's candidates)."""
+    parameters also where a batch repeats them (the fit's candidates). With the offset coupled
+    (offset_var) and coherent modes."""
     rng = np.random.default_rng(5)
     fl = st.simulate(scenario(duration_s=1.0))
     data, basis, _ = sm.side_data(fl.cal["ant1"], fl.frames["ant1"], fl.ranges["ant1"])
@@ -306,11 +343,16 @@ def test_the_chunked_likelihood_is_the_sequential_one():
     K = 2
     par = (10.0 ** rng.uniform(-1, 3, 6), 10.0 ** rng.uniform(-1, 3, 6), np.array([1.3, 4.1]))
     zeta, var = 10.0 ** rng.uniform(-7, -1.5, (6, K)), 10.0 ** rng.uniform(-1, 3, (6, K))
-    ll0, inn0, S0 = sm.kalman_loglik(ev, *par, zeta, var, np.arange(6), innovations=True, n_chunks=1)
+    zeta[::2, 0] = 0.0
+    off = sm.offset_prior_var(data.w_frame)
+    ll0, inn0, S0 = sm.kalman_loglik(ev, *par, zeta, var, off, np.arange(6), innovations=True, n_chunks=1)
     for n_chunks in (None, 3, 17):
-        ll, inn, S = sm.kalman_loglik(ev, *par, zeta, var, np.arange(6), innovations=True, n_chunks=n_chunks)
+        ll, inn, S = sm.kalman_loglik(ev, *par, zeta, var, off, np.arange(6), innovations=True, n_chunks=n_chunks)
         np.testing.assert_allclose(ll, ll0, rtol=1e-11)
-        np.testing.assert_allclose(inn / np.sqrt(S0), inn0 / np.sqrt(S0), rtol=0, atol=1e-9)
+        # 1e-8: the diffuse offset prior (2e6 frame variances in channel 4) costs both float64
+        # filters digits in their first updates: against a 40-digit reference the sequential
+        # one's innovations are off by 1.7e-9 of their sigma, the chunked one's by 3.1e-9
+        np.testing.assert_allclose(inn / np.sqrt(S0), inn0 / np.sqrt(S0), rtol=0, atol=1e-8)
         np.testing.assert_allclose(S, S0, rtol=1e-9)
     rep = lambda a: np.concatenate([a, a[::-1]])  # noqa: E731
     F2, Q2 = sm.transition_blocks(np.diff(ev.t_s), rep(par[0]), rep(par[1]), par[2], rep(zeta), rep(var))
@@ -334,13 +376,17 @@ def test_chunks_start_where_the_running_cross_covariance_can_restart():
 def test_conditional_rows_are_the_dense_conditional():
     """conditional_rows (closed forms per block, Phi(d - tau) from the terms of d and tau) gives
     the position rows of the dense conditional A = Phi(tau) - P Phi(d), P = Q(tau) Phi(d -
-    tau)^T Q(d)^-1 and h (Q(tau) - P Phi(d - tau) Q(tau)) h^T."""
+    tau)^T Q(d)^-1 and h (Q(tau) - P Phi(d - tau) Q(tau)) h^T, Q(d)^-1 on the states with process
+    noise (the offset, block 0's second state, moves the position through Phi's (0, 1) entry;
+    a coherent mode, zeta = 0, has none)."""
     rng = np.random.default_rng(2)
     K, C = 3, 6
+    zeta = 10.0 ** rng.uniform(-9, -0.5, (C, K))
+    zeta[::2, 1] = 0.0
     model = sm.MotionModel(
         Rotation.identity(), np.zeros(3), np.eye(6), np.eye(6), 1.0,
-        np.array([1.3, 4.1, 8.7]), 10.0 ** rng.uniform(-9, -0.5, (C, K)), 10.0 ** rng.uniform(-1, 3, (C, K)),
-        10.0 ** rng.uniform(-1, 3, C), 10.0 ** rng.uniform(-2, 3, C),
+        np.array([1.3, 4.1, 8.7]), zeta, 10.0 ** rng.uniform(-1, 3, (C, K)),
+        10.0 ** rng.uniform(-1, 3, C), 10.0 ** rng.uniform(-2, 3, C), 10.0 ** rng.uniform(1, 4, C),
     )  # fmt: skip
     d = np.r_[rng.uniform(0.003, 0.02, 40), 0.3]
     tau = d * np.r_[rng.uniform(0, 1, 40), 0.5]
@@ -350,7 +396,8 @@ def test_conditional_rows_are_the_dense_conditional():
     Pt, Qt = sm.transition(tau, *par)
     Pr, _ = sm.transition(d - tau, *par)
     Pd, Qd = sm.transition(d, *par)
-    Qd[..., 1, 1] = 1.0  # the unobserved constant (no noise): any non-zero value
+    none = np.all(Qd == 0.0, axis=-1)  # states without process noise: any finite stand-in
+    Qd[none] += np.eye(Qd.shape[-1])[np.nonzero(none)[-1]]
     P = Qt @ np.swapaxes(Pr, -1, -2) @ np.linalg.inv(Qd)
     A = Pt - P @ Pd
     W = Qt - P @ Pr @ Qt
@@ -360,8 +407,11 @@ def test_conditional_rows_are_the_dense_conditional():
     np.testing.assert_allclose(q_w, np.einsum("i,mcij,j->mc", h, W, h), rtol=1e-7, atol=1e-14 * q_w.max())
     np.testing.assert_array_equal(hA[0], np.tile(h, (C, 1)))  # tau = 0: h x_a
     np.testing.assert_array_equal(hP[0], 0.0)
-    np.testing.assert_allclose(hP[1], np.tile(h, (C, 1)), rtol=0, atol=1e-12)  # tau = d: h x_b
-    np.testing.assert_allclose(hA[1], 0.0, rtol=0, atol=1e-12)
+    # tau = d: h x_b, but a coherent mode's from x_a (x_b = Phi(d) x_a there, no process noise)
+    coh = np.repeat(np.c_[np.zeros(C, bool), zeta == 0.0], 2, axis=1)
+    np.testing.assert_allclose(hP[1], np.where(coh, 0.0, h), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(hA[1], np.where(coh, np.einsum("i,cij->cj", h, Pd[1]), 0.0), rtol=0, atol=1e-12)
+    assert np.all(hA[2:, :, 1] > 0)  # the offset moves the position between the knots
 
 
 def test_the_samplers_chain_is_chain_to_body():
@@ -386,14 +436,98 @@ def test_the_samplers_chain_is_chain_to_body():
     np.testing.assert_allclose(att_var[ins], np.diagonal(c0[:, 3:, 3:], axis1=1, axis2=2), rtol=1e-10)
 
 
-def test_knots_pack_and_unpack_exactly():
-    """motion.h5's knot layout (the constant state dropped, covariances packed) round-trips the
-    smoother's knots exactly."""
+def test_knots_pack_and_unpack_exactly(tmp_path):
+    """motion.h5's knot layout (every state, covariances packed) round-trips the smoother's knots
+    exactly; a file of an older layout is an InputError naming it."""
+    import h5py
+
+    from pipeline.errors import InputError
+
     fl = st.simulate(scenario(duration_s=1.0))
     kn = sm.smooth_side(fl.cal["ant1"], fl.frames["ant1"], fl.ranges["ant1"]).knots
     n = kn.mean.shape[-1]
     packed = sm.pack_knots(kn.mean, kn.cov, kn.cross)
-    assert sum(a.size for a in packed) < 0.65 * (kn.mean.size + kn.cov.size + kn.cross.size)
+    assert sum(a.size for a in packed) == len(kn) * 6 * (n + n * (n + 1) // 2 + n * n)
     for kind, a, full in zip(("mean", "cov", "cross"), packed, (kn.mean, kn.cov, kn.cross[:-1])):
         back = sm.unpack_knots(kind, a, n)
         np.testing.assert_array_equal(back[: len(full)], full)
+
+    path = tmp_path / "motion.h5"
+    with h5py.File(path, "w") as f:
+        f.attrs["version"] = 2
+    with pytest.raises(InputError, match=r"motion\.h5: version = 2: motion\.h5 layout 2; this code reads layout 3"):
+        sm.open_motion(path, fl.cal["ant1"])
+
+
+def test_sigmas_of_coherent_motion_are_the_data_s_own_and_hold_across_a_gap():
+    """Coherent modes (pure sinusoids, as the simulator's) of up to 220 frame sigmas and offsets
+    of ~100 (the least-squares offset the demo's 1.3 Hz mode leaves is ~30): any process noise the
+    data do not ask for (a random walk of the offset, a floor on the dampings, an OU term fitted
+    to noise) makes the sigmas too large, most of all across a gap. Before the offset was its own
+    random constant and each process-noise term had to be significant: sigmas 1.38-2.02x the
+    least-squares posterior's in every flight, RMS error/sigma 0.94 outside and 0.83 inside a
+    0.4 s gap. Channel-level flights (no geometry: the channel basis is the identity), the mode
+    frequencies given (their estimation is tested elsewhere); six flights, each smoothed with its
+    fitted model for 25 draws of the noise: ~6000 degrees of freedom (150 draws x 6 channels x 7
+    parameters) per figure, so its RMS error/sigma is known to ~1-2 %; the band is +-10 %."""
+    freqs = np.array([1.3, 4.1, 8.7])
+    amp = 0.25 * np.array(
+        [[5.3, 1.35, 0.34], [88, 19, 4.2], [890, 177, 44], [166, 34, 8.2], [620, 127, 32], [127, 24, 6.0]]
+    )  # the demo's ant1 in w units (channel x mode), a quarter
+    rate, dur, gap, s2_laser = 50.0, 2.0, (0.9, 0.4), 0.054
+    tf = np.arange(0.0, dur, 1 / rate)
+    tl = tf[:-1] + 0.3 / rate
+    tf = tf[(tf < gap[0]) | (tf >= gap[0] + gap[1])]
+    tq = np.linspace(tf[0], tf[-1], 300)
+    in_gap = (tq >= gap[0]) & (tq < gap[0] + gap[1])
+    basis = (Rotation.identity(), np.zeros(3), np.eye(6), np.eye(6), 1.0)
+    rng = np.random.default_rng(3)
+    z2, ratio = [], []
+    for _ in range(6):
+        phase = rng.uniform(0, 2 * np.pi, amp.shape)
+        offset = rng.normal(0.0, 100.0, 6)
+
+        def truth(t):
+            return offset + np.sum(amp * np.sin(2 * np.pi * freqs * t[:, None, None] + phase), axis=2)
+
+        wf, wl, wq = truth(tf), truth(tl)[:, 0], truth(tq)
+
+        def draw():
+            return sm.SideData(
+                tf,
+                wf + rng.normal(size=wf.shape),
+                np.ones(tf.size),
+                tl,
+                wl + rng.normal(0.0, np.sqrt(s2_laser), tl.size),
+                np.full(tl.size, s2_laser),
+            )
+
+        data = draw()
+        model = sm.fit_model(data, basis, freqs_hz=freqs)
+        si, sl = sm.noise_scales(data, model, model.info)
+        for r in range(25):
+            d = data if r == 0 else draw()
+            d.s2_frame, d.s2_laser = d.s2_frame * si * si, d.s2_laser * sl * sl
+            kn, _, _ = sm.smooth(d, model, 1 / rate)
+            mean, var, _ = sm.channel_positions(kn, model, tq)
+            z2.append((wq - mean) ** 2 / var)
+            if r == 0:  # the posterior of offset (free) + sinusoids (the model's priors) by least squares
+                H = [
+                    np.column_stack([np.ones_like(t)] + [g(2 * np.pi * f * t) for f in freqs for g in (np.cos, np.sin)])
+                    for t in (d.t_frame_s, d.t_laser_s, tq)
+                ]
+                v_ls = np.empty_like(var)
+                for c in range(6):
+                    info = np.diag(np.concatenate([[0.0], np.repeat(1 / model.var[c], 2)]))
+                    info += H[0].T @ (H[0] / d.s2_frame[:, None])
+                    if c == 0:
+                        info += H[1].T @ (H[1] / d.s2_laser[:, None])
+                    v_ls[:, c] = np.einsum("ti,ij,tj->t", H[2], np.linalg.inv(info), H[2])
+                ratio.append(np.mean(var / v_ls))
+    z2 = np.array(z2)
+    for sel in (~in_gap, in_gap):  # before: 0.94 and 0.83
+        rms = float(np.sqrt(z2[:, sel].mean()))
+        assert 0.9 < rms < 1.1, (rms, np.sqrt(z2[:, sel].mean(axis=(0, 1))))
+    # no process noise the data do not ask for (one of the six flights keeps a fast OU term in
+    # channel 0 at 2x the variance, a false alarm of likelihood gain 6.4); before: 1.38-2.02
+    assert 0.99 < np.median(ratio) < 1.01, ratio
