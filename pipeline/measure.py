@@ -811,7 +811,23 @@ def detect_frames(
     progress=None,
 ) -> list:
     """LED centres of every frame, per track segment, before the pose solve (:func:`measure_frames`
-    without its last step). Returns a list of :class:`DetectedSegment`."""
+    without its last step). Returns a list of :class:`DetectedSegment`.
+
+    Parameters
+    ----------
+    frames : iterable of ``(stamp_ns, image)`` in stamp order (e.g. :func:`pipeline.io.bags.
+        iter_images`; consumed once: an exception it raises, such as ``ReorderOverflow``,
+        passes through, and the caller may read the frames again and call this again)
+    side : SideCalibration
+    ranges : the side's laser readings (:func:`range_table`, ``ranges.h5`` as read)
+    gps_week, leap_seconds : the flight's time base (stamps are Unix ns)
+    reset_ns : length of a track segment, ns (``processing.track_reset_s``)
+    range_max_gap_s : the range is not interpolated across larger gaps between readings
+    nominal : ``(Rotation, t)`` rough mounting pose (:func:`nominal_pose`) or None
+    check_size : ``check(stamp_ns, image)`` of every frame; default :func:`check_image_size`
+        with placeholder names (the DAG passes one naming the bags, topic and calibration file)
+    progress : optional ``progress(n_frames_done)``, called after each segment's detection
+    """
     if check_size is None:
 
         def check_size(stamp_ns, image):
@@ -834,51 +850,10 @@ def detect_frames(
     return out
 
 
-def measure_frames(
-    frames,
-    side,
-    ranges: dict,
-    *,
-    gps_week: int,
-    leap_seconds: int,
-    reset_ns: int,
-    range_max_gap_s: float,
-    nominal=None,
-    check_size=None,
-    progress=None,
-) -> FrameTable:
-    """The measurement engine: every frame of one side measured, in one table.
+def measure_frames(frames, side, ranges: dict, **kw) -> FrameTable:
+    """The measurement engine: every frame of one side measured, in one table: the LED centres
+    of :func:`detect_frames` (its arguments, keywords included), then every segment's frames
+    solved in one batched call (the same poses as one call per segment, :func:`solve_segments`).
 
-    Parameters
-    ----------
-    frames : iterable of ``(stamp_ns, image)`` in stamp order (e.g. :func:`pipeline.io.bags.
-        iter_images`; consumed once: an exception it raises, such as ``ReorderOverflow``,
-        passes through, and the caller may read the frames again and call this again)
-    side : SideCalibration
-    ranges : the side's laser readings (:func:`range_table`, ``ranges.h5`` as read)
-    gps_week, leap_seconds : the flight's time base (stamps are Unix ns)
-    reset_ns : length of a track segment, ns (``processing.track_reset_s``)
-    range_max_gap_s : the range is not interpolated across larger gaps between readings
-    nominal : ``(Rotation, t)`` rough mounting pose (:func:`nominal_pose`) or None
-    check_size : ``check(stamp_ns, image)`` of every frame; default :func:`check_image_size`
-        with placeholder names (the DAG passes one naming the bags, topic and calibration file)
-    progress : optional ``progress(n_frames_done)``, called after each segment's detection
-
-    Returns
-    -------
-    FrameTable, frames in the order given; every segment's frames solved in one batched call
-    (the same poses as one call per segment, :func:`solve_segments`).
-    """
-    segs = detect_frames(
-        frames,
-        side,
-        ranges,
-        gps_week=gps_week,
-        leap_seconds=leap_seconds,
-        reset_ns=reset_ns,
-        range_max_gap_s=range_max_gap_s,
-        nominal=nominal,
-        check_size=check_size,
-        progress=progress,
-    )
-    return FrameTable.concat(solve_segments(segs, side))
+    Returns a FrameTable, frames in the order given."""
+    return FrameTable.concat(solve_segments(detect_frames(frames, side, ranges, **kw), side))

@@ -159,23 +159,13 @@ def _engine_inputs(cfg: Path, side="ant1", dag_out: Path | None = None):
     calibration, the laser readings (:func:`pipeline.measure.range_table` of the recording, as
     the decode_ranges step makes them), the nominal pose of the DAG's run of the same flight
     (``dag_out``; None without one) and the keyword settings of :func:`pipeline.measure.measure_frames`."""
-    from pipeline.io.bags import read_ranges
-    from pipeline.measure import range_table
+    from pipeline.workflow.steps.decode_ranges import side_ranges
     from pipeline.workflow.steps.measure_frames import load_nominal
 
     plan = _plan(cfg)
     fl = plan.flight
     cal = plan.calibration[side]
-    rs = read_ranges(fl.bags, fl.topics[side].range)
-    ranges = range_table(
-        rs.stamp_ns,
-        rs.range_m,
-        rs.valid,
-        cal,
-        gps_week=fl.gps_week,
-        leap_seconds=fl.leap_seconds,
-        max_gap_s=fl.processing.range_max_gap_s,
-    )
+    _, ranges = side_ranges(plan, side, fl.bags)  # the recording itself: the bench unpacks nothing
     nominal = None
     if dag_out is not None and (Path(dag_out) / "work" / side / "nominal.h5").exists():
         nominal = load_nominal(Path(dag_out) / "work" / side / "nominal.h5")

@@ -42,7 +42,7 @@ from scipy.spatial.transform import Rotation
 
 from pipeline.chain import chain_to_body
 from pipeline.camera import laser_range, project
-from pipeline.evaluate import ARCSEC
+from pipeline.report.accuracy import ARCSEC
 from pipeline.frames import R_ned_body
 from pipeline.measure import range_at
 from pipeline.products import AntennaTrack, PosInterpolator, SigmaPolicy, baseline_at

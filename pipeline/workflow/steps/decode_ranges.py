@@ -13,23 +13,29 @@ from pipeline.measure import range_table
 log = logging.getLogger("pipeline")
 
 
-def run(ctx, inputs, outputs, wildcards) -> None:
-    side = wildcards.side
+def side_ranges(ctx, side: str, bags, stats: dict | None = None):
+    """One side's readings of ``bags`` (:func:`pipeline.io.bags.read_ranges`) and their table in
+    GPS time with the laser's time offset and the spikes marked, before the readings are
+    interpolated to the frame times (:func:`pipeline.measure.range_table`); the bench uses it too."""
     fl = ctx.flight
-    cal = ctx.calibration[side]
-    stats = {}
-    rs = read_ranges(ctx.read_bags, fl.topics[side].range, stats=stats)
-    # GPS time with the laser's time offset; spikes marked here, before the readings are
-    # interpolated to the frame times
+    rs = read_ranges(bags, fl.topics[side].range, stats=stats)
     table = range_table(
         rs.stamp_ns,
         rs.range_m,
         rs.valid,
-        cal,
+        ctx.calibration[side],
         gps_week=fl.gps_week,
         leap_seconds=fl.leap_seconds,
         max_gap_s=fl.processing.range_max_gap_s,
     )
+    return rs, table
+
+
+def run(ctx, inputs, outputs, wildcards) -> None:
+    side = wildcards.side
+    fl = ctx.flight
+    stats = {}
+    rs, table = side_ranges(ctx, side, ctx.read_bags, stats)
     log.info("%s %s: %s", side, fl.topics[side].range, json.dumps(stats, sort_keys=True))
     if stats.get("out_of_order") or stats.get("duplicates"):
         log.warning(
