@@ -19,7 +19,6 @@ import itertools
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.optimize import linear_sum_assignment
 from scipy.spatial.transform import Rotation
 
 from pipeline.camera import Camera, Laser, Reflector, project_leds
@@ -80,6 +79,11 @@ def assign_with_prior(
     gated = np.where(cost <= limit, cost, _BIG)
     index = np.full(3, -1)
     if spots.shape[0]:
+        # imported here, not at the top: scipy.optimize is ~0.1 s of the start of every job that
+        # imports this module through the measurement engine without assigning (decode_ranges,
+        # chain_frames), and job starts lie on the DAG's critical path
+        from scipy.optimize import linear_sum_assignment
+
         rows, cols = linear_sum_assignment(gated)
         for k, m in zip(rows, cols):
             if gated[k, m] < _BIG:

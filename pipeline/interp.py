@@ -16,21 +16,32 @@ segment edges, where not-a-knot weights differ). The same weights are used for a
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
-from scipy.interpolate import CubicSpline
 from scipy.spatial.transform import Rotation, RotationSpline
 
 from pipeline.frames import quat_mul
 
 _K = 8
 _GRID = np.arange(-40, 41, dtype=float)
-_CARDINAL = CubicSpline(_GRID, (_GRID == 0).astype(float))
-# The cardinal spline on [frac - k] for the 2K offsets k = -K+1..K, as cubic polynomials in
-# frac in [0, 1): row k of _CARDINAL's PPoly on the unit interval starting at -k. Evaluating
-# them as one (M, 4) @ (4, 2K) product is the same numbers as calling _CARDINAL, without
-# its per-point interval search.
 _OFFSETS = np.arange(-_K + 1, _K + 1)
-_CARDINAL_POLY = _CARDINAL.c[:, np.searchsorted(_GRID, -_OFFSETS)]  # (4, 2K), highest power first
+
+
+# scipy.interpolate is imported where a spline is built, not at the top of this module: it is
+# ~0.15 s of every job's start (check_inputs, decode_ranges, chain_frames import this module
+# through others and never build a spline), and job starts lie on the DAG's critical path.
+@functools.cache
+def _cardinal_poly() -> np.ndarray:
+    """The cardinal spline (not-a-knot ``CubicSpline`` through a unit impulse on ``_GRID``) on
+    [frac - k] for the 2K offsets k = -K+1..K, as cubic polynomials in frac in [0, 1): row k of
+    its PPoly on the unit interval starting at -k, (4, 2K), highest power first. Evaluating
+    them as one (M, 4) @ (4, 2K) product is the same numbers as calling the spline, without
+    its per-point interval search."""
+    from scipy.interpolate import CubicSpline
+
+    cardinal = CubicSpline(_GRID, (_GRID == 0).astype(float))
+    return cardinal.c[:, np.searchsorted(_GRID, -_OFFSETS)]
 
 
 def segment_bounds(t_s: np.ndarray, max_gap_s: float) -> tuple[np.ndarray, np.ndarray]:
@@ -69,6 +80,8 @@ class SegmentInterpolator:
         keep = stops - starts >= 2  # a lone sample spans no time: nothing to interpolate
         self.starts, self.stops = starts[keep], stops[keep]
         self._pos, self._rot, self._knots = [], [], []
+        from scipy.interpolate import CubicSpline  # here, not at the top: see _cardinal_poly
+
         for a, b in zip(self.starts, self.stops):
             tt = t_s[a:b] - t_s[a]  # local time keeps the spline well conditioned
             self._pos.append(None if self.values is None else CubicSpline(tt, self.values[a:b], axis=0))
@@ -124,7 +137,7 @@ class SegmentInterpolator:
         frac = np.where(dt > 0, (tq - self.t_s[i]) / np.where(dt > 0, dt, 1.0), 0.0)
         idx = i[:, None] + _OFFSETS[None, :]
         f2 = frac * frac
-        w = np.stack([f2 * frac, f2, frac, np.ones_like(frac)], -1) @ _CARDINAL_POLY
+        w = np.stack([f2 * frac, f2, frac, np.ones_like(frac)], -1) @ _cardinal_poly()
         # neighbours outside the query's segment weigh nothing; only rows within K samples of
         # a segment end (or outside every segment) have any, so only those are masked
         a = np.where(inside, self.starts[np.clip(seg, 0, None)], 0)

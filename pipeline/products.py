@@ -19,7 +19,6 @@ import logging
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.interpolate import CubicSpline
 from scipy.spatial.transform import Rotation
 
 from pipeline.chain import height_error, length_and_roll
@@ -516,6 +515,8 @@ def trajectories_at(
         # velocity: derivative of a cubic spline through the antenna positions at the epochs,
         # within each run of valid epochs (runs shorter than 2 epochs have no velocity)
         v = np.full_like(p, np.nan)
+        from scipy.interpolate import CubicSpline  # here: see pipeline.interp._cardinal_poly
+
         idx = np.flatnonzero(ok)
         if idx.size:
             a, b = segment_bounds(idx.astype(float), 1.5)

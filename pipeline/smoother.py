@@ -53,7 +53,6 @@ import logging
 from dataclasses import dataclass, field, replace
 
 import numpy as np
-from scipy.interpolate import CubicSpline
 from scipy.spatial.transform import Rotation
 
 from pipeline.camera import laser_range, project_leds
@@ -1177,6 +1176,10 @@ def side_data(cal, frames: dict, ranges: dict):
         )
         use &= near > dt_med
     y_hat = pose_to_y(R_hat, t_hat, R_nom, t_nom)
+    # imported here, not at the top: scipy.interpolate is ~0.3 s of the smooth_motion job's start
+    # (on the critical path of every run) and this is its one use in the module
+    from scipy.interpolate import CubicSpline
+
     ref = CubicSpline(tf - tf[0], y_hat, axis=0)
     tl_u = tl[use]
     y_ref = ref(tl_u - tf[0])
