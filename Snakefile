@@ -7,7 +7,6 @@
 
 include: "workflow/rules/common.smk"
 include: "workflow/rules/measure.smk"
-include: "workflow/rules/motion.smk"
 include: "workflow/rules/products.smk"
 include: "workflow/rules/report.smk"
 

@@ -1176,7 +1176,7 @@ def side_data(cal, frames: dict, ranges: dict):
         )
         use &= near > dt_med
     y_hat = pose_to_y(R_hat, t_hat, R_nom, t_nom)
-    # imported here, not at the top: scipy.interpolate is ~0.3 s of the smooth_motion job's start
+    # imported here, not at the top: scipy.interpolate is ~0.15 s of a job's start
     # (on the critical path of every run) and this is its one use in the module
     from scipy.interpolate import CubicSpline
 
@@ -1728,7 +1728,7 @@ def open_motion(path, cal):
             "version",
             version,
             f"motion.h5 layout {version}; this code reads layout {MOTION_VERSION}",
-            "rerun smooth_motion (snakemake reruns it when pipeline/smoother.py changes)",
+            "rerun chain_frames (snakemake reruns it when pipeline/smoother.py changes)",
         )
     reason = f.attrs.get("fallback", "")
     reason = reason.decode() if isinstance(reason, bytes) else str(reason)

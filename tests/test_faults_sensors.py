@@ -370,7 +370,7 @@ def test_interrupted_or_failed_rerun_keeps_the_last_good_products(sbase, tmp_pat
     for p in PRODUCTS:  # published as hard links: the same bytes
         assert (staging / p).stat().st_ino == (out / p).stat().st_ino
     # 1. an error inside the job that writes the products: a damaged intermediate it reads
-    #    (motion.h5, which only write_products reads: a damaged frames.h5 fails smooth_motion first)
+    #    (motion.h5, which only write_products reads; frames.h5 is read by the report too)
     damaged = out / "work" / "ant1" / "motion.h5"
     keep = damaged.read_bytes()
     damaged.write_bytes(keep[:2000])

@@ -199,7 +199,6 @@ def test_one_sides_calibration_reruns_that_sides_measurement(processed_copy):
         "hash_inputs",
         "measure_frames[ant2]",
         "publish_products",
-        "smooth_motion[ant2]",
         "write_products",
         "write_report",
     ]

@@ -30,8 +30,9 @@ Rows (ours vs baseline, ratio = ours / baseline throughput unless said otherwise
   dominated by fixed costs (Snakemake's start, about 1 s to start each job, the report);
 * the continuous-time estimator's share of the whole DAG (issue 11): the 30 s flight run with
   ``processing.estimator: smoother`` (the default, as in the rows above) and ``per_frame``,
-  alternately, the faster run of each kept: wall time ratio, and the smoother's own jobs
-  (``smooth_motion`` of each side, in parallel) and ``write_products`` (which samples it);
+  alternately, the faster run of each kept: wall time ratio, and the jobs that differ: each
+  side's ``chain_frames`` (which smooths the motion after chaining) and ``write_products``
+  (which samples it);
 * peak memory and cost growth: 10 s and 60 s flights with cameras at 25 Hz (the 60 s one at
   100 Hz would be 23 GB, more than this machine's memory: it would measure the disk, 0.45 GB/s
   here): peak RSS = max of the jobs' ``max_rss``; cost = sum of the per-rule benchmark seconds
@@ -566,11 +567,13 @@ def bench_estimator(cfg: Path, reps: int, log=print) -> dict:
             runs[e].append(run_dag(cfgs[e]))
             log(f"  estimator {e}: {runs[e][-1]['wall_s']:.1f} s wall")
     best = {e: min(rr, key=lambda d: d["wall_s"]) for e, rr in runs.items()}
-    rs = best["smoother"]["rules"]
     return {
         "wall_s": {e: d["wall_s"] for e, d in best.items()},
         "wall_s_all": {e: [d["wall_s"] for d in rr] for e, rr in runs.items()},
-        "smooth_motion_s": [rs.get(f"smooth_motion_{s}", {}).get("s", float("nan")) for s in ("ant1", "ant2")],
+        "chain_frames_s": {
+            e: [d["rules"].get(f"chain_frames_{s}", {}).get("s", float("nan")) for s in ("ant1", "ant2")]
+            for e, d in best.items()
+        },
         "write_products_s": {e: d["rules"].get("write_products", {}).get("s", float("nan")) for e, d in best.items()},
         "share": best["smoother"]["wall_s"] / best["per_frame"]["wall_s"] - 1.0,
     }
@@ -712,11 +715,12 @@ def table(r: dict) -> list[dict]:
         ),
         dict(
             stage=f"estimator smoother vs per_frame, whole DAG ({r['rtf_s']:g} s flight)",
-            ours=f"{es['wall_s']['smoother']:.1f} s wall (smooth_motion "
-            + "/".join(f"{x:.1f}" for x in es["smooth_motion_s"])
+            ours=f"{es['wall_s']['smoother']:.1f} s wall (chain_frames with the smoothing "
+            + "/".join(f"{x:.1f}" for x in es["chain_frames_s"]["smoother"])
             + f" s, write_products {es['write_products_s']['smoother']:.1f} s)",
-            baseline=f"{es['wall_s']['per_frame']:.1f} s wall "
-            + f"(write_products {es['write_products_s']['per_frame']:.1f} s)",
+            baseline=f"{es['wall_s']['per_frame']:.1f} s wall (chain_frames "
+            + "/".join(f"{x:.1f}" for x in es["chain_frames_s"]["per_frame"])
+            + f" s, write_products {es['write_products_s']['per_frame']:.1f} s)",
             ratio=f"{es['share']:+.1%}",
             target="<= +10%",
             met=es["share"] <= T["smoother_share"],

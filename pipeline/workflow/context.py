@@ -244,10 +244,8 @@ def rule_settings(ctx: RunContext, rule: str, side: str | None = None, index: in
             "track_reset_s": p.track_reset_s,
             "chunk": list(ctx.chunks[index]),
         }
-    if rule == "chain_frames":
+    if rule == "chain_frames":  # and, with the smoother, the motion (which uses the calibration alone)
         return {"topics": topics, "calibration": cal}
-    if rule == "smooth_motion":
-        return {"calibration": cal}
     if rule == "write_products":
         return {"flight": ctx.flight_raw, "calibration": ctx.calibration_raw}
     if rule == "write_report":  # the calibration: the range residuals (laser, reflector)

@@ -1,5 +1,10 @@
 # Check the SBET and pulses first. Per side: decode ranges, measure the frames of each time chunk (LED centres, correspondence,
-# resection with the range), gather the chunks and chain them to the body frame.
+# resection with the range), gather the chunks and chain them to the body frame, and (processing.estimator: smoother,
+# the default) smooth the side's motion over the whole flight.
+
+SMOOTHER = FLIGHT.processing.estimator == "smoother"
+# the motion files write_products reads (none with processing.estimator: per_frame)
+MOTION = [WORK / s / "motion.h5" for s in SIDES] if SMOOTHER else []
 
 
 rule check_inputs:
@@ -110,10 +115,16 @@ rule measure_frames:
 
 
 rule chain_frames:
+    # with processing.estimator: smoother the same job then fits and smooths the side's motion from
+    # frames.h5 and every laser reading, never the images (motion.h5, docs/solver.md): after the
+    # chunks, so chunked and unchunked runs give the same bytes; in this job rather than one of its
+    # own, which would add a job start (~0.6 s) per side to the DAG's critical path
     input:
         chunks=expand(WORK / "{{side}}" / "chunk_{chunk}.h5", chunk=CHUNKS),
+        **({"ranges": WORK / "{side}" / "ranges.h5"} if SMOOTHER else {}),
     output:
         frames=WORK / "{side}" / "frames.h5",
+        **({"motion": WORK / "{side}" / "motion.h5"} if SMOOTHER else {}),
     params:
         run_json=RUN_JSON,
         uses=lambda wc: uses("chain_frames", side=wc.side),

@@ -13,7 +13,8 @@ unpack_bag         hash a compressed ROS 1 part, decompress it once for every re
 decode_ranges      one side's laser readings in GPS time, outliers marked
 estimate_nominal   one side's rough mounting pose from frames across the flight
 measure_frames     one side's frames of one time chunk: LED centres, resection
-chain_frames       one side's chunks gathered, checked, chained to the body frame
+chain_frames       one side's chunks gathered, checked, chained to the body frame; its motion
+                   smoothed over the flight (processing.estimator: smoother)
 hash_inputs        SHA-256 of the small input files
 hash_bag_file      SHA-256 (and MCAP chunk CRCs) of one data file of the recording
 write_products     baseline.h5 and trajectories.h5 into work/publish/

@@ -1,10 +1,22 @@
 """Step ``chain_frames``: the chunks of one side gathered in time order, checked (repeated
 pictures, the laser against the images: :mod:`pipeline.consistency`) and chained to the body
-frame (paper eqs 1-5, :func:`pipeline.chain.chain_to_body`): ``work/<side>/frames.h5``."""
+frame (paper eqs 1-5, :func:`pipeline.chain.chain_to_body`): ``work/<side>/frames.h5``.
+
+With ``processing.estimator: smoother`` (the default; the rule then has the inputs ``ranges``
+and the output ``motion``) the same job goes on to the side's motion over the whole flight from
+that compact per-frame information (LED centres, poses, status) and every laser reading
+(``ranges.h5``), never the images: :func:`pipeline.smoother.write_motion` writes
+``work/<side>/motion.h5`` (the motion model fitted to the flight and the smoothed knots the
+products sample, docs/solver.md). It runs after the chunks are gathered, so chunked and
+unchunked runs give the same bytes. A side whose motion model cannot be fitted (too few usable
+frames) gets a ``motion.h5`` that says so, and its pulses are interpolated per frame (flag
+``ANTk_PER_FRAME``)."""
 
 from __future__ import annotations
 
+import json
 import logging
+import time
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -26,6 +38,7 @@ from pipeline.consistency import (
 from pipeline.io.h5 import read_h5, write_h5
 from pipeline.measure import FrameTable
 from pipeline.resection import UNUSABLE
+from pipeline.smoother import write_motion
 
 log = logging.getLogger("pipeline")
 
@@ -55,6 +68,17 @@ def run(ctx, inputs, outputs, wildcards) -> None:
     ds.update({"/p_body_ant": (p, {}), "/q_body_ant": (q, {}), "/cov_body_ant": (cov, {}), "/ok": (ok, {})})
     log.info("%s: %d frames, %d with a pose", side, len(table), int(ok.sum()))
     write_h5(outputs.frames, ds)
+    motion = getattr(outputs, "motion", None)  # the rule has it with processing.estimator: smoother
+    if motion is not None:
+        smooth_motion(cal, side, outputs.frames, inputs.ranges, motion)
+
+
+def smooth_motion(cal, side: str, frames_path, ranges_path, motion_path) -> None:
+    """The side's motion over the flight (``processing.estimator: smoother``) from the frames
+    just written, as a reader of ``frames.h5`` sees them, and its laser readings."""
+    t0 = time.monotonic()
+    info = write_motion(motion_path, cal, read_h5(frames_path), read_h5(ranges_path), log_name=side)
+    log.info("%s motion (%.1f s): %s", side, time.monotonic() - t0, json.dumps(info, sort_keys=True))
 
 
 def _consistency(fl, side, cal, table: FrameTable, ok) -> np.ndarray:

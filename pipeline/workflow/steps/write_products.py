@@ -71,7 +71,7 @@ def run(ctx, inputs, outputs, wildcards) -> None:
 
 def samplers(ctx, inputs):
     """Both sides' samplers and the sigma policy: with ``processing.estimator: smoother`` the
-    continuous-time estimates of ``work/<side>/motion.h5`` (step ``smooth_motion``;
+    continuous-time estimates of ``work/<side>/motion.h5`` (written by step ``chain_frames``;
     :func:`pipeline.smoother.open_samplers`) and :class:`~pipeline.products.SigmaPolicy`; with
     ``per_frame`` the per-frame tracks and no policy (the gap limit ``max_gap_s``)."""
     p = ctx.flight.processing
