@@ -31,7 +31,7 @@ from pipeline.report.summary import format_summary, summary
 __all__ = ["write_report", "summary", "format_summary", "flight_inputs", "FIGURES", "TRUTH_FIGURES", "FIGURE_TEXT"]
 
 
-def write_report(report_dir, *, baseline, frames=None, calibration=None, truth=None) -> Path:
+def write_report(report_dir, *, baseline, frames=None, calibration=None, truth=None, workers: int = 1) -> Path:
     """Write ``<report_dir>/index.html``, ``summary.json`` and the figures.
 
     Parameters
@@ -49,6 +49,8 @@ def write_report(report_dir, *, baseline, frames=None, calibration=None, truth=N
         without it, the calibration in the product's provenance.
     truth : path-like, optional
         Simulator ``truth.h5``: adds the error figures and the accuracy table.
+    workers : int
+        Processes drawing the figures (`pipeline.report.figures.draw`); the same files either way.
 
     Returns
     -------
@@ -74,7 +76,7 @@ def write_report(report_dir, *, baseline, frames=None, calibration=None, truth=N
     if rep.is_symlink():  # the figures would be written outside output_dir (pipeline.io.files)
         raise InputError(rep, "report", os.readlink(rep), "the report folder is a symbolic link", "remove the link")
     rep.mkdir(parents=True, exist_ok=True)
-    figs = draw(ld, rep, truth=truth is not None)
+    figs = draw(ld, rep, truth=truth is not None, workers=workers)
     write_text(rep / "summary.json", json.dumps(s, indent=2, sort_keys=True, default=float) + "\n")
     index = rep / "index.html"
     write_text(index, page(s, ld, figs))

@@ -9,6 +9,7 @@ failing. Units at this edge (CONVENTIONS: non-SI only in reports): length in mm,
 
 from __future__ import annotations
 
+import multiprocessing
 from pathlib import Path
 
 import numpy as np
@@ -389,12 +390,33 @@ FIGURE_TEXT = {
 }
 
 
-def draw(ld: dict, rep: Path, truth: bool) -> list[tuple[str, str, str]]:
-    """Write every figure into ``rep``: (file name, title, caption) of each, in order."""
+#: the figures that take longest to draw (30 s bench flight: 0.61, 0.38, 0.33 s; the others
+#: 0.09-0.25 s)
+_SLOWEST = ("pose_chi2.png", "led_quality.png", "range_residuals.png")
+#: (Ctx, makers) of the figures being drawn, for the worker processes of :func:`draw` (forked:
+#: they inherit the reduced data instead of being sent it)
+_DRAWING: tuple | None = None
+
+
+def _draw_one(i: int) -> None:
+    import matplotlib.pyplot as plt
+
+    c, makers = _DRAWING
+    name, make = makers[i]
+    with plt.rc_context({"font.size": 9}):
+        _save(make(c, plt), c.outdir / name)
+
+
+def draw(ld: dict, rep: Path, truth: bool, workers: int = 1) -> list[tuple[str, str, str]]:
+    """Write every figure into ``rep``: (file name, title, caption) of each, in order.
+
+    ``workers`` > 1: the figures are drawn by that many forked processes (matplotlib's drawing,
+    mostly text layout, is ~0.5 s a figure and single-threaded; the report is the last job of a
+    run, so the other cores are idle then). Each figure is the same bytes either way."""
+    global _DRAWING
     import matplotlib
 
     matplotlib.use("Agg", force=True)
-    import matplotlib.pyplot as plt
 
     c = Ctx(ld, rep)
     makers = [
@@ -407,9 +429,17 @@ def draw(ld: dict, rep: Path, truth: bool) -> list[tuple[str, str, str]]:
     ]
     if truth:
         makers += [("truth_errors.png", _fig_truth_errors), ("truth_normalized.png", _fig_truth_norm)]
-    figs = []
-    with plt.rc_context({"font.size": 9}):
-        for name, make in makers:
-            _save(make(c, plt), rep / name)
-            figs.append((name, *FIGURE_TEXT[name]))
-    return figs
+    _DRAWING = (c, makers)
+    try:
+        workers = min(int(workers), len(makers))
+        if workers > 1 and "fork" in multiprocessing.get_all_start_methods():
+            # the slowest figures first, one at a time, so that the workers end together
+            order = sorted(range(len(makers)), key=lambda i: makers[i][0] not in _SLOWEST)
+            with multiprocessing.get_context("fork").Pool(workers) as pool:
+                list(pool.imap_unordered(_draw_one, order, chunksize=1))
+        else:
+            for i in range(len(makers)):
+                _draw_one(i)
+    finally:
+        _DRAWING = None
+    return [(name, *FIGURE_TEXT[name]) for name, _ in makers]

@@ -8,6 +8,7 @@ too); any other exception is logged with its traceback.
 
 from __future__ import annotations
 
+import inspect
 import logging
 import sys
 
@@ -25,8 +26,11 @@ def main(smk, step) -> None:
     )
     name = step.__name__.rpartition(".")[2]
     ctx = context.load(smk.params["run_json"])
+    # a step that can use several cores says so with a ``threads`` argument; it gets the rule's
+    # (Snakemake's ``threads``, at most the cores given to the run)
+    kw = {"threads": smk.threads} if "threads" in inspect.signature(step.run).parameters else {}
     try:
-        step.run(ctx, smk.input, smk.output, smk.wildcards)
+        step.run(ctx, smk.input, smk.output, smk.wildcards, **kw)
     except InputError as err:
         log.error("%s", err)
         raise SystemExit(2) from None

@@ -25,6 +25,8 @@ rule write_report:
         code=code_of("write_report"),
         # for the captions of `snakemake --report` only (the figure's name without .png)
         captions={name[: -len(".png")]: list(text) for name, text in FIGURE_TEXT.items()},
+    # the figures are drawn in parallel: the report is the run's last job, the other cores idle
+    threads: 2
     log:
         OUT / "logs" / "write_report.log",
     benchmark:
