@@ -368,7 +368,7 @@ def test_stamps_out_of_order_repeated_handled_and_counted(base, shuffled_run):
     assert "out of stamp order (sorted)" in logs and "duplicates dropped" in logs
     # every duplicate counted once: images per chunk, ranges per side (the stats lines)
     dup = ooo = 0
-    for g in ("measure_frames_*.log", "decode_ranges_*.log"):
+    for g in ("measure_frames_*.log", "estimate_nominal_*.log"):  # the ranges: in estimate_nominal's job
         for p in (out / "logs").glob(g):
             text = p.read_text()
             dup += sum(int(m) for m in re.findall(r'"duplicates": (\d+)', text))
@@ -603,7 +603,7 @@ def test_range_invalid_readings_flagged_pose_from_image(base, ranges_run):
     rg = read_h5(out / "work" / "ant1" / "ranges.h5")
     bad = [i for i in RANGE_FAULTS["ant1"]]
     assert not rg["/valid"][bad].any() and rg["/valid"].sum() == rg["/valid"].size - len(bad)
-    log = (out / "logs" / "decode_ranges_ant1.log").read_text()
+    log = (out / "logs" / "estimate_nominal_ant1.log").read_text()
     assert f"{len(bad)} range readings invalid" in log
     fr = read_h5(out / "work" / "ant1" / "frames.h5")
     a, b = rg["/t_gps_s"][69], rg["/t_gps_s"][78]  # the valid readings around the NaN run
@@ -627,7 +627,7 @@ def test_range_spikes_rejected_before_interpolation(base, ranges_run):
     out, prod = ranges_run
     rg = read_h5(out / "work" / "ant2" / "ranges.h5")
     assert list(np.flatnonzero(rg["/outlier"])) == [40, 120]
-    assert "2 range readings rejected as outliers" in (out / "logs" / "decode_ranges_ant2.log").read_text()
+    assert "2 range readings rejected as outliers" in (out / "logs" / "estimate_nominal_ant2.log").read_text()
     # the frames around the spikes get the range the fault-free run had, to a fraction of sigma
     fr, ref = read_h5(out / "work" / "ant2" / "frames.h5"), read_h5(base.out / "work" / "ant2" / "frames.h5")
     for i in (40, 120):

@@ -53,9 +53,19 @@ def test_code_hash_covers_what_each_step_imports():
     assert len({context.code_hash(s) for s in STEPS}) == len(STEPS)
 
 
+#: steps that run in another step's job (a job start less on the critical path): step -> host
+INNER_STEPS = {"decode_ranges": "estimate_nominal"}
+
+
 def test_every_rule_has_a_step_and_script():
     for step in STEPS:
         if step == "publish_products":  # a local run: rule in the main process
+            continue
+        if step in INNER_STEPS:  # no rule of its own: its host step runs it
+            host = (REPO / "pipeline" / "workflow" / "steps" / f"{INNER_STEPS[step]}.py").read_text()
+            assert f"from pipeline.workflow.steps import {step}" in host
+            assert f"{step}.run(" in host
+            assert not (REPO / "workflow" / "scripts" / f"{step}.py").exists()
             continue
         script = (REPO / "workflow" / "scripts" / f"{step}.py").read_text()
         assert f"from pipeline.workflow.steps import {step}" in script
@@ -194,7 +204,6 @@ def test_one_sides_calibration_reruns_that_sides_measurement(processed_copy):
         cal_path.write_text(text)
     assert jobs == [
         "chain_frames[ant2]",
-        "decode_ranges[ant2]",
         "estimate_nominal[ant2]",
         "hash_inputs",
         "measure_frames[ant2]",

@@ -218,15 +218,7 @@ def rule_settings(ctx: RunContext, rule: str, side: str | None = None, index: in
         return {"file": ctx.bag_data_files[index]}
     cal = ctx.calibration_raw.get(side) if side else None
     topics = {"image": fl.topics[side].image, "range": fl.topics[side].range} if side else None
-    if rule == "decode_ranges":
-        return {
-            "bags": bags,
-            "range_topic": topics["range"],
-            "calibration": cal,
-            **_time_base(fl),
-            "range_max_gap_s": p.range_max_gap_s,
-        }
-    if rule == "estimate_nominal":
+    if rule == "estimate_nominal":  # and the ranges (step decode_ranges), which use a part of it
         return {
             "bags": bags,
             "topics": topics,

@@ -44,10 +44,7 @@ default-resources:
 # flight: every stage streams, so memory does not grow with flight length; runtime does, roughly
 # linearly (docs/slurm.md). measure_frames runs once per side and time chunk.
 set-resources:
-  decode_ranges:
-    mem_mb: 1000
-    runtime: 30
-  estimate_nominal:
+  estimate_nominal:           # and the side's ranges first (step decode_ranges)
     mem_mb: 2000
     runtime: 30
   measure_frames:

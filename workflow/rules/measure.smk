@@ -1,4 +1,4 @@
-# Check the SBET and pulses first. Per side: decode ranges, measure the frames of each time chunk (LED centres, correspondence,
+# Check the SBET and pulses first. Per side: decode ranges and estimate the nominal pose, measure the frames of each time chunk (LED centres, correspondence,
 # resection with the range), gather the chunks and chain them to the body frame, and (processing.estimator: smoother,
 # the default) smooth the side's motion over the whole flight.
 
@@ -49,31 +49,15 @@ rule unpack_bag:
         "../scripts/unpack_bag.py"
 
 
-rule decode_ranges:
+rule estimate_nominal:
+    # first the side's laser readings (step decode_ranges: ranges.h5), then its nominal pose from
+    # frames sampled across the flight; one job, not two: a job start (~0.6 s) less per side on
+    # the DAG's critical path
     input:
         bags=READ_BAG_FILES,
         inputs=WORK / "inputs.h5",
     output:
         ranges=WORK / "{side}" / "ranges.h5",
-    params:
-        run_json=RUN_JSON,
-        uses=lambda wc: uses("decode_ranges", side=wc.side),
-        code=code_of("decode_ranges"),
-    log:
-        OUT / "logs" / "decode_ranges_{side}.log",
-    benchmark:
-        OUT / "benchmarks" / "decode_ranges_{side}.tsv"
-    wildcard_constraints:
-        side="ant[12]",
-    script:
-        "../scripts/decode_ranges.py"
-
-
-rule estimate_nominal:
-    input:
-        bags=READ_BAG_FILES,
-        ranges=WORK / "{side}" / "ranges.h5",
-    output:
         nominal=WORK / "{side}" / "nominal.h5",
     params:
         run_json=RUN_JSON,

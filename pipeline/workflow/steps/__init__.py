@@ -10,7 +10,8 @@ step               what it does
 =================  ======================================================================
 check_inputs       read the SBET and the pulses completely, check the time base
 unpack_bag         hash a compressed ROS 1 part, decompress it once for every reader
-decode_ranges      one side's laser readings in GPS time, outliers marked
+decode_ranges      one side's laser readings in GPS time, outliers marked (in the
+                   estimate_nominal job, first)
 estimate_nominal   one side's rough mounting pose from frames across the flight
 measure_frames     one side's frames of one time chunk: LED centres, resection
 chain_frames       one side's chunks gathered, checked, chained to the body frame; its motion

@@ -1,5 +1,6 @@
 """Step ``decode_ranges``: one side's laser readings in GPS time (``time_offset`` applied), with
-validity and the outliers marked (``work/<side>/ranges.h5``)."""
+validity and the outliers marked (``work/<side>/ranges.h5``). It runs in the ``estimate_nominal``
+job, first (that rule's output ``ranges``)."""
 
 from __future__ import annotations
 

@@ -1,7 +1,9 @@
-"""Step ``estimate_nominal``: one side's rough mounting pose (``t_cam_tgt``, ``q_cam_tgt``) from
-frames spread over the whole recording (``work/<side>/nominal.h5``): the prior of every track
-segment's first frame, and the checks that the calibration fits this side (the beam meets the
-plate, the antenna is on the wing of its side)."""
+"""Step ``estimate_nominal``: one side's laser readings first (step ``decode_ranges``,
+``work/<side>/ranges.h5``; in this job, not one of its own, to spare a job start on the critical
+path), then its rough mounting pose (``t_cam_tgt``, ``q_cam_tgt``) from frames spread over the
+whole recording (``work/<side>/nominal.h5``): the prior of every track segment's first frame,
+and the checks that the calibration fits this side (the beam meets the plate, the antenna is on
+the wing of its side)."""
 
 from __future__ import annotations
 
@@ -18,6 +20,7 @@ from pipeline.io.h5 import read_h5, write_h5
 from pipeline.leds import detect_spots
 from pipeline.measure import check_image_size, frame_ranges, nominal_arrays, nominal_pose
 from pipeline.workflow.plan import bag_span_ns
+from pipeline.workflow.steps import decode_ranges
 
 log = logging.getLogger("pipeline")
 
@@ -31,7 +34,8 @@ def run(ctx, inputs, outputs, wildcards) -> None:
     side = wildcards.side
     fl = ctx.flight
     cal = ctx.calibration[side]
-    ranges = read_h5(inputs.ranges)
+    decode_ranges.run(ctx, inputs, outputs, wildcards)
+    ranges = read_h5(outputs.ranges)
     start, stop = bag_span_ns(ctx.read_bags)
     frames = []
     with open_bags(ctx.read_bags) as reader:
