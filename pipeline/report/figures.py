@@ -414,9 +414,15 @@ def draw(ld: dict, rep: Path, truth: bool, workers: int = 1) -> list[tuple[str, 
     mostly text layout, is ~0.5 s a figure and single-threaded; the report is the last job of a
     run, so the other cores are idle then). Each figure is the same bytes either way."""
     global _DRAWING
+    import logging
+
     import matplotlib
 
     matplotlib.use("Agg", force=True)
+    # matplotlib looks for the STIX / Computer Modern mathtext fonts first and logs a WARNING for
+    # each one not installed (about 20 lines in write_report.log) before it falls back to DejaVu
+    # Sans, which has the glyphs the figures use: not a problem of the run
+    logging.getLogger("matplotlib.font_manager").setLevel(logging.ERROR)
 
     c = Ctx(ld, rep)
     makers = [

@@ -2,6 +2,13 @@
 # resection with the range), gather the chunks and chain them to the body frame, and (processing.estimator: smoother,
 # the default) smooth the side's motion over the whole flight.
 
+# Job order (Snakemake's `priority`, higher first among the jobs that can start): the bag files'
+# hashes (and the decompressing copies) first, since each reads a whole file and is the longest job;
+# then each side's nominal pose, then the chunks' measurement, then the rest. A side's chain (and
+# smoothing) then waits for a free core while the other side is still measured, instead of
+# holding up that side's measurement: on 2 cores with one hash job it runs when the hash ends
+# (the 30 s bench flight: 26.6 -> 25.7 s with the smoother, 24.0 -> 23.6 s per frame).
+
 SMOOTHER = FLIGHT.processing.estimator == "smoother"
 # the motion files write_products reads (none with processing.estimator: per_frame)
 MOTION = [WORK / s / "motion.h5" for s in SIDES] if SMOOTHER else []
@@ -43,6 +50,8 @@ rule unpack_bag:
         OUT / "logs" / "unpack_bag_{part}.log",
     benchmark:
         OUT / "benchmarks" / "unpack_bag_{part}.tsv"
+    # first (job order: the head of measure.smk)
+    priority: 3
     wildcard_constraints:
         part=r"\d+",
     script:
@@ -67,6 +76,8 @@ rule estimate_nominal:
         OUT / "logs" / "estimate_nominal_{side}.log",
     benchmark:
         OUT / "benchmarks" / "estimate_nominal_{side}.tsv"
+    # job order: the head of measure.smk
+    priority: 2
     wildcard_constraints:
         side="ant[12]",
     script:
@@ -88,6 +99,8 @@ rule measure_frames:
         OUT / "logs" / "measure_frames_{side}_{chunk}.log",
     benchmark:
         OUT / "benchmarks" / "measure_frames_{side}_{chunk}.tsv"
+    # job order: the head of measure.smk
+    priority: 1
     wildcard_constraints:
         side="ant[12]",
         chunk=r"\d+",

@@ -40,6 +40,8 @@ rule hash_bag_file:
         OUT / "logs" / "hash_bag_file_{i}.log",
     benchmark:
         OUT / "benchmarks" / "hash_bag_file_{i}.tsv"
+    # first: the longest job (job order: the head of measure.smk)
+    priority: 3
     wildcard_constraints:
         i=r"\d+",
     script:
