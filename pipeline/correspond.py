@@ -80,8 +80,8 @@ def assign_with_prior(
     index = np.full(3, -1)
     if spots.shape[0]:
         # imported here, not at the top: scipy.optimize is ~0.1 s of the start of every job that
-        # imports this module through the measurement engine without assigning (decode_ranges,
-        # chain_frames), and job starts lie on the DAG's critical path
+        # imports this module through the measurement engine without assigning (chain_frames),
+        # and job starts lie on the DAG's critical path
         from scipy.optimize import linear_sum_assignment
 
         rows, cols = linear_sum_assignment(gated)

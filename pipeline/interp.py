@@ -29,7 +29,7 @@ _OFFSETS = np.arange(-_K + 1, _K + 1)
 
 
 # scipy.interpolate is imported where a spline is built, not at the top of this module: it is
-# ~0.15 s of every job's start (check_inputs, decode_ranges, chain_frames import this module
+# ~0.15 s of every job's start (check_inputs and chain_frames import this module
 # through others and never build a spline), and job starts lie on the DAG's critical path.
 @functools.cache
 def _cardinal_poly() -> np.ndarray:
