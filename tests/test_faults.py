@@ -187,7 +187,7 @@ def test_bag_truncated_is_error_before_any_job(base, tmp_path):
 @pytest.mark.parametrize("kind", ["ros1", "ros2-mcap"])
 def test_bag_truncated_other_formats(base, tmp_path, kind):
     from pipeline.errors import InputError
-    from pipeline.workflow.plan import bag_span_ns
+    from pipeline.io.bags import bag_span_ns
 
     recs = [r for r in base.records if r.stamp_ns < base.records[0].stamp_ns + 200_000_000]
     bag = write_records(recs, tmp_path / ("f.bag" if kind == "ros1" else "f"), kind)[0]

@@ -92,6 +92,7 @@ __all__ = [
     "read_ranges",
     "read_messages",
     "image_stamp_span_ns",
+    "bag_span_ns",
     "raw_stamp_ns",
     "stamp_ns",
     "decode_image",
@@ -195,6 +196,15 @@ def read_messages(reader, conns, start=None, stop=None, small=False):
         yield from reader.messages(connections=conns, start=start, stop=stop)
         return
     yield from mcap_messages(parts, conns, start, stop, small)
+
+
+def bag_span_ns(bags) -> tuple[int, int]:
+    """Receive-time span of all messages in the bags, ns (bag metadata only, no messages read)."""
+    try:
+        with AnyReader([Path(b) for b in bags]) as reader:
+            return int(reader.start_time), int(reader.end_time)
+    except Exception as err:  # rosbags raises its own error types for unreadable bags
+        raise recording_error(bags, "bags", [str(b) for b in bags], err, "open") from None
 
 
 def compressed_ros1_parts(paths) -> list[int]:

@@ -28,17 +28,6 @@ MAX_CHUNKS = 10_000
 LOCK_NAME = ".insar-baseline.lock"
 
 
-def bag_span_ns(bags) -> tuple[int, int]:
-    """Receive-time span of all messages in the bags, ns (bag metadata only, no messages read)."""
-    from rosbags.highlevel import AnyReader
-
-    try:
-        with AnyReader([Path(b) for b in bags]) as reader:
-            return int(reader.start_time), int(reader.end_time)
-    except Exception as err:  # rosbags raises its own error types for unreadable bags
-        raise recording_error(bags, "bags", [str(b) for b in bags], err, "open") from None
-
-
 def frame_span_ns(flight, receive_span_ns) -> tuple[int, int]:
     """Span of header stamps the chunks must cover: the image stamps' own span where it can
     be read cheaply (indexed MCAP: the first and last seconds' stamps), otherwise the receive
@@ -257,6 +246,8 @@ def make_plan(config: dict, config_path, repo_root=None) -> RunContext:
             p.chunk_seconds,
             f"must be a multiple of processing.track_reset_s = {p.track_reset_s}",
         )
+    from pipeline.io.bags import bag_span_ns
+
     start, stop = bag_span_ns(flight.bags)
     check_leap_at(flight, config_path, start)
     check_topics(flight, config_path)

@@ -15,11 +15,10 @@ import numpy as np
 from pipeline.calibration import check_beam_geometry
 from pipeline.consistency import check_wing_side
 from pipeline.errors import InputError
-from pipeline.io.bags import RECEIVE_MARGIN_NS, iter_images, open_bags
+from pipeline.io.bags import RECEIVE_MARGIN_NS, bag_span_ns, iter_images, open_bags
 from pipeline.io.h5 import read_h5, write_h5
 from pipeline.leds import detect_spots
 from pipeline.measure import check_image_size, frame_ranges, nominal_arrays, nominal_pose
-from pipeline.workflow.plan import bag_span_ns
 from pipeline.workflow.steps import decode_ranges
 
 log = logging.getLogger("pipeline")
