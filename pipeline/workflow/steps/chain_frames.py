@@ -45,9 +45,17 @@ log = logging.getLogger("pipeline")
 
 def run(ctx, inputs, outputs, wildcards) -> None:
     side = wildcards.side
-    fl = ctx.flight
     cal = ctx.calibration[side]
-    table = FrameTable.concat(FrameTable.from_dict({k[1:]: v for k, v in read_h5(p).items()}) for p in inputs.chunks)
+    chain_frames(ctx.flight, side, cal, inputs.chunks, outputs.frames)
+    motion = getattr(outputs, "motion", None)  # the rule has it with processing.estimator: smoother
+    if motion is not None:  # after chain_frames returned: its arrays are freed (a long flight's
+        # table of frames is ~0.9 kB a frame, and the smoother reads frames.h5 again)
+        smooth_motion(cal, side, outputs.frames, inputs.ranges, motion)
+
+
+def chain_frames(fl, side: str, cal, chunk_paths, frames_path) -> None:
+    """The side's chunks gathered in time order, checked and chained: ``frames.h5``."""
+    table = FrameTable.concat(FrameTable.from_dict({k[1:]: v for k, v in read_h5(p).items()}) for p in chunk_paths)
     order = np.argsort(table.t_gps_s, kind="stable")
     table = FrameTable(**{k: v[order] for k, v in table.to_dict().items()})
     ok = (table.status & int(UNUSABLE)) == 0
@@ -67,10 +75,7 @@ def run(ctx, inputs, outputs, wildcards) -> None:
     ds = {f"/{k}": (v, {}) for k, v in table.to_dict().items()}
     ds.update({"/p_body_ant": (p, {}), "/q_body_ant": (q, {}), "/cov_body_ant": (cov, {}), "/ok": (ok, {})})
     log.info("%s: %d frames, %d with a pose", side, len(table), int(ok.sum()))
-    write_h5(outputs.frames, ds)
-    motion = getattr(outputs, "motion", None)  # the rule has it with processing.estimator: smoother
-    if motion is not None:
-        smooth_motion(cal, side, outputs.frames, inputs.ranges, motion)
+    write_h5(frames_path, ds)
 
 
 def smooth_motion(cal, side: str, frames_path, ranges_path, motion_path) -> None:
