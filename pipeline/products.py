@@ -507,6 +507,8 @@ def trajectories_at(
             c = M @ np.nan_to_num(samples[k].pos_cov) @ M.transpose(0, 2, 1)
             _, _, sl, sr = length_and_roll(B, c, heading)
             estimated[k] &= ~(both & sigma_policy.fails(sl, sr))
+    from scipy.interpolate import CubicSpline  # here: see pipeline.interp._cardinal_poly
+
     out = {}
     for k, s in ((1, samples[0]), (2, samples[1])):
         ok = estimated[k - 1] & pos_in
@@ -515,8 +517,6 @@ def trajectories_at(
         # velocity: derivative of a cubic spline through the antenna positions at the epochs,
         # within each run of valid epochs (runs shorter than 2 epochs have no velocity)
         v = np.full_like(p, np.nan)
-        from scipy.interpolate import CubicSpline  # here: see pipeline.interp._cardinal_poly
-
         idx = np.flatnonzero(ok)
         if idx.size:
             a, b = segment_bounds(idx.astype(float), 1.5)

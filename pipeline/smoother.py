@@ -1655,10 +1655,9 @@ def write_motion(path, cal, frames: dict, ranges: dict, log_name: str = "") -> d
         return {"fallback": reason}
     dt = info["frame_interval_s"]
     n = count_knots(data, dt)
-    K, ns = len(model.freqs_hz), model.n_state
+    K, m = len(model.freqs_hz), model.n_state  # modes, states of a channel
     used_f = np.ones(data.t_frame_s.size, bool)
     used_l = np.ones(data.t_laser_s.size, bool)
-    m = ns
     need = n * 6 * (m + m * (m + 1) // 2 + m * m) * 8
     with H5Writer(path, {"version": MOTION_VERSION, "fallback": ""}, need) as w:
         w.create("/model/q_nom_xyzw", None, None, data=model.R_nom.as_quat())

@@ -7,6 +7,8 @@ from __future__ import annotations
 import json
 import logging
 
+import numpy as np
+
 from pipeline.io.bags import read_ranges
 from pipeline.io.h5 import write_h5
 from pipeline.measure import range_table
@@ -32,7 +34,9 @@ def side_ranges(ctx, side: str, bags, stats: dict | None = None):
     return rs, table
 
 
-def run(ctx, inputs, outputs, wildcards) -> None:
+def run(ctx, inputs, outputs, wildcards) -> dict:
+    """Writes ``outputs.ranges`` and returns its datasets ``{name: array}`` (as ``read_h5`` gives
+    them), for the rest of the job."""
     side = wildcards.side
     fl = ctx.flight
     stats = {}
@@ -59,8 +63,6 @@ def run(ctx, inputs, outputs, wildcards) -> None:
             stats["outliers"],
             rs.stamp_ns[outlier][:20].tolist(),
         )
-    write_h5(
-        outputs.ranges,
-        {k: (table[k], {}) for k in ("/stamp_ns", "/t_gps_s", "/range_m", "/valid", "/outlier")},
-        {"stats": json.dumps(stats, sort_keys=True)},
-    )
+    datasets = {k: np.asarray(table[k]) for k in ("/stamp_ns", "/t_gps_s", "/range_m", "/valid", "/outlier")}
+    write_h5(outputs.ranges, {k: (v, {}) for k, v in datasets.items()}, {"stats": json.dumps(stats, sort_keys=True)})
+    return datasets

@@ -16,7 +16,7 @@ from pipeline.calibration import check_beam_geometry
 from pipeline.consistency import check_wing_side
 from pipeline.errors import InputError
 from pipeline.io.bags import RECEIVE_MARGIN_NS, bag_span_ns, iter_images, open_bags
-from pipeline.io.h5 import read_h5, write_h5
+from pipeline.io.h5 import write_h5
 from pipeline.leds import detect_spots
 from pipeline.measure import check_image_size, frame_ranges, nominal_arrays, nominal_pose
 from pipeline.workflow.steps import decode_ranges
@@ -33,8 +33,7 @@ def run(ctx, inputs, outputs, wildcards) -> None:
     side = wildcards.side
     fl = ctx.flight
     cal = ctx.calibration[side]
-    decode_ranges.run(ctx, inputs, outputs, wildcards)
-    ranges = read_h5(outputs.ranges)
+    ranges = decode_ranges.run(ctx, inputs, outputs, wildcards)  # ranges.h5's datasets
     start, stop = bag_span_ns(ctx.read_bags)
     frames = []
     with open_bags(ctx.read_bags) as reader:
