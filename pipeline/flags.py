@@ -30,7 +30,7 @@ class Flag(enum.IntFlag):
     ANT2_REPEATED_FRAMES = 1 << 17
     ANT1_BRIDGED = 1 << 18  # no antenna-1 frame within max_gap_s: bridged by pipeline.smoother
     ANT2_BRIDGED = 1 << 19
-    ANT1_PER_FRAME = 1 << 20  # antenna-1 motion model not fitted: per-frame interpolation (fallback)
+    ANT1_PER_FRAME = 1 << 20  # antenna-1 smoother not fitted or not validated: per-frame interpolation
     ANT2_PER_FRAME = 1 << 21
 
 
@@ -66,8 +66,8 @@ DESCRIPTIONS = {
     Flag.ANT2_REPEATED_FRAMES: "info: an antenna-2 frame next to this time was the previous picture sent again (frozen camera or frame grabber; the frame has no pose); invalid as well when the gap exceeds processing.max_gap_s (bit 1)",
     Flag.ANT1_BRIDGED: "info: the antenna-1 frames around this time are more than processing.max_gap_s apart; the pose is the motion model's estimate across the gap (processing.estimator: smoother), valid only where the predicted length and roll sigmas are within processing.max_length_sigma_m and max_roll_sigma_rad (else bit 0)",
     Flag.ANT2_BRIDGED: "info: the antenna-2 frames around this time are more than processing.max_gap_s apart; the pose is the motion model's estimate across the gap (processing.estimator: smoother), valid only where the predicted length and roll sigmas are within processing.max_length_sigma_m and max_roll_sigma_rad (else bit 1)",
-    Flag.ANT1_PER_FRAME: "info: no motion model could be fitted to the antenna-1 frames (too few usable frames): this side is interpolated per frame as with processing.estimator: per_frame (its log says why)",
-    Flag.ANT2_PER_FRAME: "info: no motion model could be fitted to the antenna-2 frames (too few usable frames): this side is interpolated per frame as with processing.estimator: per_frame (its log says why)",
+    Flag.ANT1_PER_FRAME: "info: antenna 1 is interpolated per frame as with processing.estimator: per_frame, although the smoother was asked for: no motion model could be fitted to its frames (too few usable frames), or the smoother is not validated for this flight (its model was fitted on less than the whole flight, or its outlier gates rejected more than 1 % of the measurements, or a noise scale left its range); the chain_frames log and the provenance's estimator say which",
+    Flag.ANT2_PER_FRAME: "info: antenna 2 is interpolated per frame as with processing.estimator: per_frame, although the smoother was asked for: no motion model could be fitted to its frames (too few usable frames), or the smoother is not validated for this flight (its model was fitted on less than the whole flight, or its outlier gates rejected more than 1 % of the measurements, or a noise scale left its range); the chain_frames log and the provenance's estimator say which",
 }
 
 

@@ -243,7 +243,8 @@ def baseline_at(
     but where an antenna's orbit cannot be interpolated gets ``ANTk_NO_TRAJECTORY`` (so every
     valid pulse can be joined to both orbits). ``sigma_policy``: pulses whose predicted length or
     roll sigma exceeds it get ``ANTk_NO_MEASUREMENT`` of the side(s) responsible (before the
-    orbit check, so that bits 4-5 stay only where no bit 0-3 is).
+    orbit check, so that bits 4-5 stay only where no bit 0-3 is); a side interpolated per frame
+    (``fallback``) is left to its gap limit, as under ``per_frame``.
     """
     t = np.asarray(t_gps_s, float)
     samplers = [as_sampler(s, max_gap_s) for s in (side1, side2)]
@@ -273,16 +274,19 @@ def baseline_at(
         B_pol = np.where(both[:, None], _apply(M, np.nan_to_num(s2.p_body - s1.p_body)), 1.0)
         ratio = []
         for s, bit in ((s1, Flag.ANT1_NO_MEASUREMENT), (s2, Flag.ANT2_NO_MEASUREMENT)):
+            if s.fallback:  # interpolated per frame: valid by its gap limit, as under per_frame
+                continue
             c = M @ np.nan_to_num(s.pos_cov) @ M.transpose(0, 2, 1)
             _, _, sl, sr = length_and_roll(B_pol, c, heading)
             flags[both & sigma_policy.fails(sl, sr)] |= np.uint32(bit)
             ratio.append(np.maximum(sl / sigma_policy.max_length_sigma_m, sr / sigma_policy.max_roll_sigma_rad))
-        c = M @ np.nan_to_num(s1.pos_cov + s2.pos_cov) @ M.transpose(0, 2, 1)
-        _, _, sl, sr = length_and_roll(B_pol, c, heading)
-        rest = both & ((flags & np.uint32(INVALIDATING)) == 0) & sigma_policy.fails(sl, sr)
-        # neither side alone, but both together: the side with the larger part
-        flags[rest & (ratio[0] >= ratio[1])] |= np.uint32(Flag.ANT1_NO_MEASUREMENT)
-        flags[rest & (ratio[0] < ratio[1])] |= np.uint32(Flag.ANT2_NO_MEASUREMENT)
+        if len(ratio) == 2:
+            c = M @ np.nan_to_num(s1.pos_cov + s2.pos_cov) @ M.transpose(0, 2, 1)
+            _, _, sl, sr = length_and_roll(B_pol, c, heading)
+            rest = both & ((flags & np.uint32(INVALIDATING)) == 0) & sigma_policy.fails(sl, sr)
+            # neither side alone, but both together: the side with the larger part
+            flags[rest & (ratio[0] >= ratio[1])] |= np.uint32(Flag.ANT1_NO_MEASUREMENT)
+            flags[rest & (ratio[0] < ratio[1])] |= np.uint32(Flag.ANT2_NO_MEASUREMENT)
     if coverage is not None:
         measured = (flags & np.uint32(INVALIDATING)) == 0
         for cov, bit in zip(coverage, (Flag.ANT1_NO_TRAJECTORY, Flag.ANT2_NO_TRAJECTORY)):
@@ -504,6 +508,8 @@ def trajectories_at(
         both = samples[0].inside & samples[1].inside & pos_in
         B = np.where(both[:, None], _apply(M, np.nan_to_num(samples[1].p_body - samples[0].p_body)), 1.0)
         for k in (0, 1):
+            if samples[k].fallback:  # interpolated per frame: its gap limit, as under per_frame
+                continue
             c = M @ np.nan_to_num(samples[k].pos_cov) @ M.transpose(0, 2, 1)
             _, _, sl, sr = length_and_roll(B, c, heading)
             estimated[k] &= ~(both & sigma_policy.fails(sl, sr))

@@ -85,6 +85,13 @@ FRAME_GATE_CHI2 = 40.0
 ZETA_MIN, ZETA_MAX = 0.0, 0.5
 
 
+#: the guard of issue 21 (until the smoother knows when its model is wrong): a side whose
+#: smoother rejected more than this share of its frames or of its laser readings as outliers is
+#: interpolated per frame instead (the gates delete what the model cannot explain; on a model
+#: that fits, chi2(6) > 40 rejects 5e-7 of the frames and |z| > 4 6e-5 of the readings)
+GUARD_MAX_REJECTED_SHARE = 0.01
+
+
 class FitError(RuntimeError):
     """The motion model could not be fitted (too few frames, no usable data): fall back."""
 
@@ -1491,7 +1498,7 @@ def noise_scales(data: SideData, model: MotionModel, info: dict) -> tuple[float,
     for sel in (ev.is_frame[:, None] & late, ~ev.is_frame[:, None] & late):
         m = sel & np.isfinite(inn)
         s2 = float(np.sum((inn**2 - (S - r))[m]) / np.sum(np.broadcast_to(r, m.shape)[m])) if m.sum() >= 30 else 1.0
-        out.append(float(np.clip(np.sqrt(max(s2, 0.0)), *NOISE_SCALE_RANGE)))
+        out.append(float(np.sqrt(max(s2, 0.0))))
     return out[0], out[1]
 
 
@@ -1504,11 +1511,53 @@ def prepare(cal, frames: dict, ranges: dict, *, model: MotionModel | None = None
         model = fit_model(data, basis)
     info.update(model.info)
     if estimate_noise:
-        si, sl = noise_scales(data, model, info)
+        si_raw, sl_raw = noise_scales(data, model, info)
+        si, sl = (float(np.clip(x, *NOISE_SCALE_RANGE)) for x in (si_raw, sl_raw))
         data.s2_frame = data.s2_frame * si * si
         data.s2_laser = data.s2_laser * sl * sl
         info.update(image_noise_scale=round(si, 4), laser_noise_scale=round(sl, 4))
+        if (si, sl) != (si_raw, sl_raw):
+            info.update(image_noise_scale_unclipped=round(si_raw, 4), laser_noise_scale_unclipped=round(sl_raw, 4))
     return data, model, info
+
+
+def not_validated(data: SideData, info: dict, smoothed: bool) -> str:
+    """Why the smoother is not shown honest on this side's flight, or ``""`` (the guard of issue
+    21's first step, until the smoother tests its own model). Before smoothing
+    (``smoothed=False``): the model must have been fitted on the whole span it serves, as on the
+    flights it was validated on (a model fitted on one stretch and frozen drifts away from the
+    data elsewhere: error/sigma 7-13 outside the stretch on a 60 s flight). After smoothing:
+    the outlier gates must have rejected at most :data:`GUARD_MAX_REJECTED_SHARE` of the frames
+    and of the readings, and the noise scales must not be clipped (both are the model failing
+    to explain the data)."""
+    t0, t1 = float(data.t_frame_s[0]), float(data.t_frame_s[-1])
+    if not smoothed:
+        lo, hi = info["fit_span_s"]
+        dt = info["frame_interval_s"]
+        if lo > t0 + dt or hi < t1 - dt:
+            return (
+                f"the motion model was fitted on {hi - lo:.2f} s of the {t1 - t0:.2f} s of frames "
+                f"(at most {FIT_SPAN_S:g} s or {FIT_MAX_EVENTS} events); the smoother is shown "
+                "honest only where its model is fitted to the whole span it serves"
+            )
+        return ""
+    for what, key, n in (
+        ("frames", "rejected_frames", data.t_frame_s.size),
+        ("laser readings", "rejected_readings", data.t_laser_s.size),
+    ):
+        if n and info.get(key, 0) > GUARD_MAX_REJECTED_SHARE * n:
+            return (
+                f"the smoother's outlier gates rejected {info[key]} of {n} {what} (more than "
+                f"{100 * GUARD_MAX_REJECTED_SHARE:g} %): its motion model does not describe this flight"
+            )
+    for sensor in ("image", "laser"):
+        raw = info.get(f"{sensor}_noise_scale_unclipped")
+        if raw is not None and raw != info[f"{sensor}_noise_scale"]:
+            return (
+                f"the {sensor} noise scale from the smoother's innovations is {raw:g}, outside "
+                f"{list(NOISE_SCALE_RANGE)}: its motion model does not describe this flight"
+            )
+    return ""
 
 
 def smooth_side(
@@ -1580,20 +1629,23 @@ class FallbackSampler:
         return s
 
 
-def open_samplers(tracks, motion_paths, cal: dict, max_gap_s: float) -> list:
+def open_samplers(tracks, motion_paths, cal: dict, max_gap_s: float) -> tuple[list, dict]:
     """Both sides' samplers of ``processing.estimator: smoother``: :class:`SmoothedSampler` from
-    each side's ``motion.h5``, or :class:`FallbackSampler` where it holds no model."""
-    out = []
+    each side's ``motion.h5``, or :class:`FallbackSampler` where it holds no model (it could not
+    be fitted, or the smoother is not validated for the flight: :func:`not_validated`). Also
+    the estimator each side used, for the provenance: ``{side: "smoother"}`` or ``{side:
+    "per_frame: <reason>"}``."""
+    out, used = [], {}
     for side, track, path in zip(("ant1", "ant2"), tracks, motion_paths):
         sm_side, reason = open_motion(path, cal[side])
         if sm_side is None:
-            log.warning(
-                "%s: no motion model (%s): interpolated per frame, flag ANT%s_PER_FRAME", side, reason, side[-1]
-            )
+            log.warning("%s: %s: interpolated per frame, flag ANT%s_PER_FRAME", side, reason, side[-1])
             out.append(FallbackSampler(track, max_gap_s))
+            used[side] = f"per_frame: {reason}"
         else:
             out.append(SmoothedSampler(track, sm_side, max_gap_s))
-    return out
+            used[side] = "smoother"
+    return out, used
 
 
 # --------------------------------------------------------------------------- motion.h5
@@ -1639,20 +1691,27 @@ def write_motion(path, cal, frames: dict, ranges: dict, log_name: str = "") -> d
 
     from pipeline.io.h5 import H5Writer
 
-    try:
-        data, model, info = prepare(cal, frames, ranges)
-    except (FitError, np.linalg.LinAlgError, ValueError, FloatingPointError) as err:
-        reason = f"{type(err).__name__}: {err}"
+    def fallback(reason: str, info: dict) -> dict:
         log.warning(
-            "%s: no motion model (%s); this side falls back to per-frame interpolation, its pulses "
-            "flagged ANT%s_PER_FRAME",
+            "%s: %s; this side falls back to per-frame interpolation (as processing.estimator: "
+            "per_frame), its pulses flagged ANT%s_PER_FRAME",
             log_name,
             reason,
             log_name[-1:] or "k",
         )
+        info = {**info, "fallback": reason}
         with H5Writer(path, {"version": MOTION_VERSION, "fallback": reason}) as w:
             w.create("/knots/t_s", None, None, data=np.zeros(0))
-        return {"fallback": reason}
+            w.create("/info", None, None, data=np.bytes_(json.dumps(info, sort_keys=True)))
+        return info
+
+    try:
+        data, model, info = prepare(cal, frames, ranges)
+    except (FitError, np.linalg.LinAlgError, ValueError, FloatingPointError) as err:
+        return fallback(f"no motion model ({type(err).__name__}: {err})", {})
+    reason = not_validated(data, info, smoothed=False)
+    if reason:
+        return fallback(f"smoother not validated for this flight: {reason}", info)
     dt = info["frame_interval_s"]
     n = count_knots(data, dt)
     K, m = len(model.freqs_hz), model.n_state  # modes, states of a channel
@@ -1683,6 +1742,9 @@ def write_motion(path, cal, frames: dict, ranges: dict, log_name: str = "") -> d
         w.create("/t_laser_s", None, None, data=data.t_laser_s[used_l])
         info.update(knots=n, modes=K)
         w.create("/info", None, None, data=np.bytes_(json.dumps(info, sort_keys=True)))
+    reason = not_validated(data, info, smoothed=True)
+    if reason:  # the smoothed file replaced by the fallback's
+        return fallback(f"smoother not validated for this flight: {reason}", info)
     return info
 
 

@@ -255,3 +255,38 @@ def test_batched_tracking_equals_per_frame_tracking_in_accuracy(small_flight):
     assert np.max(np.abs(uv8 - uv1)) < 0.3 * cal.centroid_sigma_px
     z1, z8 = np.sqrt(np.mean((e1 / s1) ** 2)), np.sqrt(np.mean((e8 / s8) ** 2))
     assert 0.7 < z1 < 1.4 and 0.7 < z8 < 1.4 and abs(z8 - z1) < 0.05
+
+
+def test_a_flight_beyond_the_fit_stretch_is_processed_per_frame_and_says_so(tmp_path):
+    """Issue 21, step 0: with 1 kHz lasers the small flight has more events than the smoother's
+    fit stretch (1500), so its model would serve data it was not fitted on. Both sides are then
+    interpolated per frame (flags ANTk_PER_FRAME, info), and the chain_frames log, the
+    provenance's ``estimator`` and the report say so; the pulses are as valid as per-frame's."""
+    from pipeline.flags import Flag
+    from pipeline.sim.flight import load_scenario, merge, simulate
+
+    from conftest import SMALL
+
+    sc = merge(load_scenario(SMALL), {"flight_id": "fastlaser", "laser": {"rate_hz": 1000.0}})
+    flight = simulate(sc, tmp_path / "sim", output_dir=tmp_path / "out")
+    run_dag(flight)
+    out = tmp_path / "out"
+    with h5py.File(out / "baseline.h5") as f:
+        est = json.loads(f.attrs["provenance"])["estimator"]
+        flags, valid = f["quality/flags"][()], f["quality/valid"][()]
+    assert est["requested"] == "smoother"
+    for k in (1, 2):
+        assert est[f"ant{k}"].startswith("per_frame: smoother not validated for this flight: the motion model was fit")
+        assert np.all(flags[valid] & np.uint32(Flag[f"ANT{k}_PER_FRAME"]))
+        assert "falls back to per-frame" in (out / "logs" / f"chain_frames_ant{k}.log").read_text()
+    page = (out / "report" / "index.html").read_text()
+    assert "Estimator (processing.estimator: smoother)" in page and "per_frame: smoother not validated" in page
+    # the same numbers and validity as processing.estimator: per_frame; the flags differ by the
+    # two info bits of the fallback
+    run_dag(with_processing(flight, flight.parent / "pf.yaml", tmp_path / "pf", estimator="per_frame"))
+    a, b = read_h5(out / "baseline.h5"), read_h5(tmp_path / "pf" / "baseline.h5")
+    assert valid.mean() > 0.95 and np.array_equal(b["/quality/valid"], valid)
+    for k in ("/baseline/length", "/baseline/roll_angle", "/baseline/length_sigma", "/antenna2/position_ecef"):
+        np.testing.assert_array_equal(a[k], b[k])
+    fb = np.uint32(Flag.ANT1_PER_FRAME | Flag.ANT2_PER_FRAME)
+    np.testing.assert_array_equal(a["/quality/flags"] & ~fb, b["/quality/flags"])

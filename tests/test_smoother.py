@@ -158,13 +158,14 @@ def test_a_side_without_enough_frames_falls_back_to_per_frame(tmp_path, occluded
     ok_path = tmp_path / "ok.h5"
     sm.write_motion(ok_path, fl.cal["ant2"], fl.frames["ant2"], fl.ranges["ant2"], log_name="ant2")
     tracks = (st.track_of(frames), st.track_of(fl.frames["ant2"]))
-    s1, s2 = sm.open_samplers(tracks, [path, ok_path], fl.cal, st.MAX_GAP_S)
+    (s1, s2), used = sm.open_samplers(tracks, [path, ok_path], fl.cal, st.MAX_GAP_S)
     assert isinstance(s1, sm.FallbackSampler) and isinstance(s2, sm.SmoothedSampler)
+    assert used["ant1"].startswith("per_frame: no motion model") and used["ant2"] == "smoother"
     radar = {"look_angle": 0.785, "slant_range": 7071.0}
     out = baseline_at(fl.t_pulse, s1, s2, fl.pos, radar, st.MAX_GAP_S, sigma_policy=st.POLICY)
     fb = (out["/quality/flags"] & np.uint32(Flag.ANT1_PER_FRAME)) != 0
     assert fb.any() and not (out["/quality/flags"] & np.uint32(Flag.ANT2_PER_FRAME)).any()
-    s0, _ = sm.open_samplers(
+    (s0, _), _ = sm.open_samplers(
         (st.track_of(frames_none), tracks[1]), [tmp_path / "none.h5", ok_path], fl.cal, st.MAX_GAP_S
     )
     assert not baseline_at(fl.t_pulse, s0, s2, fl.pos, radar, st.MAX_GAP_S, sigma_policy=st.POLICY)[
@@ -531,3 +532,63 @@ def test_sigmas_of_coherent_motion_are_the_data_s_own_and_hold_across_a_gap():
     # no process noise the data do not ask for (one of the six flights keeps a fast OU term in
     # channel 0 at 2x the variance, a false alarm of likelihood gain 6.4); before: 1.38-2.02
     assert 0.99 < np.median(ratio) < 1.01, ratio
+
+
+# --------------------------------------------------------------------------- the guard (issue 21, step 0)
+
+
+class _SteppedWing:
+    """A wing whose target also moves in ``n`` steps of ``step_m`` (body) every ``every_s``,
+    from ``first_s`` after the flight's start: the paper's step experiment (Table 5)."""
+
+    def __init__(self, wing, step_m, every_s=0.4, first_s=0.2, n=10):
+        self.wing, self.step_m, self.every_s, self.first_s, self.n = wing, np.asarray(step_m), every_s, first_s, n
+        self.modes = wing.modes
+
+    def pose(self, t_gps_s, t0_gps_s):
+        R, p = self.wing.pose(t_gps_s, t0_gps_s)
+        t = np.atleast_1d(np.asarray(t_gps_s, float)) - t0_gps_s
+        k = np.clip(np.floor((t - self.first_s) / self.every_s) + 1, 0, self.n)
+        return R, p + k[:, None] * self.step_m
+
+
+def test_guard_a_model_fitted_on_part_of_the_flight_serves_no_pulse(tmp_path, monkeypatch, occluded):
+    """A model fitted on one stretch and frozen drifts away from the data elsewhere (issue 21,
+    item 5): until the smoother tests its own model, such a side is interpolated per frame,
+    and the file, the samplers and the provenance's estimator say why."""
+    fl, _ = occluded
+    monkeypatch.setattr(sm, "FIT_MAX_EVENTS", 300)  # the stretch shorter than the 2 s flight
+    path = tmp_path / "m.h5"
+    info = sm.write_motion(path, fl.cal["ant2"], fl.frames["ant2"], fl.ranges["ant2"], log_name="ant2")
+    assert info["fallback"].startswith("smoother not validated for this flight: the motion model was fitted on")
+    side, reason = sm.open_motion(path, fl.cal["ant2"])
+    assert side is None and reason == info["fallback"]
+    monkeypatch.setattr(sm, "FIT_MAX_EVENTS", 1500)
+    ok = tmp_path / "ok.h5"
+    assert "fallback" not in sm.write_motion(ok, fl.cal["ant1"], fl.frames["ant1"], fl.ranges["ant1"], "ant1")
+    tracks = (st.track_of(fl.frames["ant1"]), st.track_of(fl.frames["ant2"]))
+    (s1, s2), used = sm.open_samplers(tracks, [ok, path], fl.cal, st.MAX_GAP_S)
+    assert isinstance(s1, sm.SmoothedSampler) and isinstance(s2, sm.FallbackSampler)
+    assert used == {"ant1": "smoother", "ant2": f"per_frame: {info['fallback']}"}
+
+
+def test_guard_the_step_experiment_falls_back_to_per_frame(tmp_path, monkeypatch):
+    """The paper's step experiment (stationary aircraft, antenna 1 moved in 10 mm steps 0.4 s
+    apart): the fixed-mode model cannot follow a step, its gates delete the frames around
+    each one. The guard sends that side to per-frame interpolation, which measures the steps."""
+    build = st.build_sides
+
+    def stepped(sc, rng):
+        sides = build(sc, rng)
+        sides["ant1"].wing = _SteppedWing(sides["ant1"].wing, (0.0, 0.0, 0.010))
+        return sides
+
+    monkeypatch.setattr(st, "build_sides", stepped)
+    fl = st.simulate(scenario(duration_s=2.0))
+    path = tmp_path / "m.h5"
+    info = sm.write_motion(path, fl.cal["ant1"], fl.frames["ant1"], fl.ranges["ant1"], log_name="ant1")
+    assert info["fallback"].startswith("smoother not validated for this flight"), info
+    assert "rejected" in info["fallback"] or "noise scale" in info["fallback"]
+    # what it falls back to follows the steps: per-frame errors at the measurement noise
+    pf = st.evaluate(fl, "per_frame")
+    assert pf["valid_pct"] > 95.0 and pf["length_rms_mm"] < 0.5 and 0.6 < pf["length_err_over_sigma"] < 1.6

@@ -86,6 +86,15 @@ def page(s: dict, ld: dict, figs: list[tuple[str, str, str]]) -> str:
         ("median predicted height error [m]", s["height_error_median_m"]),
     ]
     h.append(_table(rows, ("quantity", "value (valid pulses)")))
+    est = s.get("estimator")
+    if est:
+        h.append(f"<h3>Estimator (processing.estimator: {html.escape(est.get('requested', '?'))})</h3>")
+        erows = []
+        for side in SIDES:
+            used = est.get(side, "?")
+            cell = used if used == est.get("requested") else f"<span class='bad'>{html.escape(used)}</span>"
+            erows.append((side, cell))
+        h.append(_table(erows, ("side", "estimator used")))
     if "truth" in s and "length_rms_mm" in s["truth"]:
         t = s["truth"]
         h.append("<h3>Accuracy against the truth</h3>")

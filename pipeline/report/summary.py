@@ -85,6 +85,9 @@ def summary_of(ld: dict) -> dict:
     if undocumented:
         s["undocumented_flag_bits"] = undocumented
     s["sides"] = {side: side_summary(ld["frames"][side]) for side in SIDES}
+    est = ld["prov"].get("estimator") if isinstance(ld["prov"], dict) else None
+    if isinstance(est, dict):  # the estimator asked for and the one each side used
+        s["estimator"] = {k: str(v) for k, v in est.items()}
     if P["truth"] is not None:
         s["truth"] = P["truth"]
     return s
@@ -119,6 +122,12 @@ def format_summary(s: dict) -> str:
             f"median sigma: length {s['length_sigma_median_mm']:.4f} mm, roll "
             f"{s['roll_sigma_median_arcsec']:.3f} arcsec; median predicted height error "
             f"{s['height_error_median_m']:.4f} m; height of ambiguity {s['height_of_ambiguity_m']:.1f} m"
+        )
+    est = s.get("estimator")
+    if est:
+        lines.append(
+            f"estimator {est.get('requested', '?')}: "
+            + "; ".join(f"{side} {est.get(side, '?')}" for side in s["sides"])
         )
     for side, d in s["sides"].items():
         if d.get("available"):

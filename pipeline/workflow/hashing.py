@@ -88,13 +88,18 @@ def hash_files(ctx, files, out_path) -> None:
     tmp.replace(out_path)
 
 
-def provenance(ctx, hashes: dict | None = None) -> dict:
+def provenance(ctx, hashes: dict | None = None, estimator: dict | None = None) -> dict:
     """Flight config, calibration (both as read by the project's loader, from the run context)
     and the SHA-256 of every input file (ICD section 5); ``hashes`` from the hashing jobs
-    (computed here when None)."""
+    (computed here when None). ``estimator``: the estimator asked for and the one each side
+    used (``{"requested": ..., "ant1": ..., "ant2": ...}``, with the reason of a fallback to
+    per-frame), under the key ``estimator``."""
     if hashes is None:
         hashes = {_rel(ctx, p): sha256_file(p) for p in ctx.all_input_files}
     missing = sorted({_rel(ctx, p) for p in ctx.all_input_files} - set(hashes))
     if missing:
         raise ValueError(f"provenance: no SHA-256 for {missing}")
-    return {"flight_config": ctx.flight.raw, "calibration": ctx.calibration_raw, "sha256": dict(sorted(hashes.items()))}
+    out = {"flight_config": ctx.flight.raw, "calibration": ctx.calibration_raw, "sha256": dict(sorted(hashes.items()))}
+    if estimator is not None:
+        out["estimator"] = estimator
+    return out

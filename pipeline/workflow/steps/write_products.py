@@ -49,11 +49,11 @@ def run(ctx, inputs, outputs, wildcards) -> None:
         grid = check_time_base(fl, sbet.t_gps_s, pulses[0])
         log_sbet_coverage(fl, sbet.t_gps_s, pulses[0])
         pos = PosInterpolator(sbet, fl.processing.pos_max_gap_s)
-        tracks, policy = samplers(ctx, inputs)
+        tracks, policy, estimator = samplers(ctx, inputs)
         hashes = None
         for p in inputs.hashes:  # the hashing jobs' results, one JSON each
             hashes = {**(hashes or {}), **json.loads(Path(p).read_text())}
-        attrs = root_attributes(fl.flight_id, fl.gps_week, provenance(ctx, hashes))
+        attrs = root_attributes(fl.flight_id, fl.gps_week, provenance(ctx, hashes, estimator))
         traj = trajectories_at(grid, tracks[0], tracks[1], pos, fl.processing.max_gap_s, sigma_policy=policy)
         epoch = products_epoch(grid, traj, pulses[0], fl.gps_week, fl.leap_seconds)
         coverage = orbit_coverage(grid, traj, epoch.offset_s)
@@ -73,11 +73,12 @@ def samplers(ctx, inputs):
     """Both sides' samplers and the sigma policy: with ``processing.estimator: smoother`` the
     continuous-time estimates of ``work/<side>/motion.h5`` (written by step ``chain_frames``;
     :func:`pipeline.smoother.open_samplers`) and :class:`~pipeline.products.SigmaPolicy`; with
-    ``per_frame`` the per-frame tracks and no policy (the gap limit ``max_gap_s``)."""
+    ``per_frame`` the per-frame tracks and no policy (the gap limit ``max_gap_s``). Third: the
+    estimator asked for and the one each side used (the provenance's ``estimator``)."""
     p = ctx.flight.processing
     tracks = (load_track(inputs.ant1), load_track(inputs.ant2))
     if p.estimator != "smoother":
-        return tracks, None
+        return tracks, None, {"requested": p.estimator, "ant1": p.estimator, "ant2": p.estimator}
     from pipeline.smoother import open_samplers
 
     policy = SigmaPolicy(p.max_length_sigma_m, p.max_roll_sigma_rad)
@@ -86,7 +87,8 @@ def samplers(ctx, inputs):
         policy.max_length_sigma_m,
         policy.max_roll_sigma_rad,
     )
-    return open_samplers(tracks, list(inputs.motion), ctx.calibration, p.max_gap_s), policy
+    sides, used = open_samplers(tracks, list(inputs.motion), ctx.calibration, p.max_gap_s)
+    return sides, policy, {"requested": p.estimator, **used}
 
 
 def load_track(path) -> AntennaTrack:
